@@ -1,0 +1,127 @@
+"""FramePair: the observation is the frame now and the frame 0.5 s ago (paper section 6)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs.transforms import ObservationTransform
+
+from steer_torchrl.transforms._common import reset_mask
+
+__all__ = ["FramePair", "pair_indices"]
+
+
+def pair_indices(is_init: torch.Tensor, gap: int) -> torch.Tensor:
+    """For a time-ordered sequence, the index of the frame ``gap`` steps earlier in its episode.
+
+    Args:
+        is_init: bool ``[T]``, True at each episode's first step (TorchRL's convention).
+        gap: the distance in steps.
+
+    Returns:
+        int64 ``[T]``: ``max(t - gap, start of t's episode)``.
+    """
+    t = torch.arange(is_init.shape[0], device=is_init.device)
+    starts = torch.where(is_init, t, torch.zeros_like(t))
+    starts = torch.cummax(starts, dim=0).values
+    return torch.maximum(t - gap, starts)
+
+
+class FramePair(ObservationTransform):
+    """Stack the frames at ``t`` and ``t - gap`` on the channel dimension.
+
+    The paper's input "consisted of two sequential images with a 0.5-second gap between them",
+    sampled every 0.1 s: ``gap=5`` decisions. Channels ``0:C`` hold the frame at ``t`` and
+    ``C:2C`` the frame at ``t - gap``. After a reset the first frame stands in for the missing
+    history. Unlike TorchRL's ``CatFrames`` (which keeps every frame of the window), only the
+    two ends reach the network.
+
+    In an env, the transform keeps a ring of the last ``gap + 1`` frames per env. Offline
+    (a dataset or a replay-buffer sample ordered in time, ``forward``), it looks the earlier
+    frame up within each episode, using ``is_init``.
+
+    Keys: reads ``observation`` (``[..., C, h, w]``), writes ``observation``
+    (``[..., 2C, h, w]``).
+
+    Args:
+        gap: steps between the two frames.
+        in_keys, out_keys: default ``["observation"]``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from steer_torchrl.transforms import FramePair
+        >>> frames = torch.arange(8.0).view(8, 1, 1, 1).expand(8, 3, 2, 2)
+        >>> is_init = torch.zeros(8, dtype=torch.bool); is_init[0] = True
+        >>> out = FramePair(gap=5)(TensorDict(observation=frames, is_init=is_init, batch_size=[8]))
+        >>> out["observation"][:, 3, 0, 0].tolist()  # the earlier frame of each pair
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 2.0]
+    """
+
+    def __init__(
+        self,
+        gap: int = 5,
+        in_keys: Sequence[NestedKey] | None = None,
+        out_keys: Sequence[NestedKey] | None = None,
+    ) -> None:
+        in_keys = ["observation"] if in_keys is None else list(in_keys)
+        out_keys = in_keys if out_keys is None else list(out_keys)
+        super().__init__(in_keys=in_keys, out_keys=out_keys)
+        self.gap = int(gap)
+        self._buffers: dict[int, torch.Tensor] = {}
+
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        bs = tensordict_reset.batch_size
+        mask = reset_mask(self, tensordict, bs)
+        for i, (in_key, out_key) in enumerate(zip(self.in_keys, self.out_keys)):
+            frame = tensordict_reset.get(in_key)
+            ring = self._buffers.get(i)
+            if ring is None or ring.shape[: len(bs)] != bs or ring.shape[-3:] != frame.shape[-3:]:
+                ring = frame.unsqueeze(-4).repeat_interleave(self.gap + 1, dim=-4).clone()
+            else:
+                ring[mask] = frame[mask].unsqueeze(-4).expand_as(ring[mask])
+            self._buffers[i] = ring
+            tensordict_reset.set(out_key, torch.cat([frame, ring[..., 0, :, :, :]], dim=-3))
+        return tensordict_reset
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        for i, (in_key, out_key) in enumerate(zip(self.in_keys, self.out_keys)):
+            frame = next_tensordict.get(in_key)
+            ring = torch.cat([self._buffers[i][..., 1:, :, :, :], frame.unsqueeze(-4)], dim=-4)
+            self._buffers[i] = ring
+            next_tensordict.set(out_key, torch.cat([frame, ring[..., 0, :, :, :]], dim=-3))
+        return next_tensordict
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Pair frames of a time-ordered tensordict (batch ``[T]``), episode by episode."""
+        if tensordict.batch_dims != 1:
+            raise ValueError(
+                f"FramePair.forward expects a time-ordered batch [T], got {tuple(tensordict.batch_size)}"
+            )
+        is_init = tensordict.get("is_init", None)
+        if is_init is None:
+            is_init = torch.zeros(tensordict.shape, dtype=torch.bool, device=tensordict.device)
+            is_init[0] = True
+        prev = pair_indices(is_init.reshape(-1), self.gap)
+        for in_key, out_key in zip(self.in_keys, self.out_keys):
+            frames = tensordict.get(in_key)
+            tensordict.set(out_key, torch.cat([frames, frames[prev]], dim=-3))
+        return tensordict
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        for in_key, out_key in zip(self.in_keys, self.out_keys):
+            spec = observation_spec[in_key]
+            shape = (*spec.shape[:-3], 2 * spec.shape[-3], *spec.shape[-2:])
+            if isinstance(spec, Bounded):
+                low, high = spec.space.low.min(), spec.space.high.max()
+                new = Bounded(low, high, shape=shape, dtype=spec.dtype, device=spec.device)
+            else:
+                new = Unbounded(shape=shape, dtype=spec.dtype, device=spec.device)
+            observation_spec[out_key] = new
+        return observation_spec
