@@ -75,6 +75,7 @@ class GameConfig:
         start_speed_kmh: speed at reset.
         random_start: start anywhere on the track (else at the start line).
         start_lane: lane at reset, numbered from the right; -1 picks one at random.
+        start_heading_deg: heading at reset relative to the road (180 starts turned around).
         view_width_m: metres visible across the screen.
         keys: the key-press dynamics.
     """
@@ -90,6 +91,7 @@ class GameConfig:
     start_speed_kmh: float = 50.0
     random_start: bool = True
     start_lane: int = -1
+    start_heading_deg: float = 0.0
     view_width_m: float = 96.0
     keys: KeyDynamics = field(default_factory=KeyDynamics)
 
@@ -167,7 +169,7 @@ class SteerGameEnv(gym.Env):
         self.car = KeyboardCar(
             self.road,
             lane.position(s, 0.0),
-            lane.heading_at(s),
+            lane.heading_at(s) + np.deg2rad(self.config.start_heading_deg),
             self.config.start_speed_kmh / 3.6,
             track=track,
         )

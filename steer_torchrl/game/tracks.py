@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from highway_env.road.lane import AbstractLane, CircularLane, LineType, StraightLane
 from highway_env.road.road import RoadNetwork
+from highway_env.utils import wrap_to_pi as utils_wrap
 
 # A segment: ("S", length or None) or ("R"/"L", radius, degrees).
 Segment = tuple
@@ -153,17 +154,33 @@ class Track:
             The lane index ``(from, to, id)`` as highway-env spells it, and the segment number.
         """
         n = len(self.edges)
-        candidates = range(n) if hint is None else ((hint - 1) % n, hint, (hint + 1) % n)
+        if hint is not None:
+            # Usually the car is still on segment ``hint``, or has just crossed into a
+            # neighbour: search those few lanes first, as highway-env would the whole network.
+            for e in (hint, (hint + 1) % n, (hint - 1) % n):
+                i, d, s = self._closest_on_edge(e, position, heading)
+                lane = self._edge_lanes[e][i]
+                if -0.5 <= s <= lane.length + 0.5 and d < self.road_half_width + 10:
+                    return (*self.edges[e], i), e
         best, best_d = (0, 0), np.inf
-        for e in candidates:
-            for i, lane in enumerate(self._edge_lanes[e]):
-                d = lane.distance_with_heading(position, heading)
-                if d < best_d:
-                    best, best_d = (e, i), d
-        if hint is not None and best_d > self.road_half_width + 10:
-            return self.closest_lane(position, heading, None)  # far off: search everywhere
+        for e in range(n):
+            i, d, _ = self._closest_on_edge(e, position, heading)
+            if d < best_d:
+                best, best_d = (e, i), d
         e, i = best
         return (*self.edges[e], i), e
+
+    def _closest_on_edge(self, e: int, position: np.ndarray, heading: float | None):
+        best_i, best_d, best_s = 0, np.inf, 0.0
+        for i, lane in enumerate(self._edge_lanes[e]):
+            s, lat = lane.local_coordinates(position)
+            # highway-env's AbstractLane.distance_with_heading, with the coordinates kept.
+            d = abs(lat) + max(s - lane.length, 0) + max(0 - s, 0)
+            if heading is not None:
+                d += abs(utils_wrap(heading - lane.heading_at(s)))
+            if d < best_d:
+                best_i, best_d, best_s = i, d, s
+        return best_i, best_d, best_s
 
     def lane_from_right(self, lane_id: int) -> int:
         """Convert highway-env's lane id (0 = leftmost) to this project's (0 = rightmost)."""

@@ -9,6 +9,7 @@ from torchrl.envs.transforms import Transform
 
 from steer_torchrl.game.hud import read_speed, read_wrong_way
 from steer_torchrl.transforms._common import reset_mask
+from steer_torchrl.transforms.cruise_control import HUD_SPEED_KEY
 
 __all__ = ["RestartDetector", "RESTART_NONE", "RESTART_STUCK", "RESTART_WRONG_WAY"]
 
@@ -22,7 +23,8 @@ class RestartDetector(Transform):
     obstacle) or when it drove in the wrong direction (both ... detected through simple image
     processing)". Both tests read the screen only: the HUD digits and the banner's colour.
 
-    Keys: reads ``pixels``; sets ``terminated`` and ``done`` when it fires and writes
+    Keys: reads ``pixels`` (and ``("hud", "speed")`` when a CruiseControl before it has
+    already read the speedometer, to read it once); sets ``terminated`` and ``done`` when it fires and writes
     ``restart_reason`` (int64 ``[..., 1]``: 0 none, 1 stuck, 2 wrong way).
 
     Args:
@@ -30,6 +32,7 @@ class RestartDetector(Transform):
         wrong_way_seconds: how long the WRONG WAY banner must show.
         decision_hz: decisions per second of the env (to turn seconds into steps).
         in_key: the screen key.
+        speed_key: where an earlier transform may have put the speed read off the screen.
 
     Examples:
         >>> from steer_torchrl.envs import make_env
@@ -44,8 +47,10 @@ class RestartDetector(Transform):
         wrong_way_seconds: float = 0.5,
         decision_hz: float = 10.0,
         in_key="pixels",
+        speed_key=HUD_SPEED_KEY,
     ) -> None:
         super().__init__(in_keys=[in_key], out_keys=["restart_reason"])
+        self.speed_key = speed_key
         self.stuck_steps = max(1, round(stuck_seconds * decision_hz))
         self.wrong_way_steps = max(1, round(wrong_way_seconds * decision_hz))
         self.register_buffer("_stuck", torch.zeros((), dtype=torch.long))
@@ -74,7 +79,10 @@ class RestartDetector(Transform):
         pixels = next_tensordict.get(self.in_keys[0])
         bs = next_tensordict.batch_size
         self._counters(bs, pixels.device)
-        stopped = torch.as_tensor(read_speed(pixels) == 0, device=pixels.device).reshape(bs)
+        speed = next_tensordict.get(self.speed_key, None)
+        if speed is None:
+            speed = torch.as_tensor(read_speed(pixels), device=pixels.device)
+        stopped = (speed == 0).reshape(bs)
         wrong = torch.as_tensor(read_wrong_way(pixels), device=pixels.device).reshape(bs)
         self._stuck = torch.where(stopped, self._stuck + 1, torch.zeros_like(self._stuck))
         self._wrong = torch.where(wrong, self._wrong + 1, torch.zeros_like(self._wrong))

@@ -1,0 +1,139 @@
+"""The game behind the screen: tracks, HUD, key dynamics, off-road ground, truth."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import steer_torchrl.game  # noqa: F401  (registers the gymnasium ids)
+from steer_torchrl.game import TRACK_SPECS, GameConfig, SteerGameEnv, build_track, env_id
+from steer_torchrl.game.dynamics import (
+    PEDAL_BRAKE,
+    PEDAL_NONE,
+    PEDAL_THROTTLE,
+    STEER_NONE,
+    STEER_RIGHT,
+)
+from steer_torchrl.game.hud import HudLayout, draw_speed, read_speed, read_wrong_way
+
+
+@pytest.mark.parametrize("name", sorted(TRACK_SPECS))
+def test_tracks_close_and_register(name):
+    track = build_track(name)
+    # The loop closes: the centreline ends where it began.
+    assert np.linalg.norm(track.centerline[-1] - track.centerline[0]) < 1.5
+    assert track.length > 600
+    assert env_id(name) in gym.registry
+    # Consecutive segments join: end of each lane = start of the same lane on the next segment.
+    for e in range(len(track.edges)):
+        for a, b in zip(track.lanes(e), track.lanes((e + 1) % len(track.edges))):
+            assert np.linalg.norm(a.position(a.length, 0) - b.position(0, 0)) < 1e-6
+
+
+def test_county_is_four_lanes_with_marks_and_circuits_have_no_inner_marks():
+    county = build_track("county")
+    assert county.n_lanes == 4 and county.designated_lane == 1
+    assert county.spec.inner_marks
+    radii = {round(s[1]) for s in county.spec.segments if s[0] in "RL"}
+    assert len(radii) >= 3  # curves of several radii
+    for name in ("imola", "nurburgring"):
+        assert not TRACK_SPECS[name].inner_marks
+    shapes = {tuple(TRACK_SPECS[n].segments) for n in ("imola", "nurburgring")}
+    assert len(shapes) == 2
+
+
+def test_designated_lane_is_second_from_the_right():
+    env = SteerGameEnv(GameConfig(random_start=False, start_lane=1))
+    obs, _ = env.reset(seed=0)
+    assert obs["truth"]["lane_index"] == 1 and obs["truth"]["in_designated_lane"]
+    # Lane 1 from the right lies right of the centreline on a 4-lane road: +2 m.
+    assert obs["truth"]["lateral_offset"] == pytest.approx(2.0, abs=1e-4)
+    env = SteerGameEnv(GameConfig(random_start=False, start_lane=3))
+    obs, _ = env.reset(seed=0)
+    assert obs["truth"]["lane_index"] == 3 and not obs["truth"]["in_designated_lane"]
+
+
+def test_hud_digits_read_back_at_several_screen_sizes():
+    for h, w in ((288, 384), (768, 1024), (144, 192)):
+        layout = HudLayout.for_screen(h, w)
+        frame = np.full((h, w, 3), 92, np.uint8)
+        for v in range(0, 160):
+            draw_speed(frame, v, layout)
+            assert read_speed(frame, layout) == v
+        assert not read_wrong_way(frame, layout)
+
+
+def test_keys_ramp_steering_and_release_recentres():
+    env = SteerGameEnv(GameConfig(random_start=False, start_lane=1))
+    env.reset(seed=0)
+    angles = []
+    for _ in range(3):
+        obs, *_ = env.step((STEER_RIGHT, PEDAL_NONE))
+        angles.append(float(obs["truth"]["steering"]))
+    assert angles[0] > 0 and angles[1] > angles[0] and angles[2] > angles[1]
+    obs, *_ = env.step((STEER_NONE, PEDAL_NONE))
+    assert 0 <= obs["truth"]["steering"] < angles[-1]
+
+
+def test_latency_keeps_the_previous_key_pressed():
+    fast = SteerGameEnv(GameConfig(random_start=False, start_lane=1))
+    slow = SteerGameEnv(GameConfig(random_start=False, start_lane=1, latency_ms=70))
+    fast.reset(seed=0)
+    slow.reset(seed=0)
+    a = fast.step((STEER_RIGHT, PEDAL_NONE))[0]["truth"]["steering"]
+    b = slow.step((STEER_RIGHT, PEDAL_NONE))[0]["truth"]["steering"]
+    # 70 ms of the 100 ms step still hold the previous key (none): less steering.
+    assert slow.latency_substeps == 4  # 70 ms at 50 Hz physics, rounded to a physics step
+    assert 0 < b < a
+
+
+def test_throttle_brake_and_off_road_ground_stops_the_car():
+    env = SteerGameEnv(GameConfig(random_start=False, start_lane=1, start_speed_kmh=30))
+    env.reset(seed=0)
+    v0 = env.step((STEER_NONE, PEDAL_THROTTLE))[0]["truth"]["speed"]
+    v1 = env.step((STEER_NONE, PEDAL_THROTTLE))[0]["truth"]["speed"]
+    v2 = env.step((STEER_NONE, PEDAL_BRAKE))[0]["truth"]["speed"]
+    assert v1 > v0 > 30 and v2 < v1
+    # Hold right with full throttle: the car leaves the road, and the ground stops it anyway.
+    events, speeds, on_road = 0, [], []
+    for _ in range(200):
+        obs, *_ = env.step((STEER_RIGHT if len(speeds) < 15 else STEER_NONE, PEDAL_THROTTLE))
+        events += int(obs["truth"]["off_road_event"])
+        speeds.append(float(obs["truth"]["speed"]))
+        on_road.append(bool(obs["truth"]["on_road"]))
+    assert events >= 1 and not on_road[-1]
+    assert speeds[-1] == 0.0
+    assert read_speed(obs["pixels"]) == 0  # and it shows on the speedometer
+
+
+def test_wrong_way_banner_and_truth():
+    env = SteerGameEnv(GameConfig(random_start=False, start_lane=1, start_heading_deg=180))
+    obs, _ = env.reset(seed=0)
+    assert obs["truth"]["wrong_way"]
+    assert read_wrong_way(obs["pixels"])
+    env = SteerGameEnv(GameConfig(random_start=False, start_lane=1))
+    obs, _ = env.reset(seed=0)
+    assert not obs["truth"]["wrong_way"] and not read_wrong_way(obs["pixels"])
+
+
+def test_traffic_option_adds_vehicles_that_can_crash():
+    env = SteerGameEnv(GameConfig(traffic=3, random_start=False, start_lane=1))
+    obs, _ = env.reset(seed=0)
+    assert len(env.road.vehicles) == 4
+    # Put a stopped car right ahead in our lane: driving on, we hit it.
+    other = env.road.vehicles[1]
+    other.position = env.car.position + 12 * np.array(
+        [np.cos(env.car.heading), np.sin(env.car.heading)]
+    )
+    other.heading, other.speed, other.target_speed = env.car.heading, 0.0, 0.0
+    crashed = False
+    for _ in range(40):
+        obs, *_ = env.step((STEER_NONE, PEDAL_THROTTLE))
+        crashed |= bool(obs["truth"]["crash_event"])
+    assert crashed
+
+
+def test_gymnasium_make_and_checker():
+    env = gym.make(env_id("imola"))
+    obs, _ = env.reset(seed=3)
+    assert obs["pixels"].shape == (288, 384, 3)
+    assert env.observation_space.contains(obs)
