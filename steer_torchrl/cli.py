@@ -41,6 +41,65 @@ def _cmd_drive(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_record(args: argparse.Namespace) -> int:
+    from steer_torchrl.record import record
+
+    if args.frames < 1:
+        raise UserError("--frames must be at least 1")
+    instructor = None
+    if args.instructor == "keyboard":
+        from steer_torchrl.instructors.keyboard import KeyboardInstructor
+
+        if not os.environ.get("DISPLAY") and os.environ.get("SDL_VIDEODRIVER") == "offscreen":
+            print("note: no display found; the keyboard window is offscreen", file=sys.stderr)
+        instructor = KeyboardInstructor(mode="drive" if args.kind == "demos" else "label")
+    info = record(
+        args.kind,
+        args.out,
+        track=args.track,
+        frames=args.frames,
+        seed=args.seed,
+        instructor=instructor,
+        progress=not args.quiet,
+    )
+    _print_summary(info)
+    return 0
+
+
+def _print_summary(info: dict) -> None:
+    labels = info["labels"]
+    print(f"file:        {info.get('path', '')}")
+    print(f"kind:        {info['kind']}   instructor: {info.get('instructor', '')}")
+    print(
+        f"samples:     {info['samples']}   duration: {info['duration_s']:.1f} s   episodes: {info['episodes']}"
+    )
+    print(
+        f"tracks:      {', '.join(info['tracks'])}   frame: {info['frame_size'][0]}x{info['frame_size'][1]}"
+    )
+    if labels["pos"] + labels["neg"]:
+        print(
+            f"labels:      +1: {labels['pos']}  -1: {labels['neg']}  "
+            f"(+1 fraction {labels['fraction_pos']:.3f}, labelled {labels['fraction_labelled']:.3f})"
+        )
+    else:
+        print("labels:      none")
+    if info.get("truncated"):
+        print("truncated:   yes (the recorder was killed); read up to its last complete chunk")
+    print("channels:")
+    for ch in info["channels"]:
+        print(f"  {ch['topic']:<16} {ch['schema']:<36} {ch['messages']} messages")
+
+
+def _cmd_inspect(args: argparse.Namespace) -> int:
+    from steer_torchrl.data import summarize
+
+    for path in args.files:
+        info = summarize(path)
+        info.setdefault("path", path)
+        _print_summary(info)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="steer-torchrl",
@@ -61,6 +120,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/drive", help="output directory")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_drive)
+    p = sub.add_parser(
+        "record",
+        help="record an instructor's session (demos, reward labels or safety labels) to MCAP",
+        description="Record a session to MCAP: one sample per decision (10 Hz) with the "
+        "screen, the keys, the instructor's label and the truth. See docs/recording-format.md.",
+    )
+    p.add_argument("kind", choices=["demos", "reward-labels", "safety"], help="what to record")
+    p.add_argument("--track", default="county", help="track name (see `steer-torchrl tracks`)")
+    p.add_argument("--frames", type=int, default=1000, help="samples to record (10 per second)")
+    p.add_argument("--out", required=True, help="the .mcap file to write")
+    p.add_argument(
+        "--instructor",
+        choices=["scripted", "keyboard"],
+        default="scripted",
+        help="scripted stand-in, or you at the keyboard (arrows drive; G/B label good/bad)",
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_record)
+    p = sub.add_parser("inspect", help="describe recordings: samples, duration, channels, labels")
+    p.add_argument("files", nargs="+", help=".mcap recordings")
+    p.set_defaults(func=_cmd_inspect)
     return parser
 
 

@@ -48,8 +48,8 @@ class DriverConfig:
     """
 
     target_lane: int | None = None
-    k_offset: float = 0.06
-    k_heading: float = 0.9
+    k_offset: float = 0.04
+    k_heading: float = 0.7
     wander_std: float = 0.6
     wander_tau: float = 60.0
     key_noise: float = 0.0
@@ -105,7 +105,7 @@ class ScriptedDriver:
             return (lane_id - (self.n_lanes - 1) / 2) * self.lane_width
         a = np.exp(-1.0 / c.wander_tau)
         self._wander = a * self._wander + np.sqrt(1 - a * a) * self.rng.normal()
-        usable = max(0.0, self.half_width - 2.0)
+        usable = max(0.0, self.half_width - 2.5)  # the car is 2 m wide; keep a margin
         return float(np.clip(self._wander * c.wander_std * usable, -usable, usable))
 
     def steer_key(self, offset: float, heading_error: float, steering: float) -> int:
@@ -122,17 +122,22 @@ class ScriptedDriver:
             key = int(self.rng.integers(3))
         return key
 
-    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
-        truth = tensordict.get("truth")
-        if tensordict.batch_dims:
-            raise ValueError("ScriptedDriver drives one env: use it on an unbatched env")
-        if tensordict.get("is_init", torch.zeros(1, dtype=torch.bool)).any():
-            self.reset()
+    def act(self, truth) -> int:
+        """The key to press given the truth of the current state (a mapping of scalars)."""
         key = self.steer_key(
             float(truth["lateral_offset"]), float(truth["heading_error"]), float(truth["steering"])
         )
         self._queue.append(key)
-        key = self._queue.popleft() if len(self._queue) > self.config.reaction_delay else STEER_NONE
+        return (
+            self._queue.popleft() if len(self._queue) > self.config.reaction_delay else STEER_NONE
+        )
+
+    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_dims:
+            raise ValueError("ScriptedDriver drives one env: use it on an unbatched env")
+        if tensordict.get("is_init", torch.zeros(1, dtype=torch.bool)).any():
+            self.reset()
+        key = self.act(tensordict.get("truth"))
         tensordict.set("action", torch.nn.functional.one_hot(torch.tensor(key), 3))
         return tensordict
 

@@ -1,0 +1,158 @@
+"""Record an instructor's session into MCAP: demonstrations, reward labels, safety labels.
+
+The session loop is the live env's own: ``make_env`` with CruiseControl and RestartDetector,
+the instructor as the policy, one sample per decision (10 Hz): the frame the agent would see,
+the keys pressed on it (steering from the instructor, the pedal from CruiseControl), the label
+given for it and the truth. RestartDetector's restarts start new episodes.
+
+Examples:
+    >>> import tempfile
+    >>> from steer_torchrl.record import record
+    >>> path = tempfile.mkdtemp() + "/demos.mcap"
+    >>> info = record("demos", path, frames=30, progress=False)
+    >>> info["samples"]
+    30
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from steer_torchrl.data import Recorder, summarize
+from steer_torchrl.envs import EnvConfig, make_env
+from steer_torchrl.game import GameConfig
+from steer_torchrl.instructors import DriverConfig, RewardLabeller, SafetyDriver, ScriptedDriver
+from steer_torchrl.transforms import CruiseControl
+
+__all__ = ["KINDS", "RecordConfig", "make_instructor", "record"]
+
+KINDS = ("demos", "reward-labels", "safety")
+
+
+@dataclasses.dataclass
+class RecordConfig:
+    """How sessions are recorded (defaults follow the paper where it says).
+
+    Attributes:
+        demo_kmh: cruise speed while demonstrating (the paper's demonstrator drove "fast";
+            the RL stage runs at 50 km/h).
+        label_kmh: cruise speed while labelling (the agent's 50 km/h).
+        key_noise: the demonstrator's probability of a random key (human inconsistency).
+        reaction_delay: the demonstrator's reaction delay in decisions.
+        explore: the reward labeller's probability of a random-key burst per decision.
+    """
+
+    demo_kmh: float = 60.0
+    label_kmh: float = 50.0
+    key_noise: float = 0.03
+    reaction_delay: int = 1
+    explore: float = 0.03
+
+
+def make_instructor(kind: str, env, seed: int = 0, policy=None, config: RecordConfig | None = None):
+    """The scripted instructor of a kind of session."""
+    config = config or RecordConfig()
+    if kind == "demos":
+        cfg = DriverConfig(key_noise=config.key_noise, reaction_delay=config.reaction_delay)
+        return ScriptedDriver(env, cfg, seed=seed)
+    if kind == "reward-labels":
+        return RewardLabeller(env, policy=policy, explore=config.explore, seed=seed)
+    if kind == "safety":
+        return SafetyDriver(env, seed=seed)
+    raise ValueError(f"unknown recording kind {kind!r}; choose one of {list(KINDS)}")
+
+
+def _truth(td) -> dict[str, Any]:
+    return {k: v.item() for k, v in td.get("truth").items()}
+
+
+def record(
+    kind: str,
+    out: str | Path,
+    *,
+    track: str = "county",
+    frames: int = 1000,
+    seed: int = 0,
+    instructor=None,
+    policy=None,
+    config: RecordConfig | None = None,
+    game: dict | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Record ``frames`` samples of a session of ``kind`` on ``track`` into ``out`` (MCAP).
+
+    Args:
+        kind: ``demos``, ``reward-labels`` or ``safety``.
+        out: the ``.mcap`` file to write.
+        track: the track to drive.
+        frames: samples to record (10 per second of game time).
+        seed: seeds the game and the instructor.
+        instructor: a callable ``td -> td`` writing ``action`` (and ``label``); default the
+            scripted instructor of ``kind`` (:func:`make_instructor`).
+        policy: for ``reward-labels``, the policy the labeller watches (e.g. the imitation
+            policy); it reads ``observation``, so the env then builds the network input.
+        config: recording settings.
+        game: extra :class:`~steer_torchrl.game.GameConfig` fields.
+        progress: show a progress bar.
+
+    Returns:
+        :func:`steer_torchrl.data.summarize` of the written file.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"unknown recording kind {kind!r}; choose one of {list(KINDS)}")
+    config = config or RecordConfig()
+    kmh = config.demo_kmh if kind == "demos" else config.label_kmh
+    env_cfg = EnvConfig(
+        game=GameConfig(track=track, **(game or {})),
+        cruise_kmh=kmh,
+        network_input=policy is not None or getattr(instructor, "needs_observation", False),
+    )
+    env = make_env(env_cfg)
+    env.set_seed(seed)
+    if instructor is None:
+        instructor = make_instructor(kind, env, seed=seed, policy=policy, config=config)
+    cruise = next(t for t in env.transform if isinstance(t, CruiseControl))
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    name = getattr(instructor, "name", type(instructor).__name__)
+    meta = {"seed": seed, "cruise_kmh": kmh, "game": dataclasses.asdict(env_cfg.game)}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=frames, desc=f"recording {kind} on {track}", unit="frame")
+    with (
+        Recorder(out, kind=kind, track=track, instructor=name, metadata=meta) as rec,
+        torch.no_grad(),
+    ):
+        td = env.reset()
+        episodes = 1
+        rec.begin_episode()
+        for _ in range(frames):
+            td = instructor(td)
+            if getattr(instructor, "stopped", False):  # the person pressed Esc
+                break
+            label = td.get("label", None)
+            rec.add(
+                td.get("pixels"),
+                steer=int(td.get("action").argmax()),
+                pedal=int(cruise.pedal(td.get(("hud", "speed")))),
+                label=None if label is None or kind == "demos" else int(label),
+                truth=_truth(td),
+            )
+            td, nxt = env.step_and_maybe_reset(td)
+            if td.get(("next", "done")).item():
+                rec.begin_episode()
+                episodes += 1
+            td = nxt.exclude("label")
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(episodes=episodes, refresh=False)
+    if bar is not None:
+        bar.close()
+    env.close()
+    return summarize(out)

@@ -1,0 +1,129 @@
+"""The instructors: scripted demonstrator, reward labeller, safety driver, keyboard."""
+
+import numpy as np
+import pygame
+import pytest
+import torch
+
+from steer_torchrl.envs import make_env
+from steer_torchrl.game import GameConfig, SteerGameEnv
+from steer_torchrl.game.hud import read_speed
+from steer_torchrl.instructors import DriverConfig, RewardLabeller, SafetyDriver, ScriptedDriver
+from steer_torchrl.instructors.keyboard import KeyboardInstructor
+from steer_torchrl.record import RecordConfig
+from steer_torchrl.transforms import CruiseControl
+
+
+def _demo_drive(seed: int, seconds: float = 300.0) -> tuple[int, int]:
+    """Drive the county track with the default demonstrator; (decisions, off-road decisions).
+
+    Stepped on the game directly (CruiseControl's pedal logic on the HUD reading) to keep ten
+    five-minute drives fast; the same driver drives the TorchRL env in the other tests.
+    """
+    cfg = RecordConfig()
+    game = SteerGameEnv(GameConfig(track="county"))
+    obs, _ = game.reset(seed=seed)
+    driver = ScriptedDriver(
+        track="county",
+        seed=seed,
+        config=DriverConfig(key_noise=cfg.key_noise, reaction_delay=cfg.reaction_delay),
+    )
+    cruise = CruiseControl(target_kmh=cfg.demo_kmh)
+    off = 0
+    steps = int(seconds * 10)
+    for _ in range(steps):
+        steer = driver.act(obs["truth"])
+        pedal = int(cruise.pedal(torch.tensor([float(read_speed(obs["pixels"]))])))
+        obs, *_ = game.step((steer, pedal))
+        off += int(not obs["truth"]["on_road"])
+    return steps, off
+
+
+def test_demonstrator_keeps_the_county_road_5_minutes_in_9_of_10_runs():
+    clean = sum(_demo_drive(seed)[1] == 0 for seed in range(10))
+    assert clean >= 9, clean
+
+
+def test_demonstrator_is_a_racer_ignoring_lanes_and_inconsistent():
+    env = make_env()
+    env.set_seed(0)
+    driver = ScriptedDriver(env, DriverConfig(key_noise=0.05), seed=0)
+    rollout = env.rollout(1200, driver)
+    lanes = rollout["next", "truth", "lane_index"].unique()
+    assert len(lanes) >= 3  # it drives across lanes, ignoring the marks
+    keys = rollout["action"].argmax(-1)
+    assert len(keys.unique()) == 3
+
+
+def test_reward_labeller_labels_the_designated_lane_and_visits_others():
+    env = make_env()
+    env.set_seed(1)
+    rollout = env.rollout(1000, RewardLabeller(env, seed=1), break_when_any_done=False)
+    labels = rollout["label"]
+    designated = rollout["truth", "in_designated_lane"][:, 0]
+    assert torch.equal(labels == 1, designated)
+    assert 0.1 < designated.float().mean() < 0.9  # both kinds of state are visited
+
+
+def test_reward_labeller_watches_any_policy_and_explores():
+    env = make_env()
+    env.set_seed(2)
+    still = lambda td: td.set("action", torch.tensor([1, 0, 0]))  # noqa: E731
+    rollout = env.rollout(300, RewardLabeller(env, policy=still, explore=0.2, seed=2))
+    keys = rollout["action"].argmax(-1)
+    assert (keys == 0).float().mean() > 0.3 and (keys != 0).any()  # the policy, perturbed
+
+
+def test_safety_driver_alternates_edges_and_safe_driving():
+    env = make_env()
+    env.set_seed(3)
+    rollout = env.rollout(3000, SafetyDriver(env, seed=3), break_when_any_done=False)
+    label = rollout["label"]
+    truth = rollout["truth"]
+    safe = truth["on_road"][:, 0] & ~truth["wrong_way"][:, 0]
+    assert torch.equal(label == 1, safe)
+    frac_unsafe = (label == -1).float().mean()
+    assert 0.05 < frac_unsafe < 0.6
+    assert rollout["next", "done"].sum() >= 3  # it got stuck / turned around, and restarted
+    # Near-edge but safe states are there too: on the road within a metre of its edge.
+    offset = truth["lateral_offset"][:, 0].abs()
+    assert ((offset > 7.0) & safe).sum() > 10
+
+
+def test_keyboard_instructor_headless_from_posted_key_events():
+    env = make_env()
+    td = env.reset()
+    kb = KeyboardInstructor(mode="drive", realtime=False)
+    for key, expected in ((pygame.K_RIGHT, 2), (pygame.K_LEFT, 0)):
+        pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=key))
+        got = int(kb(td)["action"].argmax())
+        assert got == (expected if key == pygame.K_RIGHT else 0)  # both held: none
+    pygame.event.post(pygame.event.Event(pygame.KEYUP, key=pygame.K_RIGHT))
+    assert int(kb(td)["action"].argmax()) == 1  # left still held
+    assert pygame.display.get_surface() is not None  # the live window exists (offscreen)
+    labeller = KeyboardInstructor(mode="label", env=env, realtime=False)
+    td = env.reset()
+    assert "label" not in labeller(td.clone()).keys()
+    pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=pygame.K_g))
+    assert int(labeller(td.clone())["label"]) == 1
+    pygame.event.post(pygame.event.Event(pygame.KEYUP, key=pygame.K_g))
+    pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=pygame.K_b))
+    assert int(labeller(td.clone())["label"]) == -1
+    pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=pygame.K_ESCAPE))
+    labeller(td.clone())
+    assert labeller.stopped
+
+
+def test_window_shows_the_screen():
+    env = make_env()
+    td = env.reset()
+    kb = KeyboardInstructor(mode="drive", realtime=False, scale=1)
+    kb(td)
+    shown = pygame.surfarray.array3d(pygame.display.get_surface()).transpose(1, 0, 2)
+    assert np.array_equal(shown, td["pixels"].numpy())
+
+
+@pytest.mark.parametrize("bad", [{"target_lan": 1}])
+def test_unknown_driver_setting(bad):
+    with pytest.raises(TypeError):
+        ScriptedDriver(track="county", **bad)
