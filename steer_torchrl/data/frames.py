@@ -1,0 +1,117 @@
+"""FrameDataset: recordings as the network sees them, built with the live env's transforms.
+
+Each recorded screen goes once through the live env's own :class:`Preprocess` and
+:class:`SpeedIndicatorMask` (so a recorded sample and the live one give identical tensors),
+and is kept as uint8 (``k / 255`` round-trips exactly), 3x144x192: 83 KB a frame instead of
+the 663 KB of a float pair. :class:`FramePair`'s offline rule (``pair_indices``) gives each
+sample the index of its frame 0.5 s earlier within its episode; a batch is assembled on demand.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from steer_torchrl.data.frames import FrameDataset
+    >>> td = TensorDict(pixels=torch.zeros(8, 288, 384, 3, dtype=torch.uint8),
+    ...                 is_init=torch.tensor([1, 0, 0, 0, 0, 0, 0, 0], dtype=torch.bool),
+    ...                 action=torch.eye(3, dtype=torch.bool)[torch.zeros(8, dtype=torch.long)],
+    ...                 batch_size=[8])
+    >>> ds = FrameDataset(td)
+    >>> ds.batch(torch.tensor([0, 7]))["observation"].shape
+    torch.Size([2, 6, 144, 192])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from steer_torchrl.envs.make_env import EnvConfig
+from steer_torchrl.transforms import Preprocess, SpeedIndicatorMask, pair_indices
+
+__all__ = ["FrameDataset"]
+
+_KEEP = ("action", "label", "has_label", "is_init", "episode", "truth")
+
+
+class FrameDataset:
+    """Network-ready samples of one or more recordings (see the module docstring).
+
+    Args:
+        td: a TensorDict from :func:`steer_torchrl.data.read_recordings` (``pixels``,
+            ``is_init``, ``action`` and whatever labels / truth it has).
+        env: the env settings whose transforms the live agent uses (screen size, input size,
+            frame gap). Defaults to :class:`EnvConfig`'s.
+        chunk: frames preprocessed at a time.
+        memmap_dir: keep the frames memory-mapped there (for data larger than RAM).
+        progress: show a progress bar.
+    """
+
+    def __init__(
+        self,
+        td: TensorDictBase,
+        env: EnvConfig | None = None,
+        chunk: int = 512,
+        memmap_dir: str | Path | None = None,
+        progress: bool = False,
+    ) -> None:
+        env = env or EnvConfig()
+        n = td.batch_size[0]
+        h, w = td["pixels"].shape[1:3]
+        if (h, w) != (env.game.height, env.game.width):
+            raise ValueError(
+                f"recorded frames are {h}x{w} but the env's screen is "
+                f"{env.game.height}x{env.game.width}; set env.game.height/width to match"
+            )
+        self.env = env
+        pre = Preprocess(height=env.input_height, width=env.input_width)
+        mask = SpeedIndicatorMask(screen_size=(h, w))
+        frames = torch.empty(n, 3, env.input_height, env.input_width, dtype=torch.uint8)
+        if memmap_dir is not None:
+            frames = TensorDict(frames=frames, batch_size=[n]).memmap_like(str(memmap_dir))[
+                "frames"
+            ]
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=n, desc="preprocessing frames", unit="frame")
+        for start in range(0, n, chunk):
+            part = TensorDict(pixels=td["pixels"][start : start + chunk], batch_size=[])
+            obs = mask(pre(part))["observation"]
+            frames[start : start + chunk] = obs.mul(255).round_().to(torch.uint8)
+            if bar is not None:
+                bar.update(obs.shape[0])
+        if bar is not None:
+            bar.close()
+        self.frames = frames
+        self.prev = pair_indices(td["is_init"].reshape(-1).bool(), env.frame_gap)
+        self.meta = td.select(*[k for k in _KEEP if k in td.keys()]).clone()
+
+    @classmethod
+    def from_recordings(
+        cls,
+        paths: str | Path | Iterable[str | Path],
+        env: EnvConfig | None = None,
+        progress: bool = False,
+    ) -> FrameDataset:
+        """Read recordings (:func:`read_recordings`) and preprocess them."""
+        from steer_torchrl.data.reader import read_recordings
+
+        return cls(read_recordings(paths, progress=progress), env, progress=progress)
+
+    def __len__(self) -> int:
+        return self.frames.shape[0]
+
+    def observation(self, idx: torch.Tensor) -> torch.Tensor:
+        """The network input ``[B, 6, h, w]`` of samples ``idx``: frames t and t - gap."""
+        now, before = self.frames[idx], self.frames[self.prev[idx]]
+        return torch.cat([now, before], dim=1).to(torch.float32).div_(255.0)
+
+    def batch(self, idx: torch.Tensor) -> TensorDict:
+        """Samples ``idx`` as a TensorDict: ``observation`` plus the recorded keys and labels."""
+        idx = torch.as_tensor(idx, dtype=torch.long)
+        out = self.meta[idx]
+        out.set("observation", self.observation(idx))
+        return out

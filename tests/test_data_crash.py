@@ -1,0 +1,96 @@
+"""A recorder killed with SIGKILL loses at most the last second (10 samples at 10 Hz)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from steer_torchrl.data import RecordingTruncatedWarning, read_recordings, summarize
+from steer_torchrl.data.synthetic import noise_frame, synthetic_sample
+
+# Writes samples as fast as it can, forever, printing how many add() calls have returned.
+CHILD = r"""
+import sys
+from steer_torchrl.data.recorder import Recorder
+from steer_torchrl.data.synthetic import noise_frame, synthetic_sample
+
+rec = Recorder(sys.argv[1], kind="reward-labels", background=sys.argv[2] == "1")
+i = 0
+while True:
+    if i % 20 == 0:
+        rec.begin_episode()
+    rec.add(noise_frame(i, 96, 128), **synthetic_sample(i))
+    i += 1
+    print(i, flush=True)
+"""
+
+
+@pytest.mark.parametrize("background", [True, False])
+def test_sigkill_loses_at_most_one_second(tmp_path, background):
+    path = tmp_path / "killed.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(path), "1" if background else "0"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        written = 0
+        for line in proc.stdout:
+            written = int(line)
+            if written >= 87:
+                break
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.wait(timeout=30)
+        proc.stdout.close()
+    assert written >= 87, "the child stopped early"
+    with pytest.warns(RecordingTruncatedWarning):
+        td = read_recordings(path)
+    n = td.batch_size[0]
+    assert n >= written - 10
+    for i in range(n):
+        s = synthetic_sample(i)
+        assert td["pixels"][i].numpy().tobytes() == noise_frame(i, 96, 128).tobytes()
+        assert td["action"][i].long().argmax().item() == s["steer"]
+        assert td["label"][i].item() == (s["label"] or 0)
+    assert td["is_init"].nonzero().flatten().tolist() == list(range(0, n, 20))
+    info = summarize(path)
+    assert info["truncated"] and info["samples"] == n
+
+
+def test_forgotten_close_still_completes_the_file(tmp_path):
+    path = tmp_path / "forgotten.mcap"
+    script = (
+        "import sys\n"
+        "from steer_torchrl.data.recorder import Recorder\n"
+        "from steer_torchrl.data.synthetic import noise_frame\n"
+        "rec = Recorder(sys.argv[1], background=True)\n"
+        "for i in range(12):\n"
+        "    rec.add(noise_frame(i), steer=1)\n"
+    )
+    subprocess.run([sys.executable, "-c", script, str(path)], check=True, timeout=60)
+    info = summarize(path)
+    assert not info["truncated"] and info["samples"] == 12
+
+
+def test_writer_thread_failure_is_reported(tmp_path):
+    from steer_torchrl.data import Recorder
+
+    rec = Recorder(tmp_path / "fail.mcap", background=True)
+
+    def fail(*args, **kwargs):
+        raise OSError("disk full")
+
+    rec._writer.add_message = fail  # what a full disk would do inside the writer thread
+    rec.add(noise_frame(0), steer=0)
+    rec._thread.join(timeout=0.5)  # let the writer reach the sample
+    with pytest.raises(RuntimeError, match="disk full"):
+        for i in range(1, 20):
+            rec.add(noise_frame(i), steer=0)
+    with pytest.raises(RuntimeError, match="disk full"):
+        rec.close()
