@@ -17,6 +17,7 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
+import time
 from pathlib import Path
 from typing import Any
 
@@ -72,7 +73,7 @@ def _truth(td) -> dict[str, Any]:
 
 def record(
     kind: str,
-    out: str | Path,
+    out: str | Path | None,
     *,
     track: str = "county",
     frames: int = 1000,
@@ -87,7 +88,8 @@ def record(
 
     Args:
         kind: ``demos``, ``reward-labels`` or ``safety``.
-        out: the ``.mcap`` file to write.
+        out: the ``.mcap`` file to write; ``None`` runs the session without writing (a dry
+            run: the baseline of ``tools/bench_record.py``).
         track: the track to drive.
         frames: samples to record (10 per second of game time).
         seed: seeds the game and the instructor.
@@ -100,7 +102,8 @@ def record(
         progress: show a progress bar.
 
     Returns:
-        :func:`steer_torchrl.data.summarize` of the written file.
+        :func:`steer_torchrl.data.summarize` of the written file, with ``seconds`` and ``fps``
+        of the session loop.
     """
     if kind not in KINDS:
         raise ValueError(f"unknown recording kind {kind!r}; choose one of {list(KINDS)}")
@@ -116,8 +119,9 @@ def record(
     if instructor is None:
         instructor = make_instructor(kind, env, seed=seed, policy=policy, config=config)
     cruise = next(t for t in env.transform if isinstance(t, CruiseControl))
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    if out is not None:
+        out = Path(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
     name = getattr(instructor, "name", type(instructor).__name__)
     meta = {"seed": seed, "cruise_kmh": kmh, "game": dataclasses.asdict(env_cfg.game)}
     bar = None
@@ -154,5 +158,24 @@ def record(
                 bar.set_postfix(episodes=episodes, refresh=False)
     if bar is not None:
         bar.close()
+    seconds = time.perf_counter() - t0
     env.close()
-    return summarize(out)
+    if out is None:
+        return {"samples": frames, "seconds": seconds, "fps": frames / seconds}
+    return {**summarize(out), "seconds": seconds, "fps": frames / seconds}
+
+
+class _NoRecorder:
+    """Stands in for :class:`Recorder` when ``out`` is None (a dry run, for benchmarks)."""
+
+    def begin_episode(self, *args, **kwargs) -> None:
+        pass
+
+    def add(self, *args, **kwargs) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
