@@ -129,10 +129,12 @@ def record(
         from tqdm import tqdm
 
         bar = tqdm(total=frames, desc=f"recording {kind} on {track}", unit="frame")
-    with (
-        Recorder(out, kind=kind, track=track, instructor=name, metadata=meta) as rec,
-        torch.no_grad(),
-    ):
+    if out is None:
+        rec = _NoRecorder()
+    else:
+        rec = Recorder(out, kind=kind, track=track, instructor=name, metadata=meta)
+    t0 = time.perf_counter()
+    with rec, torch.no_grad():
         td = env.reset()
         episodes = 1
         rec.begin_episode()
