@@ -44,6 +44,8 @@ class RecordConfig:
         label_kmh: cruise speed while labelling (the agent's 50 km/h).
         key_noise: the demonstrator's probability of a random key (human inconsistency).
         reaction_delay: the demonstrator's reaction delay in decisions.
+        wander: how far the demonstrator's racing line wanders across the road (a fraction
+            of the usable half width; 0 holds the centre).
         explore: the reward labeller's probability of a random-key burst per decision.
     """
 
@@ -51,6 +53,7 @@ class RecordConfig:
     label_kmh: float = 50.0
     key_noise: float = 0.03
     reaction_delay: int = 1
+    wander: float = 0.6
     explore: float = 0.03
 
 
@@ -58,7 +61,9 @@ def make_instructor(kind: str, env, seed: int = 0, policy=None, config: RecordCo
     """The scripted instructor of a kind of session."""
     config = config or RecordConfig()
     if kind == "demos":
-        cfg = DriverConfig(key_noise=config.key_noise, reaction_delay=config.reaction_delay)
+        cfg = DriverConfig(
+            key_noise=config.key_noise, reaction_delay=config.reaction_delay, wander_std=config.wander
+        )
         return ScriptedDriver(env, cfg, seed=seed)
     if kind == "reward-labels":
         return RewardLabeller(env, policy=policy, explore=config.explore, seed=seed)

@@ -1,0 +1,40 @@
+"""Checkpoints: atomic writes, ``weights_only`` reads, one-line errors for missing artifacts."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+__all__ = ["ArtifactError", "load_artifact", "save_atomic"]
+
+
+class ArtifactError(FileNotFoundError):
+    """A stage's input artifact is missing or unreadable; the message says which and what to do."""
+
+
+def save_atomic(obj: Any, path: str | Path) -> Path:
+    """``torch.save`` to a temp file beside ``path``, then rename: a crash never leaves half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_artifact(path: str | Path, what: str = "artifact", hint: str = "") -> dict:
+    """Load a checkpoint written by :func:`save_atomic` with ``weights_only=True``."""
+    path = Path(path)
+    if not path.exists():
+        raise ArtifactError(
+            f"{path}: {what} not found; {hint or 'run the stage that makes it first'}"
+        )
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # a truncated or foreign file
+        raise ArtifactError(
+            f"{path}: cannot read {what} ({type(err).__name__}); re-run its stage"
+        ) from None

@@ -1,0 +1,206 @@
+"""The paper's convolutional network (Hilleli & El-Yaniv, Fig. "policy network's architecture").
+
+One trunk serves all four networks of the paper: the policy P (3-way softmax), the reward
+network R and the safety network S (one tanh unit each) and the Q-network (3 linear units).
+Only the head differs, so parameters can be copied between them by name (see ``init.py``).
+
+Parameter names are part of the public API, because initialisation copies by name:
+
+    features.conv1 .. features.conv4   4x4 convolutions (each followed by ReLU + 2x2 max-pool)
+    fc                                 the 100-unit fully connected layer
+    head                               the last fully connected layer (3 or 1 units)
+"""
+
+from __future__ import annotations
+
+import enum
+from collections import OrderedDict
+from dataclasses import dataclass, field, replace
+
+import torch
+from torch import nn
+
+__all__ = ["CNNConfig", "Head", "PaperCNN", "conv_output_shape"]
+
+
+class Head(str, enum.Enum):
+    """Which of the paper's four networks a :class:`PaperCNN` is.
+
+    ``policy`` outputs 3 logits (softmax gives P over the keys none/left/right), ``reward`` and
+    ``safety`` one tanh unit in [-1, 1], ``q`` 3 linear action values.
+    """
+
+    POLICY = "policy"
+    REWARD = "reward"
+    SAFETY = "safety"
+    Q = "q"
+
+    @property
+    def out_features(self) -> int:
+        """Number of units of the last layer for this head."""
+        return 1 if self in (Head.REWARD, Head.SAFETY) else 3
+
+
+@dataclass
+class CNNConfig:
+    """Hyperparameters of :class:`PaperCNN`; the defaults are the paper's.
+
+    Attributes:
+        head: which network this is (``"policy"``, ``"reward"``, ``"safety"`` or ``"q"``).
+        in_channels: input channels; two RGB frames stacked on channels (t and t - 0.5 s).
+        height: input height after preprocessing (paper: 144).
+        width: input width after preprocessing (paper: 192).
+        conv_channels: output channels of the four convolutions (paper: 6, 8, 16, 16).
+        kernel_size: square kernel of every convolution, valid padding, stride 1 (paper: 4).
+        pool_size: max-pool window and stride after every convolution (paper: 2).
+        fc_units: units of the hidden fully connected layer (paper: 100).
+        dropout: dropout rate applied to the FC100 activations, before the head. The paper
+            says only "dropout for regularization" (Srivastava et al. 2014); 0.5 is that
+            paper's recommended rate for hidden units. Set 0 to disable.
+        out_features: units of the head; ``None`` takes the head's default (3 or 1).
+        weight_init: ``"glorot"`` (Glorot-uniform weights, zero biases: the defaults of
+            Lasagne, the library the paper used) or ``"torch"`` (PyTorch's defaults).
+    """
+
+    head: Head | str = Head.POLICY
+    in_channels: int = 6
+    height: int = 144
+    width: int = 192
+    conv_channels: tuple[int, ...] = field(default=(6, 8, 16, 16))
+    kernel_size: int = 4
+    pool_size: int = 2
+    fc_units: int = 100
+    dropout: float = 0.5
+    out_features: int | None = None
+    weight_init: str = "glorot"
+
+    def __post_init__(self) -> None:
+        self.head = Head(self.head)
+        self.conv_channels = tuple(self.conv_channels)
+        if self.weight_init not in ("glorot", "torch"):
+            raise ValueError(f"weight_init must be 'glorot' or 'torch', got {self.weight_init!r}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+
+    @property
+    def num_outputs(self) -> int:
+        """Units of the head (``out_features`` or the head's default)."""
+        return self.out_features if self.out_features is not None else self.head.out_features
+
+
+def conv_output_shape(cfg: CNNConfig) -> tuple[int, int, int]:
+    """Shape (C, H, W) of the convolution stack's output, computed from the config.
+
+    Each block is a valid convolution (size - k + 1) then a floor-dividing max-pool.
+
+    Examples:
+        >>> conv_output_shape(CNNConfig())
+        (16, 6, 9)
+    """
+    h, w = cfg.height, cfg.width
+    for _ in cfg.conv_channels:
+        h = (h - cfg.kernel_size + 1) // cfg.pool_size
+        w = (w - cfg.kernel_size + 1) // cfg.pool_size
+        if h < 1 or w < 1:
+            raise ValueError(f"input {cfg.height}x{cfg.width} is too small for {cfg}")
+    return cfg.conv_channels[-1], h, w
+
+
+def make_features(cfg: CNNConfig) -> nn.Sequential:
+    """The convolution stack ``conv1, relu1, pool1, ..., conv4, relu4, pool4``.
+
+    Shared by :class:`PaperCNN` and the autoencoder so their parameter names agree.
+    """
+    layers: OrderedDict[str, nn.Module] = OrderedDict()
+    c_in = cfg.in_channels
+    for i, c_out in enumerate(cfg.conv_channels, start=1):
+        layers[f"conv{i}"] = nn.Conv2d(c_in, c_out, cfg.kernel_size)
+        layers[f"relu{i}"] = nn.ReLU()
+        layers[f"pool{i}"] = nn.MaxPool2d(cfg.pool_size)
+        c_in = c_out
+    return nn.Sequential(layers)
+
+
+def glorot_init_(module: nn.Module) -> None:
+    """Glorot-uniform weights and zero biases for every conv and linear layer (Lasagne's)."""
+    for m in module.modules():
+        if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d, nn.Linear)):
+            nn.init.xavier_uniform_(m.weight)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+
+
+class PaperCNN(nn.Module):
+    """The paper's CNN: 4 x (conv 4x4 + ReLU + max-pool 2x2), FC 100 + ReLU, dropout, head.
+
+    Input: ``[..., 6, 144, 192]`` floats in [0, 1], any number of leading batch dimensions
+    (none, ``[B]``, ``[T, B]``, ...). Output: ``[..., k]`` with ``k`` the head's units:
+
+    * ``policy``: logits (the softmax is left to the loss / distribution for stability);
+    * ``reward``, ``safety``: ``tanh`` of the head, in [-1, 1];
+    * ``q``: linear action values.
+
+    Args:
+        cfg: hyperparameters; ``None`` gives the paper's policy network.
+        **overrides: fields of :class:`CNNConfig` to change, e.g. ``head="q"``.
+
+    Examples:
+        >>> import torch
+        >>> net = PaperCNN(head="reward").eval()
+        >>> net(torch.rand(2, 6, 144, 192)).shape
+        torch.Size([2, 1])
+        >>> net.trunk(torch.rand(6, 144, 192)).shape
+        torch.Size([100])
+    """
+
+    def __init__(self, cfg: CNNConfig | None = None, **overrides: object) -> None:
+        super().__init__()
+        if cfg is None:
+            cfg = CNNConfig(**overrides)  # type: ignore[arg-type]
+        elif overrides:
+            cfg = replace(cfg, **overrides)  # type: ignore[arg-type]
+        self.cfg = cfg
+        self.features = make_features(cfg)
+        c, h, w = conv_output_shape(cfg)
+        self.flat_features = c * h * w
+        self.fc = nn.Linear(self.flat_features, cfg.fc_units)
+        self.dropout = nn.Dropout(cfg.dropout)
+        self.head = nn.Linear(cfg.fc_units, cfg.num_outputs)
+        if cfg.weight_init == "glorot":
+            glorot_init_(self)
+
+    @property
+    def head_type(self) -> Head:
+        """Which network this is."""
+        return self.cfg.head  # type: ignore[return-value]
+
+    def _flatten_batch(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Size]:
+        if x.dim() < 3:
+            raise ValueError(f"expected [..., C, H, W], got shape {tuple(x.shape)}")
+        batch = x.shape[:-3]
+        # Conv2d wants exactly one batch dim; fold [T, B] (or none) into it and unfold after.
+        return x.reshape(-1, *x.shape[-3:]), batch
+
+    def _trunk_flat(self, x: torch.Tensor) -> torch.Tensor:
+        z = self.features(x).flatten(1)
+        return torch.relu(self.fc(z))
+
+    def trunk(self, x: torch.Tensor) -> torch.Tensor:
+        """The 100-d feature: convolutions + FC100 + ReLU (no dropout, no head).
+
+        Args:
+            x: ``[..., C, H, W]`` observation.
+
+        Returns:
+            ``[..., fc_units]`` features.
+        """
+        flat, batch = self._flatten_batch(x)
+        return self._trunk_flat(flat).reshape(*batch, -1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Head output for ``x`` of shape ``[..., C, H, W]``; see the class docstring."""
+        flat, batch = self._flatten_batch(x)
+        out = self.head(self.dropout(self._trunk_flat(flat)))
+        if self.head_type in (Head.REWARD, Head.SAFETY):
+            out = torch.tanh(out)
+        return out.reshape(*batch, out.shape[-1])

@@ -1,0 +1,121 @@
+"""Stage 3, reward induction (paper section 3): R(s) in [-1, 1] from the instructor's labels.
+
+R has P's architecture with one tanh output and starts from P's trunk ("the reward function
+learning process utilizes the learned representation F1(s)"); MSE against the +1 / -1 labels;
+accuracy is the agreement of R's sign with the label. ``data_fraction`` reproduces the paper's
+experiment with 20% of the labels (66% validation accuracy there).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+
+from steer_torchrl.data.frames import FrameDataset
+from steer_torchrl.data.splits import block_split
+from steer_torchrl.models import CNNConfig, PaperCNN, init_from
+from steer_torchrl.stages.artifacts import load_network, save_network
+from steer_torchrl.stages.imitation import subsample_blocks
+from steer_torchrl.stages.training import TrainConfig, fit, seed_everything
+
+__all__ = ["RewardConfig", "label_loss", "labelled_split", "reward_induction"]
+
+
+@dataclasses.dataclass
+class RewardConfig:
+    """Stage 3's settings (stage 4 uses the same, on safety labels).
+
+    Attributes:
+        train: optimisation.
+        cnn: the network (one tanh output).
+        data_fraction: fraction of the training blocks used (paper's ablation: 0.2).
+        init_layers: what R copies from P.
+    """
+
+    train: TrainConfig = dataclasses.field(default_factory=lambda: TrainConfig(epochs=6))
+    cnn: CNNConfig = dataclasses.field(default_factory=lambda: CNNConfig(head="reward"))
+    data_fraction: float = 1.0
+    init_layers: tuple[str, ...] = ("features", "fc")
+
+
+def label_loss(model: torch.nn.Module, batch: TensorDict) -> tuple[torch.Tensor, dict[str, float]]:
+    """MSE of the tanh output against the +1 / -1 labels, and the sign accuracy."""
+    out = model(batch["observation"]).squeeze(-1)
+    label = batch["label"].float()
+    loss = torch.mean((label - out) ** 2)
+    acc = ((out >= 0) == (label > 0)).float().mean()
+    return loss, {"accuracy": float(acc)}
+
+
+def labelled_split(data: FrameDataset, cfg: RewardConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Block split of the samples, keeping the labelled ones."""
+    train_idx, val_idx = block_split(
+        data.meta["episode"],
+        cfg.train.val_fraction,
+        cfg.train.block_len,
+        gap=5,
+        seed=cfg.train.seed,
+    )
+    train_idx = subsample_blocks(train_idx, cfg.data_fraction, cfg.train.block_len, cfg.train.seed)
+    has = data.meta["has_label"]
+    train_idx, val_idx = train_idx[has[train_idx]], val_idx[has[val_idx]]
+    if len(train_idx) == 0 or len(val_idx) == 0:
+        raise ValueError("no labelled samples to train on: record reward or safety labels first")
+    return train_idx, val_idx
+
+
+def train_label_network(
+    stage: str,
+    head: str,
+    cfg: RewardConfig,
+    data: FrameDataset,
+    out_dir: Path,
+    policy: str | Path | None,
+    progress: bool,
+) -> tuple[PaperCNN, dict[str, Any], torch.Tensor]:
+    """Shared by stages 3 and 4: init from P, fit on labels, keep the best validation sign accuracy."""
+    seed_everything(cfg.train.seed)
+    model = PaperCNN(dataclasses.replace(cfg.cnn, head=head))
+    if policy is not None:
+        p, _ = load_network(policy, head="policy", what="policy")
+        init_from(model, p, cfg.init_layers)
+    train_idx, val_idx = labelled_split(data, cfg)
+    result = fit(stage, model, data, train_idx, val_idx, label_loss, cfg.train, out_dir, progress)
+    labels = data.meta["label"][train_idx]
+    metrics = {
+        **result["best"],
+        "best_epoch": result["best_epoch"],
+        "train_samples": len(train_idx),
+        "val_samples": len(val_idx),
+        "train_fraction_pos": round(float((labels > 0).float().mean()), 4),
+        "initialised_from_policy": policy is not None,
+    }
+    return model, metrics, val_idx
+
+
+def reward_induction(
+    cfg: RewardConfig,
+    data: FrameDataset,
+    out_dir: str | Path,
+    policy: str | Path | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train R on reward labels; writes ``out_dir/reward.pt``.
+
+    Args:
+        cfg: the stage's settings.
+        data: labelled samples (:class:`FrameDataset` of reward-label recordings).
+        out_dir: the stage's directory.
+        policy: P's ``policy.pt`` to initialise R's trunk from.
+        progress: show a progress bar.
+    """
+    out_dir = Path(out_dir)
+    model, metrics, _ = train_label_network(
+        "reward_induction", "reward", cfg, data, out_dir, policy, progress
+    )
+    path = save_network(model, out_dir / "reward.pt", "reward_induction", metrics)
+    return {"artifact": str(path), **metrics}

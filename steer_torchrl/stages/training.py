@@ -1,0 +1,220 @@
+"""The supervised loop shared by stages 1-4: epochs, best-validation parameters, resume.
+
+What the paper says of its supervised training: Adam, dropout, 80/20 split, "the network
+parameters that achieved best validation accuracy were chosen". Each stage gives the model, a
+loss and a score on batches of a :class:`~steer_torchrl.data.frames.FrameDataset`; this loop
+does the rest, as any stage of this project should:
+
+* a progress bar; per-epoch metrics in ``metrics.csv``; ``learning_curve.png``;
+* ``checkpoint.pt`` after every epoch (model, optimiser, RNG states, rows, best so far),
+  written atomically; a rerun of the same stage resumes after the last finished epoch;
+* deterministic under a seed (shuffling uses its own generator; CPU kernels are).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import random
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from steer_torchrl.checkpoint import save_atomic
+from steer_torchrl.data.frames import FrameDataset
+
+__all__ = ["TrainConfig", "fit", "plot_curves", "seed_everything"]
+
+LossFn = Callable[[nn.Module, TensorDict], tuple[torch.Tensor, dict[str, float]]]
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """Settings of a supervised stage's optimisation (paper: Adam, 80/20, best validation).
+
+    Attributes:
+        epochs: passes over the training set.
+        batch_size: samples per Adam step.
+        lr: Adam's learning rate.
+        weight_decay: L2 penalty (Adam's).
+        val_fraction: fraction of samples in validation (paper: 0.2).
+        block_len: consecutive samples per split block (see ``block_split``).
+        seed: seeds initialisation, the split and the shuffling.
+        select: the validation metric whose best epoch is kept.
+        threads: torch threads (0 leaves torch's default).
+    """
+
+    epochs: int = 5
+    batch_size: int = 32
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    val_fraction: float = 0.2
+    block_len: int = 100
+    seed: int = 0
+    select: str = "accuracy"
+    threads: int = 0
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _evaluate(
+    model: nn.Module, data: FrameDataset, idx: torch.Tensor, loss_fn: LossFn, batch_size: int
+):
+    model.eval()
+    totals: dict[str, float] = {}
+    n = 0
+    with torch.no_grad():
+        for start in range(0, len(idx), batch_size * 4):
+            part = idx[start : start + batch_size * 4]
+            loss, stats = loss_fn(model, data.batch(part))
+            for k, v in {"loss": float(loss.detach()), **stats}.items():
+                totals[k] = totals.get(k, 0.0) + v * len(part)
+            n += len(part)
+    return {k: v / max(1, n) for k, v in totals.items()}
+
+
+def plot_curves(
+    rows: list[dict[str, Any]], path: Path, title: str, metric: str = "accuracy"
+) -> None:
+    """Training (solid red) and validation (dashed blue) curves, as the paper's Figure for R."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    epochs = [r["epoch"] for r in rows]
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    for ax, key in zip(axes, ("loss", metric)):
+        ax.plot(epochs, [r[f"train_{key}"] for r in rows], "r-", label="train")
+        ax.plot(epochs, [r[f"val_{key}"] for r in rows], "b--", label="validation")
+        ax.set_xlabel("epoch")
+        ax.set_ylabel(key)
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    tmp = path.with_name("." + path.name)
+    fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def _write_csv(rows: list[dict[str, Any]], path: Path) -> None:
+    tmp = path.with_name("." + path.name)
+    with open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    tmp.replace(path)
+
+
+def fit(
+    name: str,
+    model: nn.Module,
+    data: FrameDataset,
+    train_idx: torch.Tensor,
+    val_idx: torch.Tensor,
+    loss_fn: LossFn,
+    cfg: TrainConfig,
+    out_dir: str | Path,
+    progress: bool = True,
+    params: list[nn.Parameter] | None = None,
+) -> dict[str, Any]:
+    """Train ``model`` and keep its best-validation parameters (loaded into it on return).
+
+    Args:
+        name: the stage's name (titles, progress bar).
+        model: the network; its state is resumed from ``out_dir/checkpoint.pt`` if there.
+        data: the samples; ``train_idx`` / ``val_idx`` index them.
+        loss_fn: ``(model, batch) -> (loss, {metric: value})``; must report ``cfg.select``.
+        cfg: optimisation settings.
+        out_dir: where ``metrics.csv``, ``learning_curve.png`` and ``checkpoint.pt`` go.
+        progress: show a progress bar.
+        params: the parameters to optimise (default: all of the model's).
+
+    Returns:
+        ``{"best_epoch", "best": {val metrics}, "rows": [...], "resumed_from": epoch}``.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    optim = torch.optim.Adam(params or model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    rows: list[dict[str, Any]] = []
+    best_state, best_score, best_epoch, start_epoch = None, -float("inf"), -1, 0
+    ckpt_path = out_dir / "checkpoint.pt"
+    if ckpt_path.exists():
+        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        model.load_state_dict(ckpt["model"])
+        optim.load_state_dict(ckpt["optim"])
+        gen.set_state(ckpt["generator"])
+        torch.set_rng_state(ckpt["torch_rng"])
+        rows, best_state, best_score = ckpt["rows"], ckpt["best_state"], ckpt["best_score"]
+        best_epoch, start_epoch = ckpt["best_epoch"], ckpt["epoch"] + 1
+    steps = (len(train_idx) + cfg.batch_size - 1) // cfg.batch_size
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.epochs * steps, initial=start_epoch * steps, desc=name, unit="step")
+    for epoch in range(start_epoch, cfg.epochs):
+        t0 = time.perf_counter()
+        model.train()
+        order = train_idx[torch.randperm(len(train_idx), generator=gen)]
+        sums: dict[str, float] = {}
+        for s in range(steps):
+            part = order[s * cfg.batch_size : (s + 1) * cfg.batch_size]
+            loss, stats = loss_fn(model, data.batch(part))
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            optim.step()
+            for k, v in {"loss": float(loss.detach()), **stats}.items():
+                sums[k] = sums.get(k, 0.0) + v * len(part)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(epoch=epoch, loss=f"{float(loss):.3f}", refresh=False)
+        train = {k: v / len(train_idx) for k, v in sums.items()}
+        val = _evaluate(model, data, val_idx, loss_fn, cfg.batch_size)
+        row = {"epoch": epoch}
+        row |= {f"train_{k}": round(v, 6) for k, v in train.items()}
+        row |= {f"val_{k}": round(v, 6) for k, v in val.items()}
+        row["seconds"] = round(time.perf_counter() - t0, 2)
+        rows.append(row)
+        if val[cfg.select] > best_score:
+            best_score, best_epoch = val[cfg.select], epoch
+            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        _write_csv(rows, out_dir / "metrics.csv")
+        plot_curves(rows, out_dir / "learning_curve.png", f"{name}: learning curve", cfg.select)
+        save_atomic(
+            {
+                "model": model.state_dict(),
+                "optim": optim.state_dict(),
+                "generator": gen.get_state(),
+                "torch_rng": torch.get_rng_state(),
+                "rows": rows,
+                "best_state": best_state,
+                "best_score": best_score,
+                "best_epoch": best_epoch,
+                "epoch": epoch,
+            },
+            ckpt_path,
+        )
+        if bar is not None:
+            bar.set_postfix(epoch=epoch, **{f"val_{cfg.select}": f"{val[cfg.select]:.3f}"})
+    if bar is not None:
+        bar.close()
+    if best_state is not None:
+        model.load_state_dict(best_state)
+    best = {k[4:]: v for k, v in rows[best_epoch].items() if k.startswith("val_")} if rows else {}
+    return {"best_epoch": best_epoch, "best": best, "rows": rows, "resumed_from": start_epoch}

@@ -1,0 +1,171 @@
+"""Stages 1-4 on tiny real recordings: artifacts, metrics, curves, resume, determinism."""
+
+import csv
+
+import pytest
+import torch
+
+from steer_torchrl.data.frames import FrameDataset
+from steer_torchrl.data.reader import read_recordings
+from steer_torchrl.models import make_policy_module
+from steer_torchrl.record import record
+from steer_torchrl.stages import (
+    ImitationConfig,
+    RewardConfig,
+    SafetyConfig,
+    TrainConfig,
+    UnsupervisedConfig,
+    imitation,
+    reward_induction,
+    safety,
+    unsupervised,
+)
+from steer_torchrl.stages.artifacts import load_network
+from steer_torchrl.stages.evaluate import drive_policy
+from steer_torchrl.stages.safety import choose_threshold, classification_report, wilson_interval
+
+TINY = dict(epochs=1, batch_size=16, block_len=40)
+
+
+@pytest.fixture(scope="module")
+def recordings(tmp_path_factory):
+    d = tmp_path_factory.mktemp("recs")
+    paths = {}
+    for kind in ("demos", "reward-labels", "safety"):
+        paths[kind] = d / f"{kind}.mcap"
+        record(kind, paths[kind], frames=240, seed=1, progress=False)
+    return {k: FrameDataset(read_recordings(p)) for k, p in paths.items()}
+
+
+def _rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_imitation_writes_policy_metrics_and_curve(recordings, tmp_path):
+    res = imitation(
+        ImitationConfig(train=TrainConfig(**TINY)), recordings["demos"], tmp_path, progress=False
+    )
+    assert (tmp_path / "policy.pt").exists() and (
+        tmp_path / "learning_curve.png"
+    ).stat().st_size > 1000
+    rows = _rows(tmp_path / "metrics.csv")
+    assert [r["epoch"] for r in rows] == ["0"] and {"train_loss", "val_accuracy"} <= set(rows[0])
+    assert 0 <= res["accuracy"] <= 1 and res["train_samples"] + res["val_samples"] <= 240
+    p, art = load_network(tmp_path / "policy.pt", head="policy")
+    assert art["metrics"]["accuracy"] == res["accuracy"]
+    runs = drive_policy(make_policy_module(p), seconds=2, seeds=[0], progress=False)
+    assert runs[0]["decisions"] == 20
+
+
+def test_resume_continues_after_the_last_epoch_without_duplicates(recordings, tmp_path):
+    cfg = ImitationConfig(train=TrainConfig(**{**TINY, "epochs": 1}))
+    imitation(cfg, recordings["demos"], tmp_path, progress=False)
+    cfg2 = ImitationConfig(train=TrainConfig(**{**TINY, "epochs": 2}))
+    imitation(cfg2, recordings["demos"], tmp_path, progress=False)
+    assert [r["epoch"] for r in _rows(tmp_path / "metrics.csv")] == ["0", "1"]
+    # Resuming gives what an uninterrupted 2-epoch run gives.
+    straight = tmp_path / "straight"
+    imitation(cfg2, recordings["demos"], straight, progress=False)
+    a, _ = load_network(tmp_path / "policy.pt")
+    b, _ = load_network(straight / "policy.pt")
+    for (n, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
+        assert torch.equal(x, y), n
+
+
+def test_reward_induction_starts_from_p_and_reports_sign_accuracy(recordings, tmp_path):
+    imitation(
+        ImitationConfig(train=TrainConfig(**TINY)),
+        recordings["demos"],
+        tmp_path / "il",
+        progress=False,
+    )
+    cfg = RewardConfig(train=TrainConfig(**{**TINY, "lr": 0.0}))  # lr 0: R must equal P's trunk
+    res = reward_induction(
+        cfg,
+        recordings["reward-labels"],
+        tmp_path / "r",
+        policy=tmp_path / "il" / "policy.pt",
+        progress=False,
+    )
+    p, _ = load_network(tmp_path / "il" / "policy.pt")
+    r, _ = load_network(tmp_path / "r" / "reward.pt", head="reward")
+    for name in ("features.conv1.weight", "features.conv4.bias", "fc.weight"):
+        assert torch.equal(p.state_dict()[name], r.state_dict()[name])
+    assert res["initialised_from_policy"] and 0 <= res["accuracy"] <= 1
+    small = reward_induction(
+        RewardConfig(train=TrainConfig(**TINY), data_fraction=0.2),
+        recordings["reward-labels"],
+        tmp_path / "r20",
+        progress=False,
+    )
+    assert small["train_samples"] < res["train_samples"]
+
+
+def test_safety_threshold_reaches_the_unsafe_recall(recordings, tmp_path):
+    res = safety(
+        SafetyConfig(train=TrainConfig(**TINY), unsafe_recall=0.9),
+        recordings["safety"],
+        tmp_path,
+        progress=False,
+    )
+    s, art = load_network(tmp_path / "safety.pt", head="safety")
+    assert art["extra"]["threshold"] == res["threshold"]
+    for key in (
+        "test_accuracy",
+        "test_unsafe_precision",
+        "test_unsafe_recall",
+        "test_accuracy_ci95_low",
+    ):
+        assert 0 <= res[key] <= 1
+    assert res["test_accuracy_ci95_low"] <= res["test_accuracy"] <= res["test_accuracy_ci95_high"]
+
+
+def test_threshold_and_interval_rules():
+    scores = torch.tensor([-0.9, -0.5, -0.2, 0.1, 0.3, 0.8, 0.9])
+    labels = torch.tensor([-1, -1, -1, -1, 1, 1, 1])
+    t = choose_threshold(scores, labels, recall=0.75)
+    assert -0.2 < t < 0.1  # 3 of the 4 unsafe states below it
+    rep = classification_report(scores, labels, t)
+    assert rep["unsafe_recall"] == 0.75 and rep["unsafe_precision"] == 1.0
+    lo, hi = wilson_interval(90, 100)
+    assert lo == pytest.approx(0.8256, abs=1e-3) and hi == pytest.approx(0.9448, abs=1e-3)
+
+
+def test_unsupervised_encoder_initialises_imitation(recordings, tmp_path):
+    res = unsupervised(
+        UnsupervisedConfig(train=TrainConfig(**{**TINY, "select": "neg_loss"})),
+        recordings["safety"],
+        tmp_path / "u",
+        progress=False,
+    )
+    assert res["val_reconstruction_mse"] > 0
+    il = imitation(
+        ImitationConfig(train=TrainConfig(**{**TINY, "lr": 0.0})),
+        recordings["demos"],
+        tmp_path / "il",
+        encoder=tmp_path / "u" / "encoder.pt",
+        progress=False,
+    )
+    enc, _ = load_network(tmp_path / "u" / "encoder.pt")
+    p, _ = load_network(tmp_path / "il" / "policy.pt")
+    assert il["initialised_from_encoder"]
+    assert torch.equal(
+        enc.state_dict()["features.conv1.weight"], p.state_dict()["features.conv1.weight"]
+    )
+
+
+def test_missing_artifact_is_a_clear_error(recordings, tmp_path):
+    from steer_torchrl.checkpoint import ArtifactError
+
+    with pytest.raises(ArtifactError, match="not found"):
+        reward_induction(
+            RewardConfig(train=TrainConfig(**TINY)),
+            recordings["reward-labels"],
+            tmp_path,
+            policy=tmp_path / "nope.pt",
+            progress=False,
+        )
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ArtifactError, match="cannot read"):
+        load_network(tmp_path / "bad.pt")
