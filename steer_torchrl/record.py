@@ -45,15 +45,18 @@ class RecordConfig:
         key_noise: the demonstrator's probability of a random key (human inconsistency).
         reaction_delay: the demonstrator's reaction delay in decisions.
         wander: how far the demonstrator's racing line wanders across the road (a fraction
-            of the usable half width; 0 holds the centre).
+            of the usable half width; 0 holds the centre). A line the network cannot see makes
+            the keys look random to it: keep it small.
+        burst_prob: the demonstrator's lapses (see ``DriverConfig.burst_prob``).
         explore: the reward labeller's probability of a random-key burst per decision.
     """
 
     demo_kmh: float = 60.0
     label_kmh: float = 50.0
-    key_noise: float = 0.03
-    reaction_delay: int = 1
-    wander: float = 0.6
+    key_noise: float = 0.02
+    reaction_delay: int = 0
+    wander: float = 0.15
+    burst_prob: float = 0.02
     explore: float = 0.03
 
 
@@ -62,7 +65,10 @@ def make_instructor(kind: str, env, seed: int = 0, policy=None, config: RecordCo
     config = config or RecordConfig()
     if kind == "demos":
         cfg = DriverConfig(
-            key_noise=config.key_noise, reaction_delay=config.reaction_delay, wander_std=config.wander
+            key_noise=config.key_noise,
+            reaction_delay=config.reaction_delay,
+            wander_std=config.wander,
+            burst_prob=config.burst_prob,
         )
         return ScriptedDriver(env, cfg, seed=seed)
     if kind == "reward-labels":

@@ -45,6 +45,11 @@ class DriverConfig:
         wander_tau: correlation time of the racing line in decisions.
         key_noise: probability of pressing a random key instead.
         reaction_delay: decisions between seeing the state and pressing the key.
+        burst_prob: probability per decision of a lapse: holding one random steering key for
+            ``burst_len`` decisions. The recovery that follows is what an imitator needs to
+            see: demonstrations that never leave the centre line teach nothing about coming
+            back to it (the covariate shift of behavioural cloning).
+        burst_len: (min, max) decisions of a lapse.
     """
 
     target_lane: int | None = None
@@ -54,6 +59,8 @@ class DriverConfig:
     wander_tau: float = 60.0
     key_noise: float = 0.0
     reaction_delay: int = 0
+    burst_prob: float = 0.0
+    burst_len: tuple[int, int] = (3, 8)
 
 
 class ScriptedDriver:
@@ -92,10 +99,12 @@ class ScriptedDriver:
         self.rng = np.random.default_rng(seed)
         self._wander = 0.0
         self._queue: deque = deque()
+        self._burst, self._burst_key = 0, STEER_NONE
 
     def reset(self) -> None:
         self._wander = 0.0
         self._queue.clear()
+        self._burst = 0
 
     def target_offset(self) -> float:
         """The lateral offset (m from the centreline, positive right) the driver aims for."""
