@@ -100,6 +100,44 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_list(args: argparse.Namespace) -> int:
+    from steer_torchrl.recipes import list_recipes
+
+    for name, desc in list_recipes().items():
+        print(f"{name:<14} {desc}")
+    return 0
+
+
+def _cmd_show(args: argparse.Namespace) -> int:
+    from omegaconf import OmegaConf
+
+    from steer_torchrl.recipes import STAGES, load_recipe, run_dir_of
+
+    cfg = load_recipe(args.recipe, args.overrides)
+    print(OmegaConf.to_yaml(cfg), end="")
+    print(f"# run directory: {run_dir_of(cfg)}")
+    print("# stage graph:")
+    for stage in cfg.stages:
+        sdef = STAGES[stage]
+        needs = ", ".join(sdef.inputs) or "-"
+        print(f"#   {stage:<17} needs {needs:<40} makes {', '.join(sdef.outputs) or '-'}")
+    return 0
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from steer_torchrl.recipes import run_dir_of, run_recipe
+
+    summary = run_recipe(
+        args.recipe, args.overrides, from_stage=args.from_stage, progress=not args.quiet
+    )
+    from steer_torchrl.recipes import load_recipe
+
+    run_dir = run_dir_of(load_recipe(args.recipe, args.overrides))
+    ran = sum(1 for v in summary.values() if v["status"] == "ran")
+    print(f"done: {ran} stage(s) ran, {len(summary) - ran} up to date; results in {run_dir}/")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="steer-torchrl",
@@ -107,6 +145,24 @@ def build_parser() -> argparse.ArgumentParser:
         "(Hilleli & El-Yaniv), with TorchRL.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    p = sub.add_parser(
+        "run",
+        help="run a recipe by name (stages already done with the same settings are skipped)",
+        description="Run a recipe: its stages in order, each writing into <run_dir>/<stage>/. "
+        "Hydra overrides change any setting, e.g. `steer-torchrl run quickstart env.game.track=imola "
+        "stage.imitation.epochs=8`.",
+    )
+    p.add_argument("recipe", help="recipe name (see `steer-torchrl list`)")
+    p.add_argument("overrides", nargs="*", help="Hydra overrides key=value")
+    p.add_argument("--from", dest="from_stage", default=None, help="rerun from this stage on")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_run)
+    p = sub.add_parser("list", help="list the recipes and what they do")
+    p.set_defaults(func=_cmd_list)
+    p = sub.add_parser("show", help="print a recipe's resolved config and stage graph")
+    p.add_argument("recipe")
+    p.add_argument("overrides", nargs="*", help="Hydra overrides key=value")
+    p.set_defaults(func=_cmd_show)
     p = sub.add_parser("tracks", help="list the tracks")
     p.set_defaults(func=_cmd_tracks)
     p = sub.add_parser(

@@ -95,11 +95,31 @@ class FrameDataset:
         paths: str | Path | Iterable[str | Path],
         env: EnvConfig | None = None,
         progress: bool = False,
+        scratch_dir: str | Path | None = None,
     ) -> FrameDataset:
-        """Read recordings (:func:`read_recordings`) and preprocess them."""
+        """Read recordings (:func:`read_recordings`) and preprocess them.
+
+        Args:
+            paths: the recordings.
+            env: the live env's settings (see the class).
+            progress: show progress bars.
+            scratch_dir: memory-map the native-size frames there while preprocessing (a
+                70 000-sample session is 23 GB at 384x288), and delete them after.
+        """
+        import shutil
+        import tempfile
+
         from steer_torchrl.data.reader import read_recordings
 
-        return cls(read_recordings(paths, progress=progress), env, progress=progress)
+        if scratch_dir is None:
+            return cls(read_recordings(paths, progress=progress), env, progress=progress)
+        Path(scratch_dir).mkdir(parents=True, exist_ok=True)
+        tmp = tempfile.mkdtemp(dir=scratch_dir, prefix="raw-")
+        try:
+            td = read_recordings(paths, memmap_dir=tmp, progress=progress)
+            return cls(td, env, progress=progress)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
 
     def __len__(self) -> int:
         return self.frames.shape[0]

@@ -75,7 +75,7 @@ def classification_report(
         "unsafe_precision": tp / max(1, int(pred_unsafe.sum())),
         "unsafe_recall": tp / max(1, int(unsafe.sum())),
         "takeover_fraction": float(pred_unsafe.float().mean()),
-        "test_samples": n,
+        "samples": n,
     }
 
 

@@ -1,0 +1,3 @@
+# TorchRL's Collector, in-process.
+backend: sync
+num_collectors: 1

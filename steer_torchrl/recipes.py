@@ -1,0 +1,505 @@
+"""Recipes: the stage graph, run by config name, with artifacts, caching and resume.
+
+A recipe is a YAML file in ``recipes/`` composed by Hydra from the config groups in ``conf/``
+(``env``, ``model``, ``stage``, ``instructor``, ``collector``, ``logger``) and validated
+against :class:`RunSchema` (a structured config: a typo in a key or a wrong type is an error
+naming the key). Its ``stages`` list is the graph: each stage reads the artifacts of the
+stages it depends on and writes its own into ``<run_dir>/<stage>/``.
+
+A stage whose settings and inputs are unchanged is not run again: its ``stage.json`` holds a
+content hash of both. ``--from STAGE`` reruns that stage and everything after it; an
+interrupted run resumes at the first unfinished stage (the supervised stages also resume
+inside, from their last epoch).
+
+Examples:
+    >>> from steer_torchrl.recipes import list_recipes, load_recipe
+    >>> "quickstart" in list_recipes()
+    True
+    >>> cfg = load_recipe("quickstart", ["env.game.track=imola"])
+    >>> cfg.env.game.track
+    'imola'
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+from steer_torchrl.envs.make_env import EnvConfig
+from steer_torchrl.stages.training import TrainConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF_DIR = ROOT / "conf"
+RECIPES_DIR = ROOT / "recipes"
+
+__all__ = ["RecipeError", "RunSchema", "STAGES", "list_recipes", "load_recipe", "run_recipe"]
+
+
+class RecipeError(ValueError):
+    """A recipe or override the user can fix; one line naming the problem and the valid names."""
+
+
+@dataclasses.dataclass
+class RecordSchema:
+    """What the scripted instructors record (paper: ~70 000 demos, ~30 000 reward labels)."""
+
+    demos_frames: int = 3000
+    reward_frames: int = 2000
+    safety_frames: int = 2000
+    demo_kmh: float = 60.0
+    key_noise: float = 0.02
+    reaction_delay: int = 0
+    wander: float = 0.15
+    burst_prob: float = 0.02
+    explore: float = 0.03
+
+
+@dataclasses.dataclass
+class ModelSchema:
+    """The paper's CNN's free settings (the layer sizes are the paper's)."""
+
+    dropout: float = 0.2
+
+
+@dataclasses.dataclass
+class StageSchema:
+    """Optimisation of each supervised stage."""
+
+    unsupervised: TrainConfig = dataclasses.field(
+        default_factory=lambda: TrainConfig(epochs=2, select="neg_loss")
+    )
+    imitation: TrainConfig = dataclasses.field(
+        default_factory=lambda: TrainConfig(epochs=4, lr=2e-3)
+    )
+    reward: TrainConfig = dataclasses.field(default_factory=lambda: TrainConfig(epochs=4, lr=2e-3))
+    safety: TrainConfig = dataclasses.field(default_factory=lambda: TrainConfig(epochs=4, lr=2e-3))
+    use_encoder: bool = False
+    reward_ablation_fraction: float = 0.2
+    unsafe_recall: float = 0.95
+    required_accuracy: float = 0.9
+    eval_seconds: float = 60.0
+    eval_runs: int = 2
+
+
+@dataclasses.dataclass
+class InstructorSchema:
+    """Who teaches: the scripted stand-ins (``scripted``) or a person (``keyboard``)."""
+
+    kind: str = "scripted"
+
+
+@dataclasses.dataclass
+class CollectorSchema:
+    """TorchRL's ``Collector`` front door: ``backend`` and ``num_collectors``."""
+
+    backend: str = "sync"
+    num_collectors: int = 1
+
+
+@dataclasses.dataclass
+class LoggerSchema:
+    """Where metrics go: ``csv`` (always, beside PNG curves) or ``tensorboard`` as well."""
+
+    kind: str = "csv"
+
+
+@dataclasses.dataclass
+class RunSchema:
+    """A recipe, resolved: the stage graph and every setting it uses."""
+
+    name: str = ""
+    description: str = ""
+    run_dir: str = ""
+    seed: int = 0
+    stages: list[str] = dataclasses.field(default_factory=list)
+    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
+    record: RecordSchema = dataclasses.field(default_factory=RecordSchema)
+    model: ModelSchema = dataclasses.field(default_factory=ModelSchema)
+    stage: StageSchema = dataclasses.field(default_factory=StageSchema)
+    instructor: InstructorSchema = dataclasses.field(default_factory=InstructorSchema)
+    collector: CollectorSchema = dataclasses.field(default_factory=CollectorSchema)
+    logger: LoggerSchema = dataclasses.field(default_factory=LoggerSchema)
+    rl: dict[str, Any] = dataclasses.field(default_factory=dict)  # checked by the RL stage's config
+
+
+def list_recipes() -> dict[str, str]:
+    """Recipe name -> its one-line description."""
+    out = {}
+    for path in sorted(RECIPES_DIR.glob("*.yaml")):
+        raw = OmegaConf.load(path)
+        out[path.stem] = str(raw.get("description", ""))
+    return out
+
+
+def _explain(err: Exception, overrides: Sequence[str]) -> str:
+    cause = err
+    while cause.__cause__ is not None:
+        cause = cause.__cause__
+    msg = str(cause).splitlines()[0]
+    key = getattr(cause, "full_key", None)
+    if key and ("not in struct" in msg or "not in '" in msg):
+        parent = key.rsplit(".", 1)[0] if "." in key else ""
+        node = OmegaConf.structured(RunSchema)
+        node = OmegaConf.select(node, parent) if parent else node
+        allowed = sorted(node.keys()) if isinstance(node, DictConfig) else []
+        return f"unknown key {key!r}; allowed keys{' of ' + parent if parent else ''}: {allowed}"
+    if key:
+        return f"bad value for {key!r}: {msg}"
+    return msg
+
+
+def load_recipe(name: str, overrides: Sequence[str] = ()) -> DictConfig:
+    """Compose recipe ``name`` with Hydra overrides and validate it against :class:`RunSchema`."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.config_store import ConfigStore
+    from hydra.core.global_hydra import GlobalHydra
+
+    recipes = list_recipes()
+    if name not in recipes:
+        raise RecipeError(f"unknown recipe {name!r}; choose one of {sorted(recipes)}")
+    ConfigStore.instance().store(name="run_schema", node=RunSchema)
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=str(RECIPES_DIR), version_base=None):
+            cfg = compose(name, overrides=[*overrides, f"hydra.searchpath=[file://{CONF_DIR}]"])
+    except Exception as err:  # Hydra wraps OmegaConf's validation errors
+        raise RecipeError(f"recipe {name!r}: {_explain(err, overrides)}") from None
+    finally:
+        GlobalHydra.instance().clear()
+    schema = OmegaConf.structured(RunSchema)
+    unknown = _unknown_keys(OmegaConf.to_container(cfg), OmegaConf.to_container(schema))
+    if unknown:
+        key = unknown[0]
+        parent = key.rsplit(".", 1)[0] if "." in key else ""
+        node = OmegaConf.select(schema, parent) if parent else schema
+        raise RecipeError(
+            f"recipe {name!r}: unknown key {key!r}; allowed keys{' of ' + parent if parent else ''}: {sorted(node.keys())}"
+        )
+    try:
+        cfg = OmegaConf.merge(schema, cfg)
+    except Exception as err:
+        raise RecipeError(f"recipe {name!r}: {_explain(err, overrides)}") from None
+    cfg.name = cfg.name or name
+    unknown = [s for s in cfg.stages if s not in STAGES]
+    if unknown:
+        raise RecipeError(f"recipe {name!r}: unknown stage(s) {unknown}; stages are {list(STAGES)}")
+    from steer_torchrl.game import TRACK_SPECS
+
+    if cfg.env.game.track not in TRACK_SPECS:
+        raise RecipeError(
+            f"bad value for 'env.game.track': {cfg.env.game.track!r}; choose one of {sorted(TRACK_SPECS)}"
+        )
+    return cfg
+
+
+def _unknown_keys(given: Any, schema: Any, prefix: str = "") -> list[str]:
+    """Keys of ``given`` absent from ``schema`` (``rl`` is free-form: its stage checks it)."""
+    if not isinstance(given, dict) or not isinstance(schema, dict) or prefix == "rl.":
+        return []
+    out = []
+    for key, value in given.items():
+        if key == "hydra":
+            continue
+        if key not in schema:
+            out.append(prefix + key)
+        else:
+            out += _unknown_keys(value, schema[key], f"{prefix}{key}.")
+    return out
+
+
+# -- the stages ------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class StageDef:
+    """A node of the graph: what it needs, what it makes, which settings it depends on."""
+
+    fn: Callable[[DictConfig, Path, dict[str, Path], bool], dict[str, Any]]
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+    settings: tuple[str, ...]
+    help: str
+
+
+def _env(cfg: DictConfig) -> EnvConfig:
+    return EnvConfig.from_mapping(OmegaConf.to_container(cfg.env, resolve=True))
+
+
+def _record_config(cfg: DictConfig):
+    from steer_torchrl.record import RecordConfig
+
+    r = cfg.record
+    return RecordConfig(
+        demo_kmh=r.demo_kmh, label_kmh=cfg.env.cruise_kmh, key_noise=r.key_noise,
+        reaction_delay=r.reaction_delay, wander=r.wander, burst_prob=r.burst_prob, explore=r.explore,
+    )  # fmt: skip
+
+
+def _game_kwargs(cfg: DictConfig) -> dict[str, Any]:
+    game = OmegaConf.to_container(cfg.env.game, resolve=True)
+    game.pop("track")
+    from steer_torchrl.game import KeyDynamics
+
+    game["keys"] = KeyDynamics(**game["keys"])
+    return game
+
+
+def _record(kind: str, frames_key: str, name: str):
+    def run(cfg: DictConfig, out: Path, inputs: dict[str, Path], progress: bool) -> dict[str, Any]:
+        from steer_torchrl.record import record
+
+        policy = None
+        if "policy" in inputs:
+            from steer_torchrl.models import make_policy_module
+            from steer_torchrl.stages.artifacts import load_network
+
+            policy = make_policy_module(load_network(inputs["policy"], head="policy")[0])
+        info = record(
+            kind, out / name, track=cfg.env.game.track, frames=cfg.record[frames_key], seed=cfg.seed,
+            policy=policy, config=_record_config(cfg), game=_game_kwargs(cfg), progress=progress,
+        )  # fmt: skip
+        return {"samples": info["samples"], "episodes": info["episodes"], "labels": info["labels"]}
+
+    return run
+
+
+def _frames(cfg: DictConfig, path: Path, progress: bool):
+    from steer_torchrl.data.frames import FrameDataset
+
+    return FrameDataset.from_recordings(path, _env(cfg), progress=progress, scratch_dir=path.parent)
+
+
+def _cnn(cfg: DictConfig, head: str):
+    from steer_torchrl.models import CNNConfig
+
+    return CNNConfig(head=head, dropout=cfg.model.dropout)
+
+
+def _train(node: DictConfig, seed: int) -> TrainConfig:
+    return TrainConfig(**{**OmegaConf.to_container(node, resolve=True), "seed": seed})
+
+
+def _unsupervised(cfg, out, inputs, progress):
+    from steer_torchrl.stages import UnsupervisedConfig, unsupervised
+
+    ucfg = UnsupervisedConfig(
+        train=_train(cfg.stage.unsupervised, cfg.seed), cnn=_cnn(cfg, "policy")
+    )
+    return unsupervised(ucfg, _frames(cfg, inputs["demos"], progress), out, progress)
+
+
+def _imitation(cfg, out, inputs, progress):
+    from steer_torchrl.stages import ImitationConfig, imitation
+
+    icfg = ImitationConfig(train=_train(cfg.stage.imitation, cfg.seed), cnn=_cnn(cfg, "policy"))
+    encoder = inputs.get("encoder") if cfg.stage.use_encoder else None
+    return imitation(
+        icfg, _frames(cfg, inputs["demos"], progress), out, encoder=encoder, progress=progress
+    )
+
+
+def _evaluate(cfg, out, inputs, progress):
+    from steer_torchrl.models import make_policy_module
+    from steer_torchrl.stages.artifacts import load_network
+    from steer_torchrl.stages.evaluate import drive_policy
+
+    p, _ = load_network(inputs["policy"], head="policy")
+    seeds = range(1000 + cfg.seed, 1000 + cfg.seed + cfg.stage.eval_runs)
+    runs = drive_policy(
+        make_policy_module(p), _env(cfg), cfg.stage.eval_seconds, seeds, progress=progress
+    )
+    (out / "runs.json").write_text(json.dumps(runs, indent=1))
+    clean = sum(r["accidents"] == 0 for r in runs)
+    return {
+        "runs": len(runs),
+        "runs_without_accident": clean,
+        "accidents": [r["accidents"] for r in runs],
+    }
+
+
+def _reward(fraction_key: str | None, artifact: str):
+    def run(cfg, out, inputs, progress):
+        from steer_torchrl.stages import RewardConfig, reward_induction
+
+        fraction = cfg.stage[fraction_key] if fraction_key else 1.0
+        rcfg = RewardConfig(
+            train=_train(cfg.stage.reward, cfg.seed),
+            cnn=_cnn(cfg, "reward"),
+            data_fraction=fraction,
+        )
+        res = reward_induction(
+            rcfg, _frames(cfg, inputs["reward_labels"], progress), out, inputs["policy"], progress
+        )
+        if artifact != "reward.pt":
+            os.replace(out / "reward.pt", out / artifact)
+        return res
+
+    return run
+
+
+def _safety(cfg, out, inputs, progress):
+    from steer_torchrl.stages import SafetyConfig, safety
+
+    scfg = SafetyConfig(
+        train=_train(cfg.stage.safety, cfg.seed), cnn=_cnn(cfg, "safety"),
+        unsafe_recall=cfg.stage.unsafe_recall, required_accuracy=cfg.stage.required_accuracy,
+    )  # fmt: skip
+    return safety(
+        scfg, _frames(cfg, inputs["safety_labels"], progress), out, inputs["policy"], progress
+    )
+
+
+def _rl(cfg, out, inputs, progress):
+    from steer_torchrl.stages.rl import run_arms
+
+    return run_arms(cfg, out, inputs, progress)
+
+
+STAGES: dict[str, StageDef] = {
+    "record_demos": StageDef(_record("demos", "demos_frames", "demos.mcap"), (), ("demos",), ("env", "record", "seed"),
+                             "the demonstrator drives; its keys are recorded"),
+    "unsupervised": StageDef(_unsupervised, ("demos",), ("encoder",), ("env", "model", "stage.unsupervised", "seed"),
+                             "stage 1: a convolutional autoencoder on the recorded frames (F0)"),
+    "imitation": StageDef(_imitation, ("demos", "encoder?"), ("policy",), ("env", "model", "stage.imitation", "stage.use_encoder", "seed"),
+                          "stage 2: the policy P from demonstrations (NLL)"),
+    "evaluate_policy": StageDef(_evaluate, ("policy",), (), ("env", "stage.eval_seconds", "stage.eval_runs", "seed"),
+                                "P drives the track; accidents counted from truth"),
+    "record_reward": StageDef(_record("reward-labels", "reward_frames", "reward-labels.mcap"), ("policy",), ("reward_labels",),
+                              ("env", "record", "seed"), "the instructor labels states P visits: +1 designated lane, -1 elsewhere"),
+    "reward_induction": StageDef(_reward(None, "reward.pt"), ("reward_labels", "policy"), ("reward",),
+                                 ("env", "model", "stage.reward", "seed"), "stage 3: R(s) from the labels (MSE)"),
+    "reward_ablation": StageDef(_reward("reward_ablation_fraction", "reward_ablation.pt"), ("reward_labels", "policy"), ("reward_ablation",),
+                                ("env", "model", "stage.reward", "stage.reward_ablation_fraction", "seed"),
+                                "stage 3 on a fraction of the labels (paper: 20%)"),
+    "record_safety": StageDef(_record("safety", "safety_frames", "safety.mcap"), (), ("safety_labels",), ("env", "record", "seed"),
+                              "the safety driver alternates edge conditions and safe driving, labelling them"),
+    "safety": StageDef(_safety, ("safety_labels", "policy"), ("safety",),
+                       ("env", "model", "stage.safety", "stage.unsafe_recall", "stage.required_accuracy", "seed"),
+                       "stage 4: S(s) and its threshold"),
+    "rl": StageDef(_rl, ("policy", "reward", "safety", "reward_ablation?"), ("q",), ("env", "rl", "collector", "logger", "seed"),
+                   "stage 5: double DQN on the learned reward, with the safety module, per arm"),
+}  # fmt: skip
+
+ARTIFACTS = {
+    "demos": "record_demos/demos.mcap",
+    "encoder": "unsupervised/encoder.pt",
+    "policy": "imitation/policy.pt",
+    "reward_labels": "record_reward/reward-labels.mcap",
+    "reward": "reward_induction/reward.pt",
+    "reward_ablation": "reward_ablation/reward_ablation.pt",
+    "safety_labels": "record_safety/safety.mcap",
+    "safety": "safety/safety.pt",
+    "q": "rl",
+}
+
+
+def _hash(cfg: DictConfig, stage: str, inputs: dict[str, Path], run_dir: Path) -> str:
+    settings = {
+        k: OmegaConf.to_container(OmegaConf.select(cfg, k), resolve=True)
+        if isinstance(OmegaConf.select(cfg, k), DictConfig)
+        else OmegaConf.select(cfg, k)
+        for k in STAGES[stage].settings
+    }
+    deps = {}
+    for name, path in sorted(inputs.items()):
+        producer = path.relative_to(run_dir).parts[0]
+        info = run_dir / producer / "stage.json"
+        deps[name] = (
+            json.loads(info.read_text())["hash"] if info.exists() else str(path.stat().st_mtime_ns)
+        )
+    blob = json.dumps(
+        {"stage": stage, "settings": settings, "inputs": deps}, sort_keys=True, default=str
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def run_dir_of(cfg: DictConfig) -> Path:
+    return Path(cfg.run_dir or f"runs/{cfg.name}")
+
+
+def run_recipe(
+    name: str,
+    overrides: Sequence[str] = (),
+    from_stage: str | None = None,
+    progress: bool = True,
+    log=print,
+) -> dict[str, Any]:
+    """Run a recipe's stages in order; returns ``{stage: {"status", "metrics"}}``."""
+    cfg = load_recipe(name, overrides)
+    run_dir = run_dir_of(cfg)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
+    stages = list(cfg.stages)
+    if from_stage is not None and from_stage not in stages:
+        raise RecipeError(
+            f"--from {from_stage!r} is not a stage of recipe {name!r}; its stages: {stages}"
+        )
+    forced = set(stages[stages.index(from_stage) :]) if from_stage else set()
+    made = {k: run_dir / v for k, v in ARTIFACTS.items() if (run_dir / v).exists()}
+    summary: dict[str, Any] = {}
+    for stage in stages:
+        sdef = STAGES[stage]
+        inputs = {}
+        for need in sdef.inputs:
+            optional = need.endswith("?")
+            key = need.rstrip("?")
+            if key in made and (not optional or STAGE_OF[key] in stages):
+                inputs[key] = made[key]
+            elif not optional:
+                raise RecipeError(
+                    f"stage {stage!r} needs {key!r} ({ARTIFACTS[key]}); add stage {STAGE_OF[key]!r} before it in the recipe"
+                )
+        out = run_dir / stage
+        info_path = out / "stage.json"
+        digest = _hash(cfg, stage, inputs, run_dir)
+        if stage not in forced and info_path.exists():
+            info = json.loads(info_path.read_text())
+            if info.get("hash") == digest and info.get("status") == "done":
+                log(f"[{stage}] up to date ({digest}), skipped")
+                summary[stage] = {"status": "cached", "metrics": info["metrics"]}
+                _register(made, sdef, run_dir)
+                continue
+        previous = json.loads(info_path.read_text()) if info_path.exists() else {}
+        if out.exists() and (stage in forced or previous.get("hash") != digest):
+            for ckpt in out.glob("**/checkpoint.pt"):
+                ckpt.unlink()  # new settings (or --from) start over; only an interrupted run resumes
+        out.mkdir(parents=True, exist_ok=True)
+        _write_json(info_path, {"stage": stage, "hash": digest, "status": "running"})
+        log(f"[{stage}] {sdef.help}")
+        t0 = time.time()
+        metrics = sdef.fn(cfg, out, inputs, progress)
+        metrics = json.loads(json.dumps(metrics, default=str))
+        info = {
+            "stage": stage,
+            "hash": digest,
+            "status": "done",
+            "seconds": round(time.time() - t0, 1),
+            "metrics": metrics,
+        }
+        _write_json(info_path, info)
+        _register(made, sdef, run_dir)
+        summary[stage] = {"status": "ran", "metrics": metrics}
+    _write_json(run_dir / "summary.json", summary)
+    return summary
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name("." + path.name)
+    tmp.write_text(json.dumps(obj, indent=1, default=str))
+    tmp.replace(path)
+
+
+STAGE_OF = {out: name for name, s in STAGES.items() for out in s.outputs}
+
+
+def _register(made: dict[str, Path], sdef: StageDef, run_dir: Path) -> None:
+    for key in sdef.outputs:
+        made[key] = run_dir / ARTIFACTS[key]
