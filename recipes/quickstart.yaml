@@ -10,8 +10,17 @@ defaults:
   - _self_
 
 description: every stage of the paper on tiny budgets, county track, scripted instructor
-stages: [record_demos, imitation, evaluate_policy, record_reward, reward_induction, record_safety, safety]
+stages: [record_demos, imitation, evaluate_policy, record_reward, reward_induction, record_safety, safety, rl]
 record:
   demos_frames: 3000
   reward_frames: 2000
   safety_frames: 2000
+rl:
+  arms: [random, il, il_safety, random_safety]
+  frames: 600
+  epoch_frames: 300
+  policy_eval_frames: 100
+  learning_starts: 100
+  checkpoint_frames: 300
+  target_update_interval: 50
+  p_reward_seconds: 30

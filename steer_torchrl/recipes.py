@@ -358,9 +358,36 @@ def _safety(cfg, out, inputs, progress):
 
 
 def _rl(cfg, out, inputs, progress):
-    from steer_torchrl.stages.rl import run_arms
+    """Stage 5 once per arm (``rl.arms``), each in ``rl/<arm>/``; plus P's own average reward."""
+    from steer_torchrl.models import make_policy_module, make_reward_module
+    from steer_torchrl.stages.artifacts import load_network
+    from steer_torchrl.stages.evaluate import drive_policy
+    from steer_torchrl.stages.rl import RLConfig, rl
 
-    return run_arms(cfg, out, inputs, progress)
+    settings = OmegaConf.to_container(cfg.rl, resolve=True)
+    arms = settings.pop("arms", ["random", "il", "il_safety", "random_safety"])
+    ablation = settings.pop("ablation_arm", None)
+    p_reward_seconds = settings.pop("p_reward_seconds", 60.0)
+    allowed = {f.name for f in dataclasses.fields(RLConfig)} - {"arm", "env", "seed"}
+    unknown = sorted(set(settings) - allowed)
+    if unknown:
+        raise RecipeError(f"unknown key(s) {unknown} in rl; allowed: {sorted(allowed | {'arms', 'ablation_arm', 'p_reward_seconds'})}")
+    env = _env(cfg)
+    results = {}
+    plan = [(arm, arm, inputs["reward"]) for arm in arms]
+    if ablation and "reward_ablation" in inputs:
+        plan.append((f"{ablation}_reward_ablation", ablation, inputs["reward_ablation"]))
+    for name, arm, reward in plan:
+        rcfg = RLConfig(**settings, arm=arm, env=env, seed=cfg.seed)
+        res = rl(rcfg, out / name, inputs["policy"], reward, inputs["safety"], progress)
+        results[name] = {k: v for k, v in res.items() if k != "rows"}
+    # The paper's yardstick: P's own average reward under R ("-0.45" in the paper).
+    p, _ = load_network(inputs["policy"], head="policy")
+    r, _ = load_network(inputs["reward"], head="reward")
+    runs = drive_policy(make_policy_module(p), env, p_reward_seconds, [cfg.seed + 77], make_reward_module(r), progress)
+    results["policy_avg_reward"] = runs[0]["mean_reward"]
+    _write_json(out / "arms.json", results)
+    return results
 
 
 STAGES: dict[str, StageDef] = {

@@ -34,3 +34,10 @@ __all__ = [
     "SpeedIndicatorMask",
     "pair_indices",
 ]
+
+# RL stage (issue 5): LearnedReward reads ``observation``, writes ``("next", "reward")`` = R(s_t);
+# SafetyArbiter reads ``observation``, writes ``("safety", "score" | "takeover")``, inv ``action``.
+from steer_torchrl.transforms.learned_reward import LearnedReward  # noqa: E402
+from steer_torchrl.transforms.safety_arbiter import SafetyArbiter  # noqa: E402
+
+__all__ += ["LearnedReward", "SafetyArbiter"]

@@ -1,0 +1,289 @@
+"""The RL stage's replay memory: the 5000 most recent frames, each screen stored once, as uint8.
+
+The paper's DDQN samples uniformly from "a replay memory of the 5,000 most recent frames". A
+transition's two observations are 6x144x192 floats (frames t and t-5, then t+1 and t-4): the
+naive float32 layout of ``observation`` + ``("next", "observation")`` is 2 x 663 KB a
+transition, 6.6 GB for 5000. But every one of those channels is a preprocessed screen the
+memory already holds, so each slot of the ring keeps one masked 3x144x192 uint8 frame (81 KB;
+415 MB for 5000), the key pressed in it and what followed (reward, done, terminated), and
+the pairs are rebuilt when sampled, exactly (``u8 / 255`` is Preprocess's own arithmetic).
+
+Layout (TorchRL's parts, one slot per screen, in time order around the ring):
+
+* ``ReplayBuffer`` + ``LazyTensorStorage(capacity)`` + the default ``RoundRobinWriter``: the
+  ring. Slot fields: ``frame`` (uint8 [3, 144, 192]), ``action``, ``reward``, ``done``,
+  ``terminated`` (of the step taken from that screen), ``has_transition`` (False for an
+  episode's last screen, which was never acted in), ``pos`` (absolute write count) and
+  ``episode_start`` (``pos`` of the episode's first screen).
+* :class:`FramePairSampler` (extends ``Sampler``): TorchRL's samplers draw slots; ours draws
+  *transitions whose four frames are still in the ring* and returns, per draw, the four slots
+  ``t, max(t-5, start), t+1, max(t-4, start)`` (``pair_indices``' rule). It excludes a slot
+  whose successor is not written yet, an episode's last screen, and the oldest slots whose
+  earlier frame the ring already overwrote.
+* :class:`RebuildFramePairs` (extends ``Transform``, the buffer's sample transform): stacks
+  the four frames into float ``observation`` / ``("next", "observation")``.
+
+An episode's last screen takes a slot of its own (so a few fewer than 5000 transitions are
+sampleable: the paper counts frames). :meth:`FrameReplay.extend` takes a collector's batch
+``[T]`` of one env; it checks that batches follow each other (``next`` frame of the last
+step == first frame of the batch) and closes the episode when they do not (e.g. after a
+resume), so a broken stream never pairs frames from two episodes.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.data.replay_buffers.samplers import Sampler
+from torchrl.envs.transforms import Transform
+
+__all__ = ["FramePairSampler", "FrameReplay", "RebuildFramePairs", "to_uint8"]
+
+
+def to_uint8(obs: torch.Tensor) -> torch.Tensor:
+    """[0, 1] floats that are ``u8 / 255`` back to the exact uint8 values."""
+    return obs.mul(255.0).round_().to(torch.uint8)
+
+
+class FramePairSampler(Sampler):
+    """Uniform over rebuildable transitions; returns ``[B, 4]`` ring indices (see module doc).
+
+    Examples:
+        >>> memory = FrameReplay(capacity=100)
+        >>> isinstance(memory.buffer.sampler, FramePairSampler)
+        True
+    """
+
+    def __init__(self, gap: int = 5) -> None:
+        self.gap = int(gap)
+
+    def _meta(self, storage):
+        meta = storage.get(slice(None))  # a view of the filled slots: no frame is copied
+        return meta.get("pos"), meta.get("episode_start"), meta.get("has_transition")
+
+    def valid(self, storage) -> torch.Tensor:
+        """Bool mask over the filled slots: which start a sampleable transition."""
+        if len(storage) == 0:
+            return torch.zeros(0, dtype=torch.bool)
+        pos, start, has = self._meta(storage)
+        newest, oldest = pos.max(), pos.max() - len(storage) + 1
+        earlier = torch.maximum(pos - self.gap, start)
+        return has & (pos < newest) & (earlier >= oldest)
+
+    def ring_index(self, storage, positions: torch.Tensor) -> torch.Tensor:
+        """Ring slot of absolute positions (the filled slots are cyclic in time order)."""
+        pos = self._meta(storage)[0]
+        newest_slot = int(pos.argmax())
+        return (newest_slot - (pos.max() - positions)) % len(storage)
+
+    def quadruples(self, storage, slots: torch.Tensor) -> torch.Tensor:
+        """Ring indices ``[B, 4]`` of frames t, t-gap, t+1, t+1-gap for transition slots."""
+        pos, start, _ = self._meta(storage)
+        p, s = pos[slots], start[slots]
+        absolute = torch.stack(
+            [p, torch.maximum(p - self.gap, s), p + 1, torch.maximum(p + 1 - self.gap, s)], -1
+        )
+        return self.ring_index(storage, absolute)
+
+    def sample(self, storage, batch_size: int) -> tuple[torch.Tensor, dict]:
+        candidates = self.valid(storage).nonzero().squeeze(-1)
+        if len(candidates) == 0:
+            raise RuntimeError("the replay memory holds no complete transition yet")
+        draw = torch.randint(len(candidates), (batch_size,), generator=self._rng)
+        return self.quadruples(storage, candidates[draw]), {}
+
+    def _sampleable_count(self, storage, batch_size: int) -> int:
+        return int(self.valid(storage).sum())
+
+    # Stateless: what it needs lives in the storage.
+    def _empty(self) -> None:
+        pass
+
+    def dumps(self, path) -> None:
+        pass
+
+    def loads(self, path) -> None:
+        pass
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        return None
+
+
+class RebuildFramePairs(Transform):
+    """Sample transform: slots ``[B, 4]`` (t, t-gap, t+1, t+1-gap) to transitions ``[B]``.
+
+    Writes ``observation`` and ``("next", "observation")`` (float32 ``[B, 6, 144, 192]``),
+    ``action``, ``("next", "reward" | "done" | "terminated")`` and ``index`` (the
+    transition's absolute position in the stream).
+    """
+
+    def __init__(self) -> None:
+        super().__init__(in_keys=["frame"], out_keys=["observation"])
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # [B, 4, 3, h, w] -> two [B, 6, h, w] views: (t, t-gap) and (t+1, t+1-gap), no copy.
+        f = tensordict.get("frame").to(torch.float32).div_(255.0)
+        first = tensordict.exclude("frame")[:, 0].contiguous()
+        return TensorDict(
+            {
+                "observation": f[:, :2].flatten(1, 2),
+                "action": first.get("action"),
+                "index": first.get("pos"),
+                "next": {
+                    "observation": f[:, 2:].flatten(1, 2),
+                    "reward": first.get("reward"),
+                    "done": first.get("done"),
+                    "terminated": first.get("terminated"),
+                },
+            },
+            batch_size=tensordict.shape[:1],
+        )
+
+
+class FrameReplay:
+    """The ring of the ``capacity`` most recent screens, sampled as transitions.
+
+    Args:
+        capacity: screens kept (paper: 5000 frames).
+        gap: FramePair's gap in decisions (paper: 5).
+        channels: channels of one frame (the observation's first half).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> frames = torch.randint(0, 256, (9, 3, 144, 192), dtype=torch.uint8) / 255.0
+        >>> obs = torch.cat([frames, frames[[0, 0, 0, 0, 0, 0, 1, 2, 3]]], 1)  # t and t-5
+        >>> step = TensorDict({"observation": obs[:8], "action": torch.zeros(8, 3).long(),
+        ...     "next": {"observation": obs[1:], "reward": torch.zeros(8, 1),
+        ...              "done": torch.zeros(8, 1).bool(), "terminated": torch.zeros(8, 1).bool()}},
+        ...     batch_size=[8])
+        >>> memory = FrameReplay(capacity=100)
+        >>> memory.extend(step).tolist()  # where each step went
+        [0, 1, 2, 3, 4, 5, 6, 7]
+        >>> len(memory)  # the 8th step waits for its next frame
+        7
+        >>> bool((memory.get(torch.tensor([6]))["observation"] == obs[6]).all())
+        True
+    """
+
+    def __init__(self, capacity: int = 5000, gap: int = 5, channels: int = 3) -> None:
+        self.capacity, self.gap, self.channels = int(capacity), int(gap), int(channels)
+        self.sampler = FramePairSampler(gap)
+        self.buffer = ReplayBuffer(
+            storage=LazyTensorStorage(self.capacity),
+            sampler=self.sampler,
+            transform=RebuildFramePairs(),
+        )
+        self.written = 0  # screens written since the start (absolute position of the next)
+        self._episode_start = 0
+        self._last_was_end = True  # the next screen starts an episode
+        self._pending: torch.Tensor | None = None  # next frame of the newest, open step
+
+    def __len__(self) -> int:
+        """Sampleable transitions."""
+        return int(self.sampler.valid(self.buffer.storage).sum())
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes the ring allocates (all slots, once the first batch is written)."""
+        storage = self.buffer.storage
+        return 0 if not storage.initialized else storage._storage.bytes()
+
+    def extend(self, batch: TensorDictBase) -> torch.Tensor:
+        """Write a time-ordered batch ``[T]`` of one env; returns each step's absolute position."""
+        if batch.batch_dims != 1:
+            raise ValueError(
+                f"FrameReplay.extend takes one env's steps [T], got {tuple(batch.shape)}; "
+                "use a single-env collector or write each env's slice in turn."
+            )
+        c = self.channels
+        root = to_uint8(batch.get("observation")[:, :c])
+        nxt = to_uint8(batch.get(("next", "observation"))[:, :c])
+        done = batch.get(("next", "done")).reshape(-1)
+        ends = done.clone()  # an episode (or a contiguous stretch of the stream) ends here
+        ends[:-1] |= (nxt[:-1] != root[1:]).flatten(1).any(1)
+        rows: list[tuple[torch.Tensor, int]] = []  # (frame, step index or -1 for a last screen)
+        if self._pending is not None and not torch.equal(self._pending, root[0]):
+            rows.append((self._pending, -1))  # the stream broke: close the open episode
+        at = torch.empty(len(batch), dtype=torch.long)
+        for t in range(len(batch)):
+            at[t] = self.written + len(rows)
+            rows.append((root[t], t))
+            if ends[t]:
+                rows.append((nxt[t], -1))
+        self._pending = None if ends[-1] else nxt[-1].clone()
+        self._write(rows, batch)
+        return at
+
+    def _write(self, rows: list[tuple[torch.Tensor, int]], batch: TensorDictBase) -> None:
+        steps = torch.tensor([t for _, t in rows])
+        has = steps >= 0
+        src = steps.clamp_min(0)
+        starts = []
+        for _, t in rows:
+            if self._last_was_end:
+                self._episode_start = self.written + len(starts)
+            starts.append(self._episode_start)
+            self._last_was_end = t < 0
+
+        def pick(key):
+            value = batch.get(key)[src]
+            return value * has.view(-1, *[1] * (value.dim() - 1)).to(value.dtype)
+
+        slots = TensorDict(
+            {
+                "frame": torch.stack([f for f, _ in rows]),
+                "action": pick("action"),
+                "reward": pick(("next", "reward")).to(torch.float32),
+                "done": pick(("next", "done")),
+                "terminated": pick(("next", "terminated")),
+                "has_transition": has,
+                "pos": self.written + torch.arange(len(rows)),
+                "episode_start": torch.tensor(starts),
+            },
+            batch_size=[len(rows)],
+        )
+        self.buffer.extend(slots)
+        self.written += len(rows)
+
+    def get(self, positions: torch.Tensor) -> TensorDictBase:
+        """The transitions at absolute ``positions`` (as :meth:`extend` returned them)."""
+        storage = self.buffer.storage
+        slots = self.sampler.ring_index(storage, positions.reshape(-1))
+        return self.buffer._transform(storage.get(self.sampler.quadruples(storage, slots)))
+
+    def sample(self, batch_size: int) -> TensorDictBase:
+        """``batch_size`` transitions drawn uniformly (with replacement)."""
+        return self.buffer.sample(batch_size)
+
+    def state_dict(self) -> dict[str, Any]:
+        """Plain tensors and numbers (``torch.load(weights_only=True)`` reads them)."""
+        storage = self.buffer.storage
+        slots = {}
+        if len(storage):
+            filled = storage.get(slice(None))
+            slots = filled[filled.get("pos").argsort()].to_dict()  # oldest first
+        return {
+            "slots": slots,
+            "written": self.written,
+            "episode_start": self._episode_start,
+            "last_was_end": self._last_was_end,
+            "pending": self._pending,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.buffer.empty()
+        if state["slots"]:
+            n = len(state["slots"]["pos"])
+            # Oldest first into an empty ring keeps the slots cyclic in time order.
+            self.buffer.extend(TensorDict(state["slots"], batch_size=[n]))
+        self.written = state["written"]
+        self._episode_start = state["episode_start"]
+        self._last_was_end = state["last_was_end"]
+        self._pending = state["pending"]

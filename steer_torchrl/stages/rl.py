@@ -1,0 +1,473 @@
+"""Stage 5, RL with double DQN (paper section 5): Q learns from the learned reward R(s) alone.
+
+Read top to bottom, CleanRL-style: the config with the paper's values, who drives, the env,
+then one loop. TorchRL does the heavy lifting: ``Collector`` steps the env, ``EGreedyModule``
+explores, ``DQNLoss(double_dqn=True)`` is the paper's loss, ``HardUpdate`` the target.
+
+Arms (the paper's curves): ``random`` (Q random), ``il`` (IL initialisation), ``il_safety``
+(IL initialisation + safety module), ``random_safety`` (Q random + safety module).
+
+Choices the paper leaves open (marked "not in the paper" below): batch size, learning rate,
+update-to-data ratio, when learning starts, the policy-evaluation length and what an
+"iteration" of the target is. Q has no dropout: the supervised stages used it to regularise,
+but in TD learning it would make Q(s') and the targets noisy. Resume: ``checkpoint.pt`` holds
+Q, target, Adam, the replay memory, counters, the epoch's running sums and RNG states; a
+rerun continues from it. The game's own state cannot be saved, so a resumed run restarts the
+episode (with a new seed), as the paper's game would be restarted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import random
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torch.optim import Adam
+from torchrl.collectors import Collector
+from torchrl.envs import ExcludeTransform, InitTracker, TransformedEnv
+from torchrl.modules import EGreedyModule
+from torchrl.objectives import DQNLoss, HardUpdate
+
+from steer_torchrl.checkpoint import save_atomic
+from steer_torchrl.envs import EnvConfig, make_env
+from steer_torchrl.models import (
+    POLICY_EVALUATION_LAYERS,
+    PaperCNN,
+    action_spec,
+    freeze_all_but,
+    init_q_from_policy,
+    make_qvalue_module,
+)
+from steer_torchrl.stages.artifacts import load_network, save_network
+from steer_torchrl.stages.replay import FrameReplay
+from steer_torchrl.stages.training import _write_csv, seed_everything
+from steer_torchrl.transforms import LearnedReward, SafetyArbiter
+from steer_torchrl.transforms.safety_arbiter import greedy_keys
+
+__all__ = [
+    "ARMS",
+    "Driver",
+    "RLConfig",
+    "batch_sums",
+    "epoch_row",
+    "main",
+    "make_learner",
+    "make_rl_env",
+    "rl",
+    "set_policy_evaluation",
+]
+
+ARMS = ("random", "il", "il_safety", "random_safety")
+
+
+@dataclasses.dataclass
+class RLConfig:
+    """Stage 5's settings; defaults are the paper's unless marked otherwise.
+
+    Attributes:
+        arm: ``random``, ``il``, ``il_safety`` or ``random_safety``.
+        frames: total frames (paper: 3.5 M). epoch_frames: frames per metrics row (15 000).
+        gamma: discount (0.9). epsilon: constant epsilon-greedy (0.05).
+        memory_frames: replay memory, the most recent frames, sampled uniformly (5000).
+        target_update_interval: updates per "iteration": the target holds the parameters of
+            the previous iteration, theta~ <- theta every this many updates (not in the paper;
+            Mnih et al. 2015's C, scaled to the small memory).
+        batch_size, lr: minibatch and Adam's step (not in the paper: Mnih's 32, Adam 1e-4).
+        utd: gradient updates per collected frame (not in the paper: Mnih's one per 4).
+        learning_starts: frames collected before the first update (not in the paper).
+        policy_eval_frames: IL arms only: frames in which P drives and only Q's last two FC
+            layers learn, before all of Q does (length not in the paper).
+        frames_per_batch: collector batch; every other frame count must be a multiple.
+        checkpoint_frames: frames between checkpoints (and at every epoch's end).
+        safety_threshold: overrides ``safety.pt``'s threshold. safety_hold: decisions P keeps
+            driving after S recovers (0: the paper's equation).
+        q_dropout: Q's dropout (see the module docstring). init_bound: IL head U[-b, b] (1e-3).
+        env: the game and transforms (paper: Black Cat County, our ``county``).
+        seed: seeds Q's init, exploration, sampling and the game. threads: torch threads
+            (1: the loop is many small ops, which extra threads slow down; 0 = torch's default).
+    """
+
+    arm: str = "il_safety"
+    frames: int = 3_500_000
+    epoch_frames: int = 15_000
+    gamma: float = 0.9
+    epsilon: float = 0.05
+    memory_frames: int = 5000
+    target_update_interval: int = 1000
+    batch_size: int = 32
+    lr: float = 1e-4
+    utd: float = 0.25
+    learning_starts: int = 500
+    policy_eval_frames: int = 5000
+    frames_per_batch: int = 50
+    checkpoint_frames: int = 5000
+    safety_threshold: float | None = None
+    safety_hold: int = 0
+    q_dropout: float = 0.0
+    init_bound: float = 1e-3
+    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
+    seed: int = 0
+    threads: int = 1
+
+    def __post_init__(self) -> None:
+        if self.arm not in ARMS:
+            raise ValueError(f"arm must be one of {ARMS}, got {self.arm!r}")
+        for name in ("frames", "epoch_frames", "checkpoint_frames", "policy_eval_frames"):
+            if getattr(self, name) % self.frames_per_batch:
+                raise ValueError(
+                    f"{name}={getattr(self, name)} is not a multiple of frames_per_batch="
+                    f"{self.frames_per_batch}; pick values the collector's batches divide"
+                )
+
+    @property
+    def il_init(self) -> bool:
+        return self.arm.startswith("il")
+
+    @property
+    def uses_safety(self) -> bool:
+        return self.arm.endswith("safety")
+
+
+class Driver(TensorDictModuleBase):
+    """Who presses the keys: epsilon-greedy Q, or greedy P while ``p_drives`` (policy evaluation).
+
+    Q runs in both cases, so every decision records ``action_value`` (the action-value curve).
+    """
+
+    def __init__(self, q_actor: nn.Module, epsilon: float, p_net: nn.Module | None = None):
+        super().__init__()
+        self.in_keys, self.out_keys = ["observation"], ["action", "action_value"]
+        self.q_actor, self.p_net, self.p_drives = q_actor, p_net, False
+        self.explore = EGreedyModule(action_spec(), eps_init=epsilon, eps_end=epsilon)
+
+    def forward(self, td):
+        td = self.q_actor(td)
+        if self.p_drives:
+            return td.set("action", greedy_keys(self.p_net, td["observation"], td["action"].dtype))
+        return self.explore(td)
+
+
+def make_learner(cfg: RLConfig, q: PaperCNN) -> tuple[nn.Module, DQNLoss, HardUpdate, Adam]:
+    """Q's actor, the paper's loss, the target updater and Adam, wired as the stage uses them.
+
+    Build it before freezing anything: ``HardUpdate`` only tracks the parameters that require
+    grad when it is made, and the conv layers must follow theta after policy evaluation too.
+    """
+    q_actor = make_qvalue_module(q)
+    # L(theta) = E[(r + gamma Q_theta~(s', argmax_a' Q_theta(s', a')) - Q_theta(s, a))^2]
+    loss_fn = DQNLoss(q_actor, loss_function="l2", delay_value=True, double_dqn=True)
+    loss_fn.make_value_estimator(gamma=cfg.gamma)
+    # theta~ <- theta every target_update_interval updates; TorchRL's HardUpdate copies on
+    # the (interval + 1)-th step, so ask it for one less.
+    target = HardUpdate(loss_fn, value_network_update_interval=cfg.target_update_interval - 1)
+    return q_actor, loss_fn, target, Adam(loss_fn.parameters(), lr=cfg.lr)
+
+
+def set_policy_evaluation(q: PaperCNN, driver: Driver, on: bool) -> None:
+    """Policy evaluation (IL arms first): P drives and only Q's FC100 + head learn.
+
+    Frozen parameters get no gradient, so Adam leaves them be and backward stops at FC100.
+    Off: all of Q learns and epsilon-greedy Q drives.
+    """
+    driver.p_drives = on
+    q.requires_grad_(True)
+    if on:
+        freeze_all_but(q, POLICY_EVALUATION_LAYERS)
+
+
+def batch_sums(b, evaluating: bool) -> dict[str, float]:
+    """A batch's share of the epoch's figures. Truth is read here, for the curves only."""
+    r, lane = b["next", "reward"].reshape(-1), b["truth", "in_designated_lane"].reshape(-1)
+    truth = b["next", "truth"]
+    return {
+        "frames": b.numel(),
+        "evaluating": b.numel() * evaluating,
+        "reward": float(r.sum()),  # R(s_t) of the states visited
+        "action_value": float(b["action_value"].max(-1).values.sum()),
+        "off_road": int(truth["off_road_event"].sum()),
+        "crashes": int(truth["crash_event"].sum()),
+        "takeovers": int(b.get(("safety", "takeover"), torch.zeros(1)).sum()),
+        "restarts": int((b["next", "restart_reason"] > 0).sum()),
+        "in_lane": int(lane.sum()),
+        "agree": int(((r > 0) == lane).sum()),  # R's sign vs the truth's lane label
+    }
+
+
+def epoch_row(sums: dict[str, float], epoch: int, frames: int, updates: int) -> dict[str, Any]:
+    """The metrics.csv row of an epoch from its sums."""
+    n = max(1, sums.get("frames", 0))
+
+    def per(key: str, d: float = n) -> float:
+        return round(sums.get(key, 0) / d, 6) if d else float("nan")
+
+    return {
+        "epoch": epoch,
+        "frames": frames,
+        "avg_reward": per("reward"),
+        "avg_action_value": per("action_value"),
+        "accidents": int(sums.get("off_road", 0) + sums.get("crashes", 0)),
+        "off_road_events": int(sums.get("off_road", 0)),
+        "crash_events": int(sums.get("crashes", 0)),
+        "takeover_fraction": per("takeovers"),
+        "restarts": int(sums.get("restarts", 0)),
+        "lane_fraction": per("in_lane"),
+        "reward_lane_agreement": per("agree"),
+        "td_loss": per("loss", sums.get("updates", 0)),
+        "updates": updates,
+        "policy_evaluation_fraction": per("evaluating"),
+        "seconds_per_frame": per("seconds"),
+    }
+
+
+LIVE = ("epoch", "avg_reward", "avg_action_value", "accidents", "takeover_fraction")
+CURVES = ("avg_reward", "avg_action_value", "accidents", "takeover_fraction", "restarts",
+          "lane_fraction", "reward_lane_agreement", "td_loss")  # fmt: skip
+
+
+def plot_rl_curves(rows: list[dict[str, Any]], path: Path, title: str) -> None:
+    """One panel per curve of the paper's RL figures (and the truth-based ones), per epoch."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 4, figsize=(13, 5.5))
+    epochs = [int(r["epoch"]) for r in rows]
+    for ax, key in zip(axes.flat, CURVES):
+        ax.plot(epochs, [float(r[key]) for r in rows], "o-", ms=3)
+        ax.set_title(key.replace("_", " "), fontsize=9)
+        ax.set_xlabel("epoch")
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    tmp = path.with_name("." + path.name)
+    fig.savefig(tmp, dpi=100, format="png")
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def make_rl_env(
+    cfg: RLConfig,
+    reward_net: nn.Module,
+    safety_net: nn.Module | None = None,
+    safe_policy: nn.Module | None = None,
+    threshold: float = 0.0,
+) -> TransformedEnv:
+    """``make_env`` + the network input + LearnedReward (+ SafetyArbiter), screen dropped."""
+    env = make_env(dataclasses.replace(cfg.env, network_input=True))
+    env.append_transform(LearnedReward(reward_net))
+    if safety_net is not None:  # after CruiseControl: its inverse must run first
+        env.append_transform(SafetyArbiter(safety_net, safe_policy, threshold, cfg.safety_hold))
+    env.append_transform(InitTracker())  # TorchRL's is_init, which the collector expects
+    # The raw screen has been read by now; keeping it would triple the collector's batches.
+    return env.append_transform(ExcludeTransform("pixels"))
+
+
+def _network(x, head: str, what: str) -> PaperCNN | None:
+    if x is None or isinstance(x, nn.Module):
+        return x
+    return load_network(x, head=head, what=what)[0]
+
+
+def rl(
+    cfg: RLConfig,
+    out_dir: str | Path,
+    policy: str | Path | PaperCNN | None = None,
+    reward: str | Path | PaperCNN | None = None,
+    safety: str | Path | PaperCNN | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train Q by double DQN on R(s); writes ``q.pt``, ``metrics.csv``, ``rl_curves.png``.
+
+    Args:
+        cfg: the stage's settings (``cfg.arm`` picks the initialisation and safety module).
+        out_dir: the run's directory; a ``checkpoint.pt`` there is resumed.
+        policy: P (``policy.pt`` or a network): IL initialisation and the safe policy.
+        reward: R (``reward.pt`` or a network): the only reward the agent gets.
+        safety: S (``safety.pt``, whose ``extra["threshold"]`` is used, or a network).
+        progress: show a progress bar with the epoch's live figures.
+
+    Returns:
+        The last epoch's metrics, ``rows`` (one per epoch), ``artifact`` and ``resumed_from``.
+
+    Examples:
+        >>> from steer_torchrl.stages.rl import RLConfig, rl
+        >>> cfg = RLConfig(arm="il_safety", frames=30_000)  # two epochs of 15 000 frames
+        >>> out = rl(cfg, "runs/rl", "policy.pt", "reward.pt", "safety.pt")  # doctest: +SKIP
+        >>> out["avg_reward"], out["takeover_fraction"]  # doctest: +SKIP
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for stale in out_dir.glob(".checkpoint.pt.tmp*"):  # a checkpoint write a kill cut short
+        stale.unlink()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    seed_everything(cfg.seed)
+    r = _network(reward, "reward", "reward network")
+    p = _network(policy, "policy", "policy network")
+    s = _network(safety, "safety", "safety network")
+    if (
+        r is None
+        or ((cfg.il_init or cfg.uses_safety) and p is None)
+        or (cfg.uses_safety and s is None)
+    ):
+        raise ValueError(
+            f"arm {cfg.arm!r} needs reward=, policy= (IL or safety arms), safety= (safety arms)"
+        )
+    threshold = cfg.safety_threshold
+    if cfg.uses_safety and threshold is None:
+        if isinstance(safety, nn.Module):
+            raise ValueError("give cfg.safety_threshold with a safety network (or pass safety.pt)")
+        threshold = float(load_network(safety, head="safety")[1]["extra"]["threshold"])
+
+    # Q: P's architecture without the softmax; IL initialisation copies P but the last layer.
+    q = PaperCNN(dataclasses.replace((p or r).cfg, head="q", dropout=cfg.q_dropout))
+    if cfg.il_init:
+        init_q_from_policy(q, p, bound=cfg.init_bound)
+    q_actor, loss_fn, target, optim = make_learner(cfg, q)
+    memory = FrameReplay(cfg.memory_frames, gap=cfg.env.frame_gap)
+    driver = Driver(q_actor, cfg.epsilon, p)
+
+    frames, updates, credit, rows, epoch = 0, 0, 0.0, [], {}
+    ckpt_path = out_dir / "checkpoint.pt"
+    if ckpt_path.exists():
+        ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+        if ck["arm"] != cfg.arm:
+            raise ValueError(
+                f"{out_dir} holds a {ck['arm']!r} run; use another --out for {cfg.arm!r}"
+            )
+        loss_fn.load_state_dict(ck["loss"])  # Q (theta) and its target (theta~)
+        optim.load_state_dict(ck["optim"])
+        target.load_state_dict(ck["target"])
+        memory.load_state_dict(ck["memory"])
+        frames, updates, credit, rows = ck["frames"], ck["updates"], ck["credit"], ck["rows"]
+        epoch = ck["epoch"]
+        torch.set_rng_state(ck["rng"]["torch"])  # exploration and replay sampling
+        random.setstate(ck["rng"]["python"])
+    resumed_from = frames
+    if rows:  # a kill between the checkpoint and the CSV must not lose or repeat a row
+        _write_csv(rows, out_dir / "metrics.csv")
+
+    def checkpoint() -> None:
+        save_atomic(
+            {
+                "arm": cfg.arm,
+                "loss": loss_fn.state_dict(),
+                "optim": optim.state_dict(),
+                "target": target.state_dict(),
+                "memory": memory.state_dict(),
+                "frames": frames,
+                "updates": updates,
+                "credit": credit,
+                "rows": rows,
+                "epoch": epoch,
+                "rng": {"torch": torch.get_rng_state(), "python": random.getstate()},
+            },
+            ckpt_path,
+        )
+        if rows:
+            _write_csv(rows, out_dir / "metrics.csv")
+            plot_rl_curves(rows, out_dir / "rl_curves.png", f"RL ({cfg.arm})")
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.frames, initial=frames, desc=f"rl {cfg.arm}", unit="frame")
+    if frames < cfg.frames:
+        env = make_rl_env(cfg, r, s, p, threshold or 0.0)
+        env.set_seed(cfg.seed + frames)  # a resumed run drives on from a fresh episode
+        evaluating = cfg.il_init and frames < cfg.policy_eval_frames
+        set_policy_evaluation(q, driver, evaluating)
+        collector = Collector(
+            env, driver, frames_per_batch=cfg.frames_per_batch, total_frames=cfg.frames - frames
+        )
+        t0 = time.perf_counter()
+        for batch in collector:  # frames_per_batch decisions of the driver (and arbiter)
+            memory.extend(batch)
+            for key, value in batch_sums(batch, evaluating).items():
+                epoch[key] = epoch.get(key, 0) + value
+            frames += batch.numel()
+            credit += cfg.utd * batch.numel()
+            while credit >= 1 and frames >= cfg.learning_starts and len(memory) >= cfg.batch_size:
+                credit -= 1
+                sample = memory.sample(cfg.batch_size)  # (s, a, r = R(s), s') ~ B, uniformly
+                loss = loss_fn(sample)["loss"]
+                optim.zero_grad(set_to_none=True)
+                loss.backward()
+                optim.step()
+                target.step()  # theta~ <- theta once per iteration
+                updates += 1
+                epoch["loss"] = epoch.get("loss", 0.0) + loss.item()
+                epoch["updates"] = epoch.get("updates", 0) + 1
+            epoch["seconds"] = epoch.get("seconds", 0.0) + time.perf_counter() - t0
+            t0 = time.perf_counter()  # the seconds include collecting the batch
+            if frames % cfg.epoch_frames == 0 or frames == cfg.frames:
+                rows.append(epoch_row(epoch, len(rows), frames, updates))
+                epoch = {}
+            if (
+                frames % cfg.checkpoint_frames == 0
+                or frames % cfg.epoch_frames == 0
+                or frames == cfg.frames
+            ):
+                checkpoint()
+            evaluating = cfg.il_init and frames < cfg.policy_eval_frames
+            set_policy_evaluation(q, driver, evaluating)
+            if bar is not None:
+                bar.update(batch.numel())
+                live = epoch_row(epoch, len(rows), frames, updates) if epoch else rows[-1]
+                bar.set_postfix({k: live[k] for k in LIVE}, refresh=False)
+        collector.shutdown()
+    if bar is not None:
+        bar.close()
+    q.requires_grad_(True)
+    metrics = {**(rows[-1] if rows else {}), "arm": cfg.arm}
+    path = save_network(
+        q, out_dir / "q.pt", "rl", metrics, extra={"arm": cfg.arm, "frames": frames}
+    )
+    return {**metrics, "rows": rows, "artifact": str(path), "resumed_from": resumed_from}
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """``python -m steer_torchrl.stages.rl --out DIR --reward R.pt ...`` (``--help`` lists all)."""
+    parser = argparse.ArgumentParser(
+        prog="python -m steer_torchrl.stages.rl",
+        description="Stage 5: double DQN on the learned reward (rerun the command to resume).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument("--out", required=True, help="run directory (rerun to resume)")
+    for name in ("policy", "reward", "safety"):
+        parser.add_argument(f"--{name}", help=f"{name}.pt from its stage")
+    parser.add_argument("--track", default=EnvConfig().game.track, help="game track")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    for f in dataclasses.fields(RLConfig):
+        if f.name != "env":
+            kind = type(f.default) if f.default is not None else float
+            parser.add_argument(
+                f"--{f.name.replace('_', '-')}",
+                type=kind,
+                default=f.default,
+                choices=ARMS if f.name == "arm" else None,
+                help="RLConfig." + f.name,
+            )
+    args = vars(parser.parse_args(argv))
+    env = EnvConfig()
+    env.game.track = args.pop("track")
+    fields = {f.name for f in dataclasses.fields(RLConfig)}
+    cfg = RLConfig(env=env, **{k: v for k, v in args.items() if k in fields})
+    result = rl(
+        cfg, args["out"], args["policy"], args["reward"], args["safety"], not args["no_progress"]
+    )
+    print(json.dumps({k: v for k, v in result.items() if k != "rows"}))
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,172 @@
+"""Stage 5 (double DQN on R): every arm, IL initialisation, policy evaluation, SIGKILL resume."""
+
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from steer_torchrl.checkpoint import load_artifact
+from steer_torchrl.models import PaperCNN
+from steer_torchrl.stages.artifacts import load_network, save_network
+from steer_torchrl.stages.rl import (
+    ARMS,
+    Driver,
+    RLConfig,
+    main,
+    make_learner,
+    rl,
+    set_policy_evaluation,
+)
+
+# Tiny budgets: 10-frame batches and epochs, 4-sample minibatches, one update per 2 frames.
+TINY = dict(
+    frames=30,
+    epoch_frames=10,
+    frames_per_batch=10,
+    checkpoint_frames=10,
+    policy_eval_frames=10,
+    batch_size=4,
+    learning_starts=10,
+    utd=0.5,
+    target_update_interval=5,
+)
+CONV = ("features.conv1.weight", "features.conv2.bias", "features.conv4.weight")
+
+
+@pytest.fixture(scope="module")
+def nets(tmp_path_factory):
+    """Randomly initialised P, R, S artifacts; S's threshold 2 makes every state unsafe."""
+    d = tmp_path_factory.mktemp("nets")
+    torch.manual_seed(3)
+    paths = {}
+    for name, head, stage, extra in (
+        ("policy", "policy", "imitation", {}),
+        ("reward", "reward", "reward_induction", {}),
+        ("safety", "safety", "safety", {"threshold": 2.0}),
+    ):
+        paths[name] = str(save_network(PaperCNN(head=head), d / f"{name}.pt", stage, extra=extra))
+    return paths
+
+
+def _rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.parametrize("arm", ARMS)
+def test_every_arm_runs_a_tiny_budget(arm, nets, tmp_path):
+    res = rl(RLConfig(arm=arm, **TINY), tmp_path, **nets, progress=False)
+    rows = _rows(tmp_path / "metrics.csv")
+    assert [r["epoch"] for r in rows] == ["0", "1", "2"]
+    assert [r["frames"] for r in rows] == ["10", "20", "30"]
+    assert (tmp_path / "rl_curves.png").stat().st_size > 1000
+    q, art = load_network(tmp_path / "q.pt", head="q")
+    assert art["extra"] == {"arm": arm, "frames": 30} and res["updates"] > 0
+    assert res["takeover_fraction"] == (1.0 if arm.endswith("safety") else 0.0)
+    evaluating = [float(r["policy_evaluation_fraction"]) for r in rows]
+    assert evaluating == ([1.0, 0.0, 0.0] if arm.startswith("il") else [0.0, 0.0, 0.0])
+    for key in ("avg_reward", "avg_action_value", "lane_fraction", "reward_lane_agreement"):
+        assert all(math.isfinite(float(r[key])) for r in rows), key
+    assert -1 <= res["avg_reward"] <= 1 and res["td_loss"] >= 0
+
+
+def test_il_initialisation_is_wired_into_the_stage(nets, tmp_path):
+    # lr 0: the saved Q is the initial Q.
+    rl(RLConfig(arm="il", lr=0.0, **{**TINY, "frames": 20}), tmp_path, **nets, progress=False)
+    p, _ = load_network(nets["policy"])
+    q, _ = load_network(tmp_path / "q.pt", head="q")
+    for name, value in q.state_dict().items():
+        if name.startswith(("features.", "fc.")):
+            assert torch.equal(value, p.state_dict()[name]), name
+    assert q.head.weight.abs().max() <= 1e-3 and q.head.bias.abs().max() <= 1e-3
+    assert not torch.equal(q.head.weight, p.head.weight)
+    assert q.cfg.dropout == 0.0
+
+
+def test_policy_evaluation_gives_gradients_to_the_last_two_fc_layers_only():
+    q, p = PaperCNN(head="q", dropout=0.0), PaperCNN(head="policy")
+    actor, loss_fn, _, _ = make_learner(RLConfig(), q)
+    driver = Driver(actor, 0.05, p)
+    set_policy_evaluation(q, driver, True)
+    obs = torch.rand(4, 6, 144, 192)
+    batch = TensorDict(
+        {
+            "observation": obs,
+            "action": torch.eye(3, dtype=torch.long)[[0, 1, 2, 0]],
+            "next": {
+                "observation": obs.flip(0),
+                "reward": torch.rand(4, 1),
+                "done": torch.zeros(4, 1, dtype=torch.bool),
+                "terminated": torch.zeros(4, 1, dtype=torch.bool),
+            },
+        },
+        batch_size=[4],
+    )
+    loss_fn(batch)["loss"].backward()
+    with_grad = {
+        n for n, x in q.named_parameters() if x.grad is not None and x.grad.abs().sum() > 0
+    }
+    assert with_grad == {"fc.weight", "fc.bias", "head.weight", "head.bias"}
+    assert driver.p_drives
+    set_policy_evaluation(q, driver, False)
+    assert all(x.requires_grad for x in q.parameters()) and not driver.p_drives
+
+
+def test_policy_evaluation_phase_leaves_the_trunk_as_p_made_it(nets, tmp_path):
+    cfg = RLConfig(arm="il", lr=1e-3, **{**TINY, "frames": 20, "policy_eval_frames": 20})
+    rl(cfg, tmp_path, **nets, progress=False)
+    p, _ = load_network(nets["policy"])
+    q, _ = load_network(tmp_path / "q.pt", head="q")
+    for name in CONV:
+        assert torch.equal(q.state_dict()[name], p.state_dict()[name]), name
+    assert not torch.equal(q.fc.weight, p.fc.weight) and q.head.weight.abs().max() > 1e-3
+
+
+def test_sigkill_then_rerun_continues_the_run(nets, tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "steer_torchrl.stages.rl", "--out", str(out), "--arm",
+           "il_safety", "--policy", nets["policy"], "--reward", nets["reward"], "--safety",
+           nets["safety"], "--no-progress"]  # fmt: skip
+    for key, value in {**TINY, "frames": 60, "policy_eval_frames": 20}.items():
+        cmd += [f"--{key.replace('_', '-')}", str(value)]
+    env = {**os.environ, "SDL_VIDEODRIVER": "offscreen"}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while not (out / "checkpoint.pt").exists():
+        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+        assert time.monotonic() < deadline, "no checkpoint within 120 s"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (out / "q.pt").exists(), "the run finished before it was killed"
+    at_kill = load_artifact(out / "checkpoint.pt")["frames"]
+    assert 10 <= at_kill < 60
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result["resumed_from"] == at_kill and result["frames"] == 60
+    rows = _rows(out / "metrics.csv")
+    assert [int(r["epoch"]) for r in rows] == list(range(6))
+    assert [int(r["frames"]) for r in rows] == [10, 20, 30, 40, 50, 60]
+    assert [float(r["policy_evaluation_fraction"]) for r in rows] == [1, 1, 0, 0, 0, 0]
+    assert load_network(out / "q.pt", head="q")[1]["extra"]["frames"] == 60
+
+
+def test_cli_help_and_config_errors(capsys, tmp_path):
+    with pytest.raises(SystemExit) as exit_:
+        main(["--help"])
+    assert exit_.value.code == 0 and "--policy-eval-frames" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="multiple of frames_per_batch"):
+        RLConfig(frames=25, frames_per_batch=10)
+    with pytest.raises(ValueError, match="arm must be one of"):
+        RLConfig(arm="nope")
+    with pytest.raises(ValueError, match="needs reward="):
+        rl(RLConfig(arm="il", **TINY), tmp_path, reward=PaperCNN(head="reward"))
