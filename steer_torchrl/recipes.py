@@ -371,7 +371,9 @@ def _rl(cfg, out, inputs, progress):
     allowed = {f.name for f in dataclasses.fields(RLConfig)} - {"arm", "env", "seed"}
     unknown = sorted(set(settings) - allowed)
     if unknown:
-        raise RecipeError(f"unknown key(s) {unknown} in rl; allowed: {sorted(allowed | {'arms', 'ablation_arm', 'p_reward_seconds'})}")
+        raise RecipeError(
+            f"unknown key(s) {unknown} in rl; allowed: {sorted(allowed | {'arms', 'ablation_arm', 'p_reward_seconds'})}"
+        )
     env = _env(cfg)
     results = {}
     plan = [(arm, arm, inputs["reward"]) for arm in arms]
@@ -384,7 +386,14 @@ def _rl(cfg, out, inputs, progress):
     # The paper's yardstick: P's own average reward under R ("-0.45" in the paper).
     p, _ = load_network(inputs["policy"], head="policy")
     r, _ = load_network(inputs["reward"], head="reward")
-    runs = drive_policy(make_policy_module(p), env, p_reward_seconds, [cfg.seed + 77], make_reward_module(r), progress)
+    runs = drive_policy(
+        make_policy_module(p),
+        env,
+        p_reward_seconds,
+        [cfg.seed + 77],
+        make_reward_module(r),
+        progress,
+    )
     results["policy_avg_reward"] = runs[0]["mean_reward"]
     _write_json(out / "arms.json", results)
     return results

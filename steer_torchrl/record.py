@@ -27,6 +27,7 @@ from steer_torchrl.data import Recorder, summarize
 from steer_torchrl.envs import EnvConfig, make_env
 from steer_torchrl.game import GameConfig
 from steer_torchrl.instructors import DriverConfig, RewardLabeller, SafetyDriver, ScriptedDriver
+from steer_torchrl.threads import torch_threads
 from steer_torchrl.transforms import CruiseControl
 
 __all__ = ["KINDS", "RecordConfig", "make_instructor", "record"]
@@ -145,7 +146,7 @@ def record(
     else:
         rec = Recorder(out, kind=kind, track=track, instructor=name, metadata=meta)
     t0 = time.perf_counter()
-    with rec, torch.no_grad():
+    with rec, torch.no_grad(), torch_threads(1):
         td = env.reset()
         episodes = 1
         rec.begin_episode()

@@ -146,6 +146,17 @@ def test_q_head_is_linear() -> None:
     torch.testing.assert_close(y, torch.tensor([[5.0, -7.0, 0.5]] * 2))
 
 
+def test_channels_last_gives_the_same_outputs() -> None:
+    torch.manual_seed(0)
+    a = PaperCNN(head="q").eval()
+    b = PaperCNN(head="q", channels_last=True).eval()
+    b.load_state_dict(a.state_dict())
+    assert b.features.conv2.weight.is_contiguous(memory_format=torch.channels_last)
+    x = obs(2)
+    with torch.no_grad():
+        torch.testing.assert_close(a(x), b(x), rtol=1e-4, atol=1e-5)
+
+
 def test_dropout_only_in_training() -> None:
     net = PaperCNN(head="q")
     x = obs(4)

@@ -60,6 +60,10 @@ class CNNConfig:
         out_features: units of the head; ``None`` takes the head's default (3 or 1).
         weight_init: ``"glorot"`` (Glorot-uniform weights, zero biases: the defaults of
             Lasagne, the library the paper used) or ``"torch"`` (PyTorch's defaults).
+        channels_last: store the conv weights channels-last (NHWC). Same results (to ~1e-6)
+            and, on the 2-core CPU of ``tools/bench_train.py``, a training step about 1.4x
+            faster, because oneDNN's convolutions with so few channels prefer NHWC; inputs
+            may stay NCHW (the first convolution converts them).
     """
 
     head: Head | str = Head.POLICY
@@ -73,6 +77,7 @@ class CNNConfig:
     dropout: float = 0.5
     out_features: int | None = None
     weight_init: str = "glorot"
+    channels_last: bool = False
 
     def __post_init__(self) -> None:
         self.head = Head(self.head)
@@ -168,6 +173,8 @@ class PaperCNN(nn.Module):
         self.head = nn.Linear(cfg.fc_units, cfg.num_outputs)
         if cfg.weight_init == "glorot":
             glorot_init_(self)
+        if cfg.channels_last:
+            self.features.to(memory_format=torch.channels_last)
 
     @property
     def head_type(self) -> Head:

@@ -15,6 +15,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from steer_torchrl.envs import EnvConfig, make_env
+from steer_torchrl.threads import torch_threads
 
 __all__ = ["drive_policy"]
 
@@ -58,7 +59,7 @@ def drive_policy(
         td = env.reset()
         off = crash = restarts = lane = 0
         rewards = []
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC), torch_threads(1):
             for _ in range(steps):
                 td = policy(td)
                 if reward is not None:

@@ -48,6 +48,7 @@ from steer_torchrl.models import (
 from steer_torchrl.stages.artifacts import load_network, save_network
 from steer_torchrl.stages.replay import FrameReplay
 from steer_torchrl.stages.training import _write_csv, seed_everything
+from steer_torchrl.threads import torch_threads
 from steer_torchrl.transforms import LearnedReward, SafetyArbiter
 from steer_torchrl.transforms.safety_arbiter import greedy_keys
 
@@ -303,12 +304,16 @@ def rl(
         >>> out = rl(cfg, "runs/rl", "policy.pt", "reward.pt", "safety.pt")  # doctest: +SKIP
         >>> out["avg_reward"], out["takeover_fraction"]  # doctest: +SKIP
     """
-    out_dir = Path(out_dir)
+    with torch_threads(cfg.threads):  # restored after: the caller's other work keeps its own
+        return _train_q(cfg, Path(out_dir), policy, reward, safety, progress)
+
+
+def _train_q(
+    cfg: RLConfig, out_dir: Path, policy, reward, safety, progress: bool
+) -> dict[str, Any]:
     out_dir.mkdir(parents=True, exist_ok=True)
     for stale in out_dir.glob(".checkpoint.pt.tmp*"):  # a checkpoint write a kill cut short
         stale.unlink()
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
     seed_everything(cfg.seed)
     r = _network(reward, "reward", "reward network")
     p = _network(policy, "policy", "policy network")
