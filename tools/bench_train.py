@@ -7,7 +7,7 @@ figure against the naive baseline of the same run. Medians over repeats: the mac
 shared and noisy, so the baseline is also re-measured at the end.
 
 Examples:
-    python tools/bench_train.py                       # ~2-3 minutes on 2 CPU cores
+    python tools/bench_train.py                       # ~2 minutes on 2 idle CPU cores
     python tools/bench_train.py --quick --no-compile  # a rough look in ~40 s
     python tools/bench_train.py --json bench.json     # also write the figures
 """
@@ -392,7 +392,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--repeats",
         type=int,
-        default=10,
+        default=8,
         help="timed rounds (one step per case, plus its baseline)",
     )
     parser.add_argument("--warmup", type=int, default=3, help="untimed steps per case")
@@ -461,11 +461,11 @@ def main(argv: list[str] | None = None) -> int:
     measure(todo, replay, args.repeats, args.warmup)
     others = neighbour_share(cpu0, time.perf_counter() - t0)
     base_ms = todo[0].result["median_ms"]
-    # Measured again after the cases: under a neighbour's load either figure can be low, and
-    # the bound is what the hardware can do, so the higher one is the rate.
+    # Measured again after the cases: under a neighbour's load any figure can be low, and the
+    # bound is what the hardware can do, so the highest one measured is the rate.
     rate_after = matmul_gflops(args.matmul_size, repeats=mm_repeats)
     print(f"matmul fp32 again, after the cases: {rate_after:.1f} GFLOP/s @ {threads} thr")
-    rate = max(gflops[threads], rate_after) * 1e9
+    rate = max(*gflops.values(), rate_after) * 1e9
     bound_ms = train_flops / rate * 1e3
     print(
         f"FLOP bound of a b32 step at {rate / 1e9:.0f} GFLOP/s: {bound_ms:.1f} ms; "
