@@ -16,10 +16,9 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 
 from steer_torchrl.data.frames import FrameDataset
-from steer_torchrl.data.splits import block_split
 from steer_torchrl.models import CNNConfig, PaperCNN, init_from
 from steer_torchrl.stages.artifacts import load_network, save_network
-from steer_torchrl.stages.training import TrainConfig, fit, seed_everything
+from steer_torchrl.stages.training import TrainConfig, fit, seed_everything, split
 
 __all__ = ["ImitationConfig", "imitation", "policy_loss", "subsample_blocks"]
 
@@ -87,13 +86,7 @@ def imitation(
     if encoder is not None:
         enc, _ = load_network(encoder, what="encoder")
         copied = init_from(model, enc, cfg.encoder_layers)
-    train_idx, val_idx = block_split(
-        data.meta["episode"],
-        cfg.train.val_fraction,
-        cfg.train.block_len,
-        gap=5,
-        seed=cfg.train.seed,
-    )
+    train_idx, val_idx = split(data, cfg.train)
     train_idx = subsample_blocks(train_idx, cfg.data_fraction, cfg.train.block_len, cfg.train.seed)
     result = fit(
         "imitation", model, data, train_idx, val_idx, policy_loss, cfg.train, out_dir, progress

@@ -16,11 +16,10 @@ import torch
 from tensordict import TensorDict
 
 from steer_torchrl.data.frames import FrameDataset
-from steer_torchrl.data.splits import block_split
 from steer_torchrl.models import CNNConfig, PaperCNN, init_from
 from steer_torchrl.stages.artifacts import load_network, save_network
 from steer_torchrl.stages.imitation import subsample_blocks
-from steer_torchrl.stages.training import TrainConfig, fit, seed_everything
+from steer_torchrl.stages.training import TrainConfig, fit, seed_everything, split
 
 __all__ = ["RewardConfig", "label_loss", "labelled_split", "reward_induction"]
 
@@ -53,13 +52,7 @@ def label_loss(model: torch.nn.Module, batch: TensorDict) -> tuple[torch.Tensor,
 
 def labelled_split(data: FrameDataset, cfg: RewardConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """Block split of the samples, keeping the labelled ones."""
-    train_idx, val_idx = block_split(
-        data.meta["episode"],
-        cfg.train.val_fraction,
-        cfg.train.block_len,
-        gap=5,
-        seed=cfg.train.seed,
-    )
+    train_idx, val_idx = split(data, cfg.train)
     train_idx = subsample_blocks(train_idx, cfg.data_fraction, cfg.train.block_len, cfg.train.seed)
     has = data.meta["has_label"]
     train_idx, val_idx = train_idx[has[train_idx]], val_idx[has[val_idx]]

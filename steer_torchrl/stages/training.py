@@ -29,7 +29,7 @@ from torch import nn
 from steer_torchrl.checkpoint import save_atomic
 from steer_torchrl.data.frames import FrameDataset
 
-__all__ = ["TrainConfig", "fit", "plot_curves", "seed_everything"]
+__all__ = ["TrainConfig", "fit", "plot_curves", "seed_everything", "split"]
 
 LossFn = Callable[[nn.Module, TensorDict], tuple[torch.Tensor, dict[str, float]]]
 
@@ -59,6 +59,13 @@ class TrainConfig:
     seed: int = 0
     select: str = "accuracy"
     threads: int = 0
+
+
+def split(data: FrameDataset, cfg: TrainConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """The stage's train / validation indices: whole blocks, 5-sample gaps (FramePair's reach)."""
+    from steer_torchrl.data.splits import block_split
+
+    return block_split(data.meta["episode"], cfg.val_fraction, cfg.block_len, gap=5, seed=cfg.seed)
 
 
 def seed_everything(seed: int) -> None:

@@ -14,10 +14,9 @@ import torch
 from tensordict import TensorDict
 
 from steer_torchrl.data.frames import FrameDataset
-from steer_torchrl.data.splits import block_split
 from steer_torchrl.models import CNNConfig, ConvAutoencoder
 from steer_torchrl.stages.artifacts import save_network
-from steer_torchrl.stages.training import TrainConfig, fit, seed_everything
+from steer_torchrl.stages.training import TrainConfig, fit, seed_everything, split
 
 __all__ = ["UnsupervisedConfig", "unsupervised"]
 
@@ -48,13 +47,7 @@ def unsupervised(
     out_dir = Path(out_dir)
     seed_everything(cfg.train.seed)
     model = ConvAutoencoder(cfg.cnn)
-    train_idx, val_idx = block_split(
-        data.meta["episode"],
-        cfg.train.val_fraction,
-        cfg.train.block_len,
-        gap=5,
-        seed=cfg.train.seed,
-    )
+    train_idx, val_idx = split(data, cfg.train)
     result = fit(
         "unsupervised",
         model,
