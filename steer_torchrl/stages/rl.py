@@ -387,7 +387,8 @@ def _train_q(
 
         bar = tqdm(total=cfg.frames, initial=frames, desc=f"rl {cfg.arm}", unit="frame")
     if frames < cfg.frames:
-        env = make_rl_env(cfg, r, s, p, threshold or 0.0)
+        # Only the safety arms get the module: a safety.pt given to the others is ignored.
+        env = make_rl_env(cfg, r, s if cfg.uses_safety else None, p, threshold or 0.0)
         env.set_seed(cfg.seed + frames)  # a resumed run drives on from a fresh episode
         evaluating = cfg.il_init and frames < cfg.policy_eval_frames
         set_policy_evaluation(q, driver, evaluating)
