@@ -1,4 +1,4 @@
-# Every stage on tiny budgets: the README's main job (about 10 minutes on 2 cores).
+# Every stage on tiny budgets: the README's main job (under 15 minutes on 2 cores).
 defaults:
   - run_schema
   - /env: county
@@ -13,14 +13,19 @@ description: every stage of the paper on tiny budgets, county track, scripted in
 stages: [record_demos, imitation, evaluate_policy, record_reward, reward_induction, record_safety, safety, rl]
 record:
   demos_frames: 3000
-  reward_frames: 2000
-  safety_frames: 2000
+  reward_frames: 1500
+  safety_frames: 1500
+stage:
+  imitation: {epochs: 3}
+  reward: {epochs: 3}
+  safety: {epochs: 3}
+  eval_seconds: 30
 rl:
   arms: [random, il, il_safety, random_safety]
-  frames: 600
-  epoch_frames: 300
+  frames: 400
+  epoch_frames: 200
   policy_eval_frames: 100
   learning_starts: 100
-  checkpoint_frames: 300
+  checkpoint_frames: 200
   target_update_interval: 50
   p_reward_seconds: 30
