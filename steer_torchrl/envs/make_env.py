@@ -36,6 +36,9 @@ class EnvConfig:
             SpeedIndicatorMask, FramePair): 6x144x192 floats in [0, 1].
         frame_gap: FramePair's gap in decisions (paper: 0.5 s = 5 decisions at 10 Hz).
         input_height, input_width: the network's input size (paper: 144 x 192).
+        extra_transforms: more transforms appended after these, each a Hydra-instantiable
+            mapping (``{"_target_": "my_pkg.MyTransform", ...kwargs}``): how a recipe adds
+            a transform through config alone.
     """
 
     game: GameConfig = field(default_factory=GameConfig)
@@ -47,6 +50,7 @@ class EnvConfig:
     frame_gap: int = 5
     input_height: int = 144
     input_width: int = 192
+    extra_transforms: list[dict[str, Any]] = field(default_factory=list)
 
     @classmethod
     def from_mapping(cls, cfg: Mapping[str, Any]) -> EnvConfig:
@@ -121,4 +125,20 @@ def make_env(cfg: EnvConfig | Mapping[str, Any] | None = None, **overrides: Any)
     if cfg.network_input:
         for t in network_input_transforms(cfg):
             env.append_transform(t)
+    for spec in cfg.extra_transforms:
+        env.append_transform(_instantiate(spec))
     return env
+
+
+def _instantiate(spec: Mapping[str, Any]):
+    """A transform from its Hydra spec; a wrong target is a one-line error."""
+    from hydra.errors import InstantiationException
+    from hydra.utils import instantiate
+
+    if "_target_" not in spec:
+        raise KeyError(f"env.extra_transforms entry {dict(spec)} needs a _target_ (a class path)")
+    try:
+        return instantiate(dict(spec))
+    except InstantiationException as err:
+        first = str(err).strip().splitlines()[0]
+        raise ValueError(f"cannot build transform {spec['_target_']!r}: {first}") from None
