@@ -138,6 +138,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_report(args: argparse.Namespace) -> int:
+    from steer_torchrl.report import write_report
+
+    path = write_report(args.run_dir, video_steps=args.video_steps)
+    print(f"report: {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="steer-torchrl",
@@ -157,6 +165,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--from", dest="from_stage", default=None, help="rerun from this stage on")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_run)
+    p = sub.add_parser(
+        "report",
+        help="write RUN_DIR/report/report.md: the paper's Table 1, curves, frames and a video",
+    )
+    p.add_argument("run_dir", help="a run directory (e.g. runs/quickstart)")
+    p.add_argument("--video-steps", type=int, default=300, help="decisions in the agent's video")
+    p.set_defaults(func=_cmd_report)
     p = sub.add_parser("list", help="list the recipes and what they do")
     p.set_defaults(func=_cmd_list)
     p = sub.add_parser("show", help="print a recipe's resolved config and stage graph")

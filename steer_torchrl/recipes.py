@@ -29,7 +29,7 @@ import os
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -112,6 +112,37 @@ class LoggerSchema:
 
 
 @dataclasses.dataclass
+class RLSchema:
+    """Stage 5 per arm: :class:`~steer_torchrl.stages.rl.RLConfig`'s fields (the paper's
+    defaults), plus which arms to run, the arm repeated with the 20%-label reward, and how
+    long P drives to measure its own average reward."""
+
+    arms: list[str] = dataclasses.field(
+        default_factory=lambda: ["random", "il", "il_safety", "random_safety"]
+    )
+    ablation_arm: Optional[str] = None  # noqa: UP045 (OmegaConf needs typing.Optional)
+    p_reward_seconds: float = 60.0
+    frames: int = 3_500_000
+    epoch_frames: int = 15_000
+    gamma: float = 0.9
+    epsilon: float = 0.05
+    memory_frames: int = 5000
+    target_update_interval: int = 1000
+    batch_size: int = 32
+    lr: float = 1e-4
+    utd: float = 0.25
+    learning_starts: int = 500
+    policy_eval_frames: int = 5000
+    frames_per_batch: int = 50
+    checkpoint_frames: int = 5000
+    safety_threshold: Optional[float] = None  # noqa: UP045
+    safety_hold: int = 0
+    q_dropout: float = 0.0
+    init_bound: float = 1e-3
+    threads: int = 1
+
+
+@dataclasses.dataclass
 class RunSchema:
     """A recipe, resolved: the stage graph and every setting it uses."""
 
@@ -127,7 +158,7 @@ class RunSchema:
     instructor: InstructorSchema = dataclasses.field(default_factory=InstructorSchema)
     collector: CollectorSchema = dataclasses.field(default_factory=CollectorSchema)
     logger: LoggerSchema = dataclasses.field(default_factory=LoggerSchema)
-    rl: dict[str, Any] = dataclasses.field(default_factory=dict)  # checked by the RL stage's config
+    rl: RLSchema = dataclasses.field(default_factory=RLSchema)
 
 
 def list_recipes() -> dict[str, str]:
@@ -201,8 +232,8 @@ def load_recipe(name: str, overrides: Sequence[str] = ()) -> DictConfig:
 
 
 def _unknown_keys(given: Any, schema: Any, prefix: str = "") -> list[str]:
-    """Keys of ``given`` absent from ``schema`` (``rl`` is free-form: its stage checks it)."""
-    if not isinstance(given, dict) or not isinstance(schema, dict) or prefix == "rl.":
+    """Keys of ``given`` absent from ``schema``."""
+    if not isinstance(given, dict) or not isinstance(schema, dict):
         return []
     out = []
     for key, value in given.items():

@@ -86,3 +86,15 @@ def test_rerun_is_cached_and_from_reruns_downstream(tmp_path):
 def test_missing_upstream_stage_is_named(tmp_path):
     with pytest.raises(RecipeError, match="add stage 'imitation'"):
         run_recipe("quickstart", [f"run_dir={tmp_path}", "stages=[record_reward]"], progress=False)
+
+
+def test_rl_schema_mirrors_the_rl_stage_config():
+    import dataclasses
+
+    from steer_torchrl.recipes import RLSchema
+    from steer_torchrl.stages.rl import RLConfig
+
+    stage = {f.name: f.default for f in dataclasses.fields(RLConfig)}
+    schema = {f.name: f.default for f in dataclasses.fields(RLSchema)}
+    for name in set(stage) - {"arm", "env", "seed"}:
+        assert schema[name] == stage[name], name

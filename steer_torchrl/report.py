@@ -1,0 +1,228 @@
+"""``steer-torchrl report RUN_DIR``: the paper's tables and figures from a finished run.
+
+Writes ``RUN_DIR/report/report.md`` with PNG figures: Table 1 (accidents per epoch over
+training periods, the paper's 0-3 / 3-12 / 12-39 / 39-120 of 120 epochs scaled to the run's
+budget), average reward and average action value per epoch for each arm with P's reward as a
+line, the takeover fraction, random initialisation with and without safety, the reward-quality
+ablation (when the run has it), sample frames with R's and S's values in the lower-right corner,
+and an MP4 of the trained agent with those overlays.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+__all__ = ["PAPER_PERIODS", "periods", "write_report"]
+
+#: The paper's Table 1 periods, in epochs of its 120.
+PAPER_PERIODS = ((0, 3), (3, 12), (12, 39), (39, 120))
+ARM_NAMES = {
+    "random": "Random",
+    "il": "IL",
+    "il_safety": "IL + Safety",
+    "random_safety": "Random + Safety",
+}
+
+
+def _rows(path: Path) -> list[dict[str, float]]:
+    with open(path) as f:
+        return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def periods(n_epochs: int) -> list[tuple[int, int]]:
+    """The paper's four periods scaled to ``n_epochs`` (empty ones merged away)."""
+    cuts = sorted(
+        {0, n_epochs, *(max(1, round(b / 120 * n_epochs)) for _, b in PAPER_PERIODS[:-1])}
+    )
+    cuts = [c for c in cuts if c <= n_epochs]
+    return [(a, b) for a, b in zip(cuts, cuts[1:]) if b > a]
+
+
+def _plot(
+    arms: dict[str, list[dict]], key: str, path: Path, title: str, hline: float | None = None
+) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    for name, rows in arms.items():
+        ax.plot(
+            [r["epoch"] for r in rows],
+            [r[key] for r in rows],
+            marker=".",
+            label=ARM_NAMES.get(name, name),
+        )
+    if hline is not None:
+        ax.axhline(hline, color="k", ls=":", label=f"P ({hline:+.2f})")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel(key.replace("_", " "))
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _overlay(frame: np.ndarray, r: float, s: float | None) -> np.ndarray:
+    """R's (and S's) value in the lower-right corner, as in the paper's figures."""
+    out = np.ascontiguousarray(frame).copy()
+    h, w = out.shape[:2]
+    text = f"R {r:+.2f}" + ("" if s is None else f"  S {s:+.2f}")
+    scale = w / 640
+    (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    x, y = w - tw - 8, h - 8
+    cv2.rectangle(out, (x - 4, y - th - 6), (w - 4, h - 4), (0, 0, 0), -1)
+    cv2.putText(out, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def _drive_agent(run_dir: Path, arm: str, steps: int, out_dir: Path) -> dict[str, Any]:
+    """Drive the trained Q of ``arm`` (greedy, with its safety module); frames with R and S."""
+    from steer_torchrl.data.video import Mp4Writer
+    from steer_torchrl.envs import EnvConfig, make_env
+    from steer_torchrl.models import make_qvalue_module
+    from steer_torchrl.stages.artifacts import load_network
+    from steer_torchrl.threads import torch_threads
+    from steer_torchrl.transforms import LearnedReward, SafetyArbiter
+
+    q, _ = load_network(run_dir / "rl" / arm / "q.pt", head="q")
+    r, _ = load_network(run_dir / "reward_induction" / "reward.pt", head="reward")
+    s, art = load_network(run_dir / "safety" / "safety.pt", head="safety")
+    p, _ = load_network(run_dir / "imitation" / "policy.pt", head="policy")
+    env = make_env(EnvConfig(network_input=True))
+    env.append_transform(LearnedReward(r))
+    if arm.endswith("safety"):
+        env.append_transform(SafetyArbiter(s, p, art["extra"]["threshold"]))
+    actor = make_qvalue_module(q)
+    env.set_seed(4242)
+    td = env.reset()
+    samples = []
+    with torch.no_grad(), torch_threads(1), Mp4Writer(out_dir / f"agent_{arm}.mp4") as video:
+        for t in range(steps):
+            td = actor(td)
+            score = float(s(td["observation"].unsqueeze(0)).squeeze())
+            td, nxt = env.step_and_maybe_reset(td)
+            frame = _overlay(td["pixels"].numpy(), float(td["next", "reward"]), score)
+            video.write(frame)
+            if t % max(1, steps // 6) == 0 and len(samples) < 6:
+                samples.append(frame)
+            td = nxt
+    grid = np.concatenate(
+        [np.concatenate(samples[i : i + 3], axis=1) for i in range(0, len(samples) - 2, 3)]
+    )
+    cv2.imwrite(str(out_dir / "sample_frames.png"), grid[..., ::-1])
+    return {"video": f"agent_{arm}.mp4", "frames": "sample_frames.png", "steps": steps}
+
+
+def write_report(run_dir: str | Path, video_steps: int = 300) -> Path:
+    """Write ``run_dir/report/report.md`` and its figures; returns the report's path."""
+    run_dir = Path(run_dir)
+    if not (run_dir / "config.yaml").exists():
+        raise FileNotFoundError(
+            f"{run_dir}: not a run directory (no config.yaml); run a recipe first"
+        )
+    out = run_dir / "report"
+    out.mkdir(exist_ok=True)
+    lines = [f"# Report: {run_dir.name}", ""]
+    stages = {}
+    for info in sorted(run_dir.glob("*/stage.json")):
+        d = json.loads(info.read_text())
+        stages[d["stage"]] = d
+    lines += ["## Supervised stages", "", "| stage | seconds | key figures |", "|---|---:|---|"]
+    keys = ("accuracy", "runs_without_accident", "accidents", "samples", "labels", "test_accuracy",
+            "test_accuracy_ci95_low", "test_unsafe_precision", "test_unsafe_recall", "threshold")  # fmt: skip
+    for name, d in stages.items():
+        m = d.get("metrics", {})
+        if name == "rl":
+            continue
+        figs = ", ".join(f"{k}={_fmt(m[k])}" for k in keys if k in m)
+        lines.append(f"| {name} | {d.get('seconds', '')} | {figs} |")
+    for name in ("imitation", "reward_induction", "safety"):
+        if (run_dir / name / "learning_curve.png").exists():
+            img = out / f"{name}_learning_curve.png"
+            img.write_bytes((run_dir / name / "learning_curve.png").read_bytes())
+            lines += ["", f"![{name} learning curve]({img.name})"]
+    arm_dirs = sorted(p.parent for p in (run_dir / "rl").glob("*/metrics.csv"))
+    if arm_dirs:
+        arms = {d.name: _rows(d / "metrics.csv") for d in arm_dirs}
+        p_reward = json.loads((run_dir / "rl" / "arms.json").read_text()).get("policy_avg_reward")
+        n = min(len(r) for r in arms.values())
+        lines += ["", "## Table 1: accidents per epoch", "",
+                  "Averaged number of accidents per epoch, over the paper's periods scaled to this run's "
+                  f"{n} epochs.", ""]  # fmt: skip
+        per = periods(n)
+        lines.append("| arm | " + " | ".join(f"epochs {a}-{b}" for a, b in per) + " |")
+        lines.append("|---|" + "---:|" * len(per))
+        for name, rows in arms.items():
+            cells = [np.mean([r["accidents"] for r in rows[a:b]]) for a, b in per]
+            lines.append(
+                f"| {ARM_NAMES.get(name, name)} | " + " | ".join(f"{c:.1f}" for c in cells) + " |"
+            )
+        main = {k: v for k, v in arms.items() if k in ("random", "il", "il_safety")}
+        _plot(main, "avg_reward", out / "avg_reward.png", "Average reward (R)", p_reward)
+        _plot(
+            main, "avg_action_value", out / "avg_action_value.png", "Average action value (max Q)"
+        )
+        safe = {k: v for k, v in arms.items() if k.endswith("safety")}
+        _plot(
+            safe,
+            "takeover_fraction",
+            out / "takeover_fraction.png",
+            "Safety takeovers per decision",
+        )
+        rand = {k: v for k, v in arms.items() if k.startswith("random")}
+        _plot(
+            rand,
+            "avg_reward",
+            out / "random_with_without_safety.png",
+            "Random init, with and without safety",
+        )
+        lines += ["", f"P's own average reward: {_fmt(p_reward)} (paper: -0.45).", "",
+                  "![average reward](avg_reward.png) ![average action value](avg_action_value.png)", "",
+                  "![takeover fraction](takeover_fraction.png) ![random init with/without safety](random_with_without_safety.png)"]  # fmt: skip
+        ablations = {k: v for k, v in arms.items() if k.endswith("_reward_ablation")}
+        if ablations:
+            base = {
+                k.removesuffix("_reward_ablation"): arms[k.removesuffix("_reward_ablation")]
+                for k in ablations
+            }
+            _plot(
+                {**base, **ablations},
+                "avg_reward",
+                out / "reward_ablation.png",
+                "Reward quality: full vs 20% labels",
+            )
+            lines += ["", "![reward ablation](reward_ablation.png)"]
+        else:
+            lines += [
+                "",
+                "Reward-quality ablation: not in this run (add stage `reward_ablation` and `rl.ablation_arm`).",
+            ]
+        arm = "il_safety" if "il_safety" in arms else next(iter(arms))
+        drive = _drive_agent(run_dir, arm, video_steps, out)
+        lines += ["", f"## The trained agent ({ARM_NAMES.get(arm, arm)})", "",
+                  "R's and S's values are in the lower-right corner of each frame, as in the paper's figures.", "",
+                  f"![sample frames]({drive['frames']})", "", f"Video: [{drive['video']}]({drive['video']})"]  # fmt: skip
+    else:
+        lines += ["", "No RL stage in this run: Table 1 and the RL figures need stage `rl`."]
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.3f}"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k}: {_fmt(x)}" for k, x in v.items()) + "}"
+    return str(v)

@@ -1,0 +1,61 @@
+"""``steer-torchrl report``: the paper's Table 1, curves, frames and a video from a real (tiny) run."""
+
+import cv2
+
+from steer_torchrl.cli import main
+from steer_torchrl.recipes import run_recipe
+from steer_torchrl.report import periods
+
+TINY = [
+    "record.demos_frames=160",
+    "record.reward_frames=120",
+    "record.safety_frames=120",
+    "stage.imitation.epochs=1",
+    "stage.reward.epochs=1",
+    "stage.safety.epochs=1",
+    "stage.imitation.block_len=30",
+    "stage.reward.block_len=30",
+    "stage.safety.block_len=30",
+    "stage.eval_seconds=2",
+    "stage.eval_runs=1",
+    "rl.arms=[random,il_safety]",
+    "rl.frames=40",
+    "rl.epoch_frames=20",
+    "rl.frames_per_batch=10",
+    "rl.checkpoint_frames=20",
+    "rl.policy_eval_frames=10",
+    "rl.learning_starts=10",
+    "rl.batch_size=4",
+    "rl.target_update_interval=5",
+    "rl.p_reward_seconds=2",
+]
+
+
+def test_periods_scale_the_papers_table():
+    assert periods(120) == [(0, 3), (3, 12), (12, 39), (39, 120)]
+    assert periods(2) == [(0, 1), (1, 2)]
+    assert periods(1) == [(0, 1)]
+
+
+def test_report_from_a_tiny_quickstart(tmp_path, capsys):
+    run_recipe("quickstart", [*TINY, f"run_dir={tmp_path}"], progress=False, log=lambda *_: None)
+    assert main(["report", str(tmp_path), "--video-steps", "12"]) == 0
+    report = (tmp_path / "report" / "report.md").read_text()
+    assert "## Table 1: accidents per epoch" in report
+    assert "| Random |" in report and "| IL + Safety |" in report
+    assert "P's own average reward" in report
+    for png in (
+        "avg_reward.png",
+        "avg_action_value.png",
+        "takeover_fraction.png",
+        "sample_frames.png",
+    ):
+        assert (tmp_path / "report" / png).stat().st_size > 1000, png
+    video = cv2.VideoCapture(str(tmp_path / "report" / "agent_il_safety.mp4"))
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 12
+
+
+def test_report_of_a_non_run_is_a_one_line_error(tmp_path, capsys):
+    assert main(["report", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a run directory" in err[0]
