@@ -111,35 +111,35 @@ class LoggerSchema:
     kind: str = "csv"
 
 
-@dataclasses.dataclass
-class RLSchema:
-    """Stage 5 per arm: :class:`~steer_torchrl.stages.rl.RLConfig`'s fields (the paper's
-    defaults), plus which arms to run, the arm repeated with the 20%-label reward, and how
-    long P drives to measure its own average reward."""
+def _rl_schema() -> type:
+    """Stage 5 in a recipe: :class:`~steer_torchrl.stages.rl.RLConfig`'s fields and defaults
+    (the arm, env and seed come from the recipe), plus which arms to run, the arm repeated
+    with the 20%-label reward, and how long P drives to measure its own average reward.
 
-    arms: list[str] = dataclasses.field(
-        default_factory=lambda: ["random", "il", "il_safety", "random_safety"]
-    )
-    ablation_arm: Optional[str] = None  # noqa: UP045 (OmegaConf needs typing.Optional)
-    p_reward_seconds: float = 60.0
-    frames: int = 3_500_000
-    epoch_frames: int = 15_000
-    gamma: float = 0.9
-    epsilon: float = 0.05
-    memory_frames: int = 5000
-    target_update_interval: int = 1000
-    batch_size: int = 32
-    lr: float = 1e-4
-    utd: float = 0.25
-    learning_starts: int = 500
-    policy_eval_frames: int = 5000
-    frames_per_batch: int = 50
-    checkpoint_frames: int = 5000
-    safety_threshold: Optional[float] = None  # noqa: UP045
-    safety_hold: int = 0
-    q_dropout: float = 0.0
-    init_bound: float = 1e-3
-    threads: int = 1
+    Built from ``RLConfig`` so the two cannot drift; OmegaConf needs real types, not the
+    string annotations of a ``from __future__ import annotations`` module.
+    """
+    from steer_torchrl.stages.rl import RLConfig
+
+    types = {"int": int, "float": float, "str": str, "bool": bool, "float | None": Optional[float]}  # noqa: UP045
+    fields: list[tuple[str, Any, Any]] = [
+        (
+            "arms",
+            list[str],
+            dataclasses.field(
+                default_factory=lambda: ["random", "il", "il_safety", "random_safety"]
+            ),
+        ),
+        ("ablation_arm", Optional[str], dataclasses.field(default=None)),  # noqa: UP045
+        ("p_reward_seconds", float, dataclasses.field(default=60.0)),
+    ]
+    for f in dataclasses.fields(RLConfig):
+        if f.name not in ("arm", "env", "seed"):
+            fields.append((f.name, types[str(f.type)], dataclasses.field(default=f.default)))
+    return dataclasses.make_dataclass("RLSchema", fields)
+
+
+RLSchema = _rl_schema()
 
 
 @dataclasses.dataclass
