@@ -1,6 +1,7 @@
 """Recording real sessions: round trip, train/serve parity, the record/inspect CLI."""
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -109,6 +110,7 @@ def test_bad_files_get_one_line_errors_and_exit_2(safety_session, tmp_path):
 
 def test_record_cli_killed_mid_recording_leaves_a_readable_file(tmp_path):
     out = tmp_path / "killed.mcap"
+    log = open(tmp_path / "progress.log", "w")  # noqa: SIM115 (the child writes into it)
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -122,17 +124,21 @@ def test_record_cli_killed_mid_recording_leaves_a_readable_file(tmp_path):
             str(out),
         ],
         stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+        stderr=log,
     )
     deadline = time.time() + 120
     while time.time() < deadline and (not out.exists() or out.stat().st_size < 1_000_000):
         time.sleep(0.2)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    assert out.stat().st_size >= 1_000_000
+    log.close()
+    # The progress bar's last figure is a lower bound of the samples added before the kill.
+    counts = re.findall(r"(\d+)/100000", (tmp_path / "progress.log").read_text())
+    added = int(counts[-1]) if counts else 0
+    assert added >= 50
     with pytest.warns(UserWarning, match="truncated"):
         td = read_recordings(out)
-    assert td.shape[0] >= 80  # ~5 KB a sample: all but the unflushed tail
+    assert td.shape[0] >= added - 10  # at most the last second (10 samples) lost
     info = summarize(out)
     assert info["truncated"] and info["samples"] == td.shape[0]
     assert td["pixels"].float().std() > 10  # real frames, not zeros
