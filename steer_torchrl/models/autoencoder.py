@@ -14,7 +14,6 @@ reconstruction in [0, 1], the range of the observation.
 from __future__ import annotations
 
 from collections import OrderedDict
-from dataclasses import replace
 
 import torch
 import torch.nn.functional as F
@@ -57,11 +56,7 @@ class ConvAutoencoder(nn.Module):
 
     def __init__(self, cfg: CNNConfig | None = None, **overrides: object) -> None:
         super().__init__()
-        if cfg is None:
-            cfg = CNNConfig(**overrides)  # type: ignore[arg-type]
-        elif overrides:
-            cfg = replace(cfg, **overrides)  # type: ignore[arg-type]
-        self.cfg = cfg
+        self.cfg = cfg = CNNConfig.resolve(cfg, **overrides)
         self.features = make_features(cfg)
         channels = (cfg.in_channels, *cfg.conv_channels)
         layers: OrderedDict[str, nn.Module] = OrderedDict()

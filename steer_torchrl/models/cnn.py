@@ -87,6 +87,13 @@ class CNNConfig:
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
 
+    @classmethod
+    def resolve(cls, cfg: CNNConfig | None = None, **overrides: object) -> CNNConfig:
+        """``cfg`` with ``overrides`` applied (the paper's defaults when ``cfg`` is None)."""
+        if cfg is None:
+            return cls(**overrides)  # type: ignore[arg-type]
+        return replace(cfg, **overrides) if overrides else cfg  # type: ignore[arg-type]
+
     @property
     def num_outputs(self) -> int:
         """Units of the head (``out_features`` or the head's default)."""
@@ -160,11 +167,7 @@ class PaperCNN(nn.Module):
 
     def __init__(self, cfg: CNNConfig | None = None, **overrides: object) -> None:
         super().__init__()
-        if cfg is None:
-            cfg = CNNConfig(**overrides)  # type: ignore[arg-type]
-        elif overrides:
-            cfg = replace(cfg, **overrides)  # type: ignore[arg-type]
-        self.cfg = cfg
+        self.cfg = cfg = CNNConfig.resolve(cfg, **overrides)
         self.features = make_features(cfg)
         c, h, w = conv_output_shape(cfg)
         self.flat_features = c * h * w
