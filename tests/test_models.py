@@ -395,3 +395,41 @@ def test_autoencoder_learns() -> None:
         opt.step()
         losses.append(loss.item())
     assert losses[-1] < 0.7 * losses[0]  # about 0.47x with seed 0
+
+
+def test_fast_pool_equals_torch_pool_and_training_keeps_torch_gradients():
+    from steer_torchrl.models.pool import MaxPool2x2
+
+    x = torch.randn(3, 6, 141, 189)
+    with torch.no_grad():  # the index-free path
+        assert torch.equal(MaxPool2x2()(x), torch.nn.functional.max_pool2d(x, 2))
+    xg = x.clone().requires_grad_(True)
+    xr = x.clone().requires_grad_(True)
+    g = torch.randn(3, 6, 70, 94)
+    assert torch.equal(
+        torch.autograd.grad(MaxPool2x2()(xg), xg, g)[0],
+        torch.autograd.grad(torch.nn.functional.max_pool2d(xr, 2), xr, g)[0],
+    )
+    assert isinstance(PaperCNN().features.pool1, torch.nn.MaxPool2d)
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_fused_networks_equal_each_network_alone(channels_last):
+    from steer_torchrl.models import FusedCNNs
+
+    torch.manual_seed(0)
+    nets = [
+        PaperCNN(head=h, channels_last=channels_last).eval() for h in ("safety", "q", "policy")
+    ]
+    for shape in ((6, 144, 192), (1, 6, 144, 192), (2, 3, 6, 144, 192)):
+        x = torch.rand(shape)
+        with torch.no_grad():
+            outs = FusedCNNs(nets)(x)
+            for net, out in zip(nets, outs):
+                assert torch.allclose(out, net(x), atol=1e-6), (net.head_type, shape)
+    # Held by reference: a learning network's new weights are used at once.
+    with torch.no_grad():
+        nets[1].features.conv1.weight.add_(1.0)
+        assert torch.allclose(FusedCNNs(nets)(x)[1], nets[1](x), atol=1e-5)
+    with pytest.raises(ValueError, match="first layer"):
+        FusedCNNs([nets[0], PaperCNN(head="q", kernel_size=3)])

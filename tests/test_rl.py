@@ -94,7 +94,7 @@ def test_il_initialisation_is_wired_into_the_stage(nets, tmp_path):
 def test_policy_evaluation_gives_gradients_to_the_last_two_fc_layers_only():
     q, p = PaperCNN(head="q", dropout=0.0), PaperCNN(head="policy")
     actor, loss_fn, _, _ = make_learner(RLConfig(), q)
-    driver = Driver(actor, 0.05, p)
+    driver = Driver(q, 0.05, p)
     set_policy_evaluation(q, driver, True)
     obs = torch.rand(4, 6, 144, 192)
     batch = TensorDict(
@@ -181,3 +181,38 @@ def test_arms_without_safety_ignore_a_given_safety_module(nets, tmp_path):
         progress=False,
     )
     assert res["takeover_fraction"] == 0.0
+
+
+def test_driver_safety_module_decides_as_the_arbiter_and_presses_p_s_key():
+    # The driver's in-policy safety module must take the SafetyArbiter's decisions (threshold,
+    # hold, reset) on the same states, and press P's greedy key where it takes over.
+    from steer_torchrl.transforms import SafetyArbiter
+    from steer_torchrl.transforms.safety_arbiter import greedy_keys
+
+    torch.manual_seed(1)
+    q, s, p = PaperCNN(head="q", dropout=0.0), PaperCNN(head="safety"), PaperCNN(head="policy")
+    obs = torch.rand(12, 6, 144, 192)
+    is_init = torch.zeros(12, dtype=torch.bool)
+    is_init[[0, 7]] = True
+    with torch.no_grad():
+        threshold = float(s.eval()(obs).median())
+    driver = Driver(q, 0.0, p, s, threshold, hold=2)
+    arbiter = SafetyArbiter(s, p, threshold, hold=2)
+    got, want = [], []
+    for t in range(12):
+        td = driver(TensorDict(observation=obs[t], is_init=is_init[t : t + 1]))
+        got.append(bool(td["safety", "takeover"]))
+        ref = TensorDict(observation=obs[t])
+        if is_init[t]:
+            ref = arbiter._reset(None, ref)
+        else:
+            ref = arbiter._call(ref)
+        want.append(bool(ref["safety", "takeover"]))
+        assert torch.allclose(td["safety", "score"], ref["safety", "score"], atol=1e-6)
+        key = greedy_keys(p, obs[t], torch.long) if got[-1] else None
+        if key is None:
+            with torch.no_grad():
+                assert td["action"].argmax() == q(obs[t]).argmax()  # epsilon 0: Q's greedy key
+        else:
+            assert torch.equal(td["action"], key)
+    assert got == want and 0 < sum(got) < 12

@@ -81,3 +81,32 @@ def test_frame_pair_offline_matches_online_across_a_reset():
     out = FramePair(gap=5)(TensorDict(observation=frames, is_init=is_init, batch_size=[12]))
     assert out["observation"][:, 0, 0, 0].tolist() == list(range(12))
     assert out["observation"][:, 3, 0, 0].tolist() == [0, 0, 0, 0, 0, 0, 1, 2, 8, 8, 8, 8]
+
+
+def test_frame_pair_online_ring_matches_offline_with_a_partial_reset():
+    # Two envs stepping together; env 1 alone is reset at t = 8. The circular ring must give
+    # each env the frame 5 steps earlier in its own episode, as FramePair.forward does.
+    fp, gap, T = FramePair(gap=5), 5, 20
+    frames = torch.arange(2 * T, dtype=torch.float32).view(T, 2, 1, 1, 1).expand(T, 2, 3, 2, 2)
+    is_init = torch.zeros(T, 2, dtype=torch.bool)
+    is_init[0] = True
+    is_init[8, 1] = True
+    online = [fp._reset(None, TensorDict(observation=frames[0].clone(), batch_size=[2]))]
+    for t in range(1, T):
+        td = TensorDict(observation=frames[t].clone(), batch_size=[2])
+        if not is_init[t].any():
+            online.append(fp._call(td))
+            continue
+        # As TorchRL does it: every env steps (env 1 to a terminal frame, -1), then env 1
+        # alone is reset and env 0's observation is passed through unchanged.
+        terminal = td.clone()
+        terminal["observation"][1] = -1.0
+        stepped = fp._call(terminal)["observation"]
+        out = fp._reset(TensorDict(_reset=is_init[t], batch_size=[2]), td)
+        assert torch.equal(out["observation"][0], stepped[0])
+        online.append(out)
+    online = torch.stack([o["observation"] for o in online])
+    for env in range(2):
+        td = TensorDict(observation=frames[:, env], is_init=is_init[:, env], batch_size=[T])
+        offline = FramePair(gap=gap)(td)["observation"]
+        assert torch.equal(online[:, env], offline), env

@@ -10,6 +10,7 @@ Examples:
 
 from steer_torchrl.models.autoencoder import ConvAutoencoder
 from steer_torchrl.models.cnn import CNNConfig, Head, PaperCNN, conv_output_shape
+from steer_torchrl.models.fused import FusedCNNs
 from steer_torchrl.models.init import (
     POLICY_EVALUATION_LAYERS,
     TRUNK_LAYERS,
@@ -35,6 +36,7 @@ __all__ = [
     "TRUNK_LAYERS",
     "CNNConfig",
     "ConvAutoencoder",
+    "FusedCNNs",
     "Head",
     "PaperCNN",
     "action_spec",

@@ -20,6 +20,8 @@ from dataclasses import dataclass, field, replace
 import torch
 from torch import nn
 
+from steer_torchrl.models.pool import MaxPool2x2
+
 __all__ = ["CNNConfig", "Head", "PaperCNN", "conv_output_shape"]
 
 
@@ -128,7 +130,9 @@ def make_features(cfg: CNNConfig) -> nn.Sequential:
     for i, c_out in enumerate(cfg.conv_channels, start=1):
         layers[f"conv{i}"] = nn.Conv2d(c_in, c_out, cfg.kernel_size)
         layers[f"relu{i}"] = nn.ReLU()
-        layers[f"pool{i}"] = nn.MaxPool2d(cfg.pool_size)
+        # 2x2 pools (the paper's) take the fast inference path of MaxPool2x2 (see pool.py).
+        pool = MaxPool2x2() if cfg.pool_size == 2 else nn.MaxPool2d(cfg.pool_size)
+        layers[f"pool{i}"] = pool
         c_in = c_out
     return nn.Sequential(layers)
 

@@ -39,6 +39,7 @@ from steer_torchrl.checkpoint import save_atomic
 from steer_torchrl.envs import EnvConfig, make_env
 from steer_torchrl.models import (
     POLICY_EVALUATION_LAYERS,
+    FusedCNNs,
     PaperCNN,
     action_spec,
     freeze_all_but,
@@ -50,7 +51,13 @@ from steer_torchrl.stages.replay import FrameReplay
 from steer_torchrl.stages.training import _write_csv, seed_everything
 from steer_torchrl.threads import torch_threads
 from steer_torchrl.transforms import LearnedReward, SafetyArbiter
-from steer_torchrl.transforms.safety_arbiter import greedy_keys
+from steer_torchrl.transforms.learned_reward import run_frozen
+from steer_torchrl.transforms.safety_arbiter import (
+    SCORE_KEY,
+    TAKEOVER_KEY,
+    greedy_keys,
+    takeover_rule,
+)
 
 __all__ = [
     "ARMS",
@@ -137,22 +144,103 @@ class RLConfig:
 
 
 class Driver(TensorDictModuleBase):
-    """Who presses the keys: epsilon-greedy Q, or greedy P while ``p_drives`` (policy evaluation).
+    """Who presses the keys, one TorchRL policy call per decision.
 
-    Q runs in both cases, so every decision records ``action_value`` (the action-value curve).
+    * epsilon-greedy Q, or greedy P while ``p_drives`` (policy evaluation);
+    * with ``safety_net`` (the safety arms), the safety module: where ``S(s) < threshold``
+      (and for ``hold`` decisions after S recovers) P's greedy key replaces the agent's.
+
+    Q runs in every case, so every decision records ``action_value`` (the action-value curve).
+    The safety decision is :class:`~steer_torchrl.transforms.SafetyArbiter`'s
+    (:func:`~steer_torchrl.transforms.safety_arbiter.takeover_rule`), taken here in the policy
+    instead of in the env so that S and Q share one pass over the observation
+    (:class:`~steer_torchrl.models.FusedCNNs`: conv1 once) and the key pressed is simply the
+    policy's ``action``. It writes ``("safety", "score")`` and ``("safety", "takeover")`` as
+    the arbiter does; the hold counters restart where ``is_init`` is set.
     """
 
-    def __init__(self, q_actor: nn.Module, epsilon: float, p_net: nn.Module | None = None):
+    def __init__(
+        self,
+        q: PaperCNN,
+        epsilon: float,
+        p_net: nn.Module | None = None,
+        safety_net: PaperCNN | None = None,
+        threshold: float = 0.0,
+        hold: int = 0,
+    ):
         super().__init__()
-        self.in_keys, self.out_keys = ["observation"], ["action", "action_value"]
-        self.q_actor, self.p_net, self.p_drives = q_actor, p_net, False
+        self.in_keys = ["observation", "is_init"]
+        self.out_keys = ["action", "action_value"]
+        if safety_net is not None:
+            if p_net is None:
+                raise ValueError("the safety module needs the safe policy P (p_net=)")
+            self.out_keys += [SCORE_KEY, TAKEOVER_KEY]
+        self.q, self.p_net, self.safety_net, self.p_drives = q, p_net, safety_net, False
+        # One pass over the observation for Q and the network it is paired with: S in the
+        # safety arms, else P (FusedCNNs.first: conv1 once; oneDNN's convolution costs the
+        # same up to 16 output channels, so pairs, not triples). The partner's remaining
+        # layers run only when needed (FusedCNNs.tail); P in a safety arm runs on its own,
+        # only on the states it takes over.
+        partner = safety_net if safety_net is not None else p_net
+        pair = [q] + ([partner] if partner is not None else [])
+        self.fused = FusedCNNs(pair) if all(isinstance(n, PaperCNN) for n in pair) else None
+        self.threshold, self.hold = float(threshold), int(hold)
         self.explore = EGreedyModule(action_spec(), eps_init=epsilon, eps_end=epsilon)
+        self.register_buffer("_hold_left", torch.zeros((), dtype=torch.long))
+        self.train()
 
+    def train(self, mode: bool = True) -> Driver:
+        super().train(mode)
+        for judge in (self.p_net, self.safety_net):  # frozen judges: never dropout
+            if judge is not None:
+                judge.eval()
+        return self
+
+    def _p_keys(self, obs, z, rows) -> torch.Tensor:
+        """P's greedy one-hot keys on the states ``rows`` (a bool mask, or all with None)."""
+        if self.safety_net is not None or self.fused is None:
+            return greedy_keys(self.p_net, obs if rows is None else obs[rows], torch.long)
+        logits = self.fused.tail(1, z if rows is None else z[rows])
+        return nn.functional.one_hot(logits.argmax(-1), logits.shape[-1])
+
+    @torch.no_grad()
     def forward(self, td):
-        td = self.q_actor(td)
+        obs = td["observation"]
+        z = None
+        if self.fused is not None:
+            z, batch = self.fused.first(obs)
+            values = self.fused.tail(0, z, batch)
+        else:
+            values = self.q(obs)
+        td.set("action_value", values)
         if self.p_drives:
-            return td.set("action", greedy_keys(self.p_net, td["observation"], td["action"].dtype))
-        return self.explore(td)
+            td.set("action", self._p_keys(obs, z, None).reshape(values.shape))
+        else:
+            td.set("action", nn.functional.one_hot(values.argmax(-1), values.shape[-1]))
+            td = self.explore(td)
+        if self.safety_net is None:
+            return td
+        if z is not None:
+            score = self.fused.tail(1, z, batch)
+        else:
+            score = run_frozen(self.safety_net, obs)
+        left = self._hold_left
+        if left.shape != score.shape[:-1]:
+            left = torch.zeros(score.shape[:-1], dtype=torch.long)
+        is_init = td.get("is_init", None)
+        if is_init is not None:
+            left = torch.where(is_init.reshape(left.shape), torch.zeros_like(left), left)
+        takeover, self._hold_left = takeover_rule(score, left, self.threshold, self.hold)
+        td.set(SCORE_KEY, score)
+        td.set(TAKEOVER_KEY, takeover)
+        mask = takeover.squeeze(-1)
+        if mask.any() and not self.p_drives:
+            action = td["action"].clone()
+            flat = mask.reshape(-1)
+            keys = self._p_keys(obs.reshape(-1, *obs.shape[-3:]), z, flat)
+            action.view(-1, action.shape[-1])[flat] = keys.to(action.dtype)
+            td.set("action", action)
+        return td
 
 
 def make_learner(cfg: RLConfig, q: PaperCNN) -> tuple[nn.Module, DQNLoss, HardUpdate, Adam]:
@@ -256,14 +344,21 @@ def plot_rl_curves(rows: list[dict[str, Any]], path: Path, title: str) -> None:
 
 def make_rl_env(
     cfg: RLConfig,
-    reward_net: nn.Module,
+    reward_net: nn.Module | None = None,
     safety_net: nn.Module | None = None,
     safe_policy: nn.Module | None = None,
     threshold: float = 0.0,
 ) -> TransformedEnv:
-    """``make_env`` + the network input + LearnedReward (+ SafetyArbiter), screen dropped."""
+    """``make_env`` + the network input (+ LearnedReward, + SafetyArbiter), screen dropped.
+
+    The RL stage itself calls it with no networks: its driver takes the safety decision
+    (:class:`Driver`) and R(s) is computed batched on the learner side, where it costs a
+    quarter of what one forward pass per step does. With the networks given, the env is the
+    self-contained one of the paper (reward and safety module inside), for other pipelines.
+    """
     env = make_env(dataclasses.replace(cfg.env, network_input=True))
-    env.append_transform(LearnedReward(reward_net))
+    if reward_net is not None:
+        env.append_transform(LearnedReward(reward_net))
     if safety_net is not None:  # after CruiseControl: its inverse must run first
         env.append_transform(SafetyArbiter(safety_net, safe_policy, threshold, cfg.safety_hold))
     env.append_transform(InitTracker())  # TorchRL's is_init, which the collector expects
@@ -338,7 +433,11 @@ def _train_q(
         init_q_from_policy(q, p, bound=cfg.init_bound)
     q_actor, loss_fn, target, optim = make_learner(cfg, q)
     memory = FrameReplay(cfg.memory_frames, gap=cfg.env.frame_gap)
-    driver = Driver(q_actor, cfg.epsilon, p)
+    driver = Driver(q, cfg.epsilon, p, s if cfg.uses_safety else None, threshold or 0.0,
+                    cfg.safety_hold)  # fmt: skip
+    # R(s_t) of each collected batch at once, on the learner side (LearnedReward.forward):
+    # batched it costs ~1/4 of a forward pass per decision, and it is off the decision path.
+    learned_reward = LearnedReward(r)
 
     frames, updates, credit, rows, epoch = 0, 0, 0.0, [], {}
     ckpt_path = out_dir / "checkpoint.pt"
@@ -387,8 +486,8 @@ def _train_q(
 
         bar = tqdm(total=cfg.frames, initial=frames, desc=f"rl {cfg.arm}", unit="frame")
     if frames < cfg.frames:
-        # Only the safety arms get the module: a safety.pt given to the others is ignored.
-        env = make_rl_env(cfg, r, s if cfg.uses_safety else None, p, threshold or 0.0)
+        # Only the safety arms get the module (in the driver): others ignore a safety.pt.
+        env = make_rl_env(cfg)
         env.set_seed(cfg.seed + frames)  # a resumed run drives on from a fresh episode
         evaluating = cfg.il_init and frames < cfg.policy_eval_frames
         set_policy_evaluation(q, driver, evaluating)
@@ -397,6 +496,7 @@ def _train_q(
         )
         t0 = time.perf_counter()
         for batch in collector:  # frames_per_batch decisions of the driver (and arbiter)
+            learned_reward(batch)  # ("next", "reward") = R(s_t), the only reward there is
             memory.extend(batch)
             for key, value in batch_sums(batch, evaluating).items():
                 epoch[key] = epoch.get(key, 0) + value

@@ -73,6 +73,7 @@ class FramePair(ObservationTransform):
         super().__init__(in_keys=in_keys, out_keys=out_keys)
         self.gap = int(gap)
         self._buffers: dict[int, torch.Tensor] = {}
+        self._pos = 0  # the ring slot of the latest frame
 
     def _reset(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
@@ -87,15 +88,22 @@ class FramePair(ObservationTransform):
             else:
                 ring[mask] = frame[mask].unsqueeze(-4).expand_as(ring[mask])
             self._buffers[i] = ring
-            tensordict_reset.set(out_key, torch.cat([frame, ring[..., 0, :, :, :]], dim=-3))
+            old = ring[..., (self._pos + 1) % (self.gap + 1), :, :, :]  # see _call
+            tensordict_reset.set(out_key, torch.cat([frame, old], dim=-3))
         return tensordict_reset
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        # The ring is circular: slot t % (gap + 1) takes frame t in place and slot
+        # (t + 1) % (gap + 1) still holds frame t - gap. (Shifting the ring with a cat
+        # copied gap + 1 frames a step: 0.6 ms of a 3 ms decision.) Every env of a batch
+        # steps together, so one position serves them all; a reset fills every slot.
+        self._pos = (self._pos + 1) % (self.gap + 1)
         for i, (in_key, out_key) in enumerate(zip(self.in_keys, self.out_keys)):
             frame = next_tensordict.get(in_key)
-            ring = torch.cat([self._buffers[i][..., 1:, :, :, :], frame.unsqueeze(-4)], dim=-4)
-            self._buffers[i] = ring
-            next_tensordict.set(out_key, torch.cat([frame, ring[..., 0, :, :, :]], dim=-3))
+            ring = self._buffers[i]
+            ring[..., self._pos, :, :, :] = frame
+            old = ring[..., (self._pos + 1) % (self.gap + 1), :, :, :]
+            next_tensordict.set(out_key, torch.cat([frame, old], dim=-3))
         return next_tensordict
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

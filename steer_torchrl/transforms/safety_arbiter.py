@@ -12,7 +12,7 @@ from torchrl.envs.transforms import Transform
 from steer_torchrl.transforms._common import reset_mask
 from steer_torchrl.transforms.learned_reward import run_frozen
 
-__all__ = ["SCORE_KEY", "TAKEOVER_KEY", "SafetyArbiter", "greedy_keys"]
+__all__ = ["SCORE_KEY", "TAKEOVER_KEY", "SafetyArbiter", "greedy_keys", "takeover_rule"]
 
 SCORE_KEY = ("safety", "score")
 TAKEOVER_KEY = ("safety", "takeover")
@@ -22,6 +22,21 @@ def greedy_keys(policy_net: nn.Module, obs: torch.Tensor, dtype: torch.dtype) ->
     """The one-hot argmax key of a policy network's logits (P driving greedily)."""
     logits = run_frozen(policy_net, obs)
     return nn.functional.one_hot(logits.argmax(-1), logits.shape[-1]).to(dtype)
+
+
+def takeover_rule(
+    score: torch.Tensor, hold_left: torch.Tensor, threshold: float, hold: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The safety module's decision for new states: ``(takeover [..., 1], new hold counters)``.
+
+    P drives where ``S < threshold``, and for ``hold`` more decisions after S recovers.
+    ``hold_left`` (long, the batch's shape) counts the decisions still held. Shared by
+    :class:`SafetyArbiter` (in the env) and the RL stage's driver (in the policy).
+    """
+    unsafe = score.squeeze(-1) < threshold
+    takeover = unsafe | (hold_left > 0)
+    new_left = torch.where(unsafe, torch.full_like(hold_left, hold), (hold_left - 1).clamp_min(0))
+    return takeover.unsqueeze(-1), new_left
 
 
 class SafetyArbiter(Transform):
@@ -103,16 +118,14 @@ class SafetyArbiter(Transform):
 
     def _decide(self, score: torch.Tensor, update: torch.Tensor) -> torch.Tensor:
         """Takeover flags ``[..., 1]`` for new states; advances the hold counter where ``update``."""
-        unsafe = score.squeeze(-1) < self.threshold
         left = self._hold_left
-        if left.shape != unsafe.shape:
+        if left.shape != score.shape[:-1]:
             left = self._hold_left = torch.zeros(
-                unsafe.shape, dtype=torch.long, device=unsafe.device
+                score.shape[:-1], dtype=torch.long, device=score.device
             )
-        takeover = unsafe | (left > 0)
-        new_left = torch.where(unsafe, torch.full_like(left, self.hold), (left - 1).clamp_min(0))
+        takeover, new_left = takeover_rule(score, left, self.threshold, self.hold)
         self._hold_left = torch.where(update, new_left, left)
-        return takeover.unsqueeze(-1)
+        return takeover
 
     def _write(self, next_tensordict: TensorDictBase, update: torch.Tensor) -> TensorDictBase:
         score = self.score(next_tensordict.get(self.in_keys[0]))

@@ -1,0 +1,143 @@
+"""Benchmark: decision latency, screen in, key out, at batch 1 (issue 7; run by hand).
+
+One decision of the RL agent on a real screen of the county track: Preprocess, the speed
+mask, FramePair, then the RL stage's :class:`~steer_torchrl.stages.rl.Driver` (S and Q, and
+P where the safety module takes over). R is not on this path: the RL stage scores collected
+batches on the learner side (``LearnedReward.forward``), timed here per frame at the
+collector's batch of 50.
+
+Variants, interleaved in rounds so the machine's noise hits them alike:
+
+* ``naive``: the same transforms, then S and Q one after the other with PyTorch's
+  ``nn.MaxPool2d`` (what the stage did before);
+* ``ours``: the Driver as the stage runs it (fast inference pool, S and Q fused: conv1 once);
+* ``ours, takeover``: every state unsafe, so P also runs;
+* ``ours, no safety``: the IL / random arms (Q alone).
+
+Usage:
+    python tools/bench_decision.py [--decisions 300] [--repeats 7] [--threads 1] [--json F]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+
+os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+
+import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+from torch import nn  # noqa: E402
+
+from steer_torchrl.envs import make_env  # noqa: E402
+from steer_torchrl.instructors import ScriptedDriver  # noqa: E402
+from steer_torchrl.models import PaperCNN  # noqa: E402
+from steer_torchrl.stages.rl import Driver  # noqa: E402
+from steer_torchrl.transforms import FramePair, LearnedReward, Preprocess, SpeedIndicatorMask  # noqa: E402
+
+
+def screens(n: int) -> list[torch.Tensor]:
+    """``n`` consecutive raw screens (uint8 HxWx3) of the scripted driver on county."""
+    env = make_env(restart=False)
+    env.set_seed(0)
+    return list(env.rollout(n, ScriptedDriver(env, seed=0))["pixels"].unbind(0))
+
+
+def torch_pools(net: PaperCNN) -> PaperCNN:
+    """The network with PyTorch's own ``nn.MaxPool2d`` (the naive baseline)."""
+    for name, layer in list(net.features.named_children()):
+        if isinstance(layer, nn.MaxPool2d):
+            setattr(net.features, name, nn.MaxPool2d(2))
+    return net
+
+
+class Path:
+    """Screen -> observation (the env's transforms, as the RL env chains them) -> decision."""
+
+    def __init__(self, decide):
+        self.pre, self.mask, self.pair = Preprocess(), SpeedIndicatorMask(), FramePair(gap=5)
+        self.decide, self.started = decide, False
+
+    def __call__(self, pixels: torch.Tensor) -> torch.Tensor:
+        td = self.mask(self.pre(TensorDict(pixels=pixels)))
+        if not self.started:
+            td, self.started = self.pair._reset(None, td), True
+        else:
+            td = self.pair._call(td)
+        td.set("is_init", torch.zeros(1, dtype=torch.bool))
+        return self.decide(td)["action"]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--decisions", type=int, default=300, help="decisions per timing")
+    parser.add_argument("--repeats", type=int, default=7, help="rounds (median)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--json", default=None, help="write the figures here")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    q, s, p = PaperCNN(head="q", dropout=0.0), PaperCNN(head="safety"), PaperCNN(head="policy")
+    frames = screens(args.decisions)
+    naive_s, naive_q = torch_pools(PaperCNN(head="safety")).eval(), torch_pools(PaperCNN(head="q"))
+
+    def naive(td):
+        with torch.no_grad():
+            naive_s(td["observation"])
+            td["action_value"] = naive_q(td["observation"])
+        td["action"] = nn.functional.one_hot(td["action_value"].argmax(-1), 3)
+        return td
+
+    variants = {
+        "naive (S then Q, nn.MaxPool2d)": naive,
+        "ours (S+Q fused)": Driver(q, 0.05, p, s, threshold=-2.0),
+        "ours, takeover (S+Q fused, then P)": Driver(q, 0.05, p, s, threshold=2.0),
+        "ours, no safety (Q)": Driver(q, 0.05, p),
+    }
+    times: dict[str, list[float]] = {k: [] for k in variants}
+    cpu: dict[str, list[float]] = {k: [] for k in variants}
+    for _ in range(args.repeats):
+        for name, decide in variants.items():
+            path = Path(decide)
+            for f in frames[:10]:  # warm-up
+                path(f)
+            t, c = time.perf_counter(), time.process_time()
+            for f in frames:
+                path(f)
+            times[name].append((time.perf_counter() - t) / len(frames) * 1e3)
+            cpu[name].append((time.process_time() - c) / len(frames) * 1e3)
+    # R on the learner side: one batch of 50 collected observations at once.
+    reward = LearnedReward(PaperCNN(head="reward"))
+    batch = TensorDict(observation=torch.rand(50, 6, 144, 192), batch_size=[50])
+    r_ms = []
+    for _ in range(args.repeats):
+        t = time.perf_counter()
+        reward(batch)
+        r_ms.append((time.perf_counter() - t) / 50 * 1e3)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    med_cpu = {k: statistics.median(v) for k, v in cpu.items()}
+    base = med["naive (S then Q, nn.MaxPool2d)"]
+    base_cpu = med_cpu["naive (S then Q, nn.MaxPool2d)"]
+    load = os.getloadavg()[0]
+    print(f"decision latency, batch 1, {args.threads} torch thread(s), load {load:.2f}")
+    print("(CPU ms: the process's CPU time per decision, less sensitive to a busy machine)")
+    print(f"{'variant':40s} {'wall ms':>8s} {'vs naive':>9s} {'CPU ms':>8s} {'vs naive':>9s}")
+    for k, v in med.items():
+        c = med_cpu[k]
+        print(f"{k:40s} {v:8.3f} {base / v:8.2f}x {c:8.3f} {base_cpu / c:8.2f}x")
+    print(f"{'R per frame, batched 50 (learner side)':40s} {statistics.median(r_ms):10.3f}")
+    print("goal: ours (with takeover) median <= 3 ms")
+    if args.json:
+        out = {"ms": med, "cpu_ms": med_cpu, "r_batched_ms": statistics.median(r_ms), "load": load,
+               "threads": args.threads, "runs": times}  # fmt: skip
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
