@@ -111,16 +111,15 @@ def _cmd_list(args: argparse.Namespace) -> int:
 def _cmd_show(args: argparse.Namespace) -> int:
     from omegaconf import OmegaConf
 
-    from steer_torchrl.recipes import STAGES, load_recipe, run_dir_of
+    from steer_torchrl.recipes import graph, load_recipe, run_dir_of
 
     cfg = load_recipe(args.recipe, args.overrides)
     print(OmegaConf.to_yaml(cfg), end="")
     print(f"# run directory: {run_dir_of(cfg)}")
     print("# stage graph:")
-    for stage in cfg.stages:
-        sdef = STAGES[stage]
-        needs = ", ".join(sdef.inputs) or "-"
-        print(f"#   {stage:<17} needs {needs:<40} makes {', '.join(sdef.outputs) or '-'}")
+    for node in graph(cfg):
+        needs = ", ".join(node.needs) or "-"
+        print(f"#   {node.name:<24} needs {needs:<40} makes {', '.join(node.sdef.outputs) or '-'}")
     return 0
 
 

@@ -11,6 +11,12 @@ content hash of both. ``--from STAGE`` reruns that stage and everything after it
 interrupted run resumes at the first unfinished stage (the supervised stages also resume
 inside, from their last epoch).
 
+``rounds: N`` repeats stages 3 and 5 (``record_reward``, ``reward_induction``, ``rl``) after
+the recipe's stages, as ``round_2/record_reward`` ... ``round_N/rl`` (see
+:mod:`steer_torchrl.stage_graph`): each round's labels are gathered while the previous round's
+agent (arm ``rounds_arm``) drives. These are stages like the others: cached by a hash that
+includes the previous round's, and named so by ``--from``.
+
 Examples:
     >>> from steer_torchrl.recipes import list_recipes, load_recipe
     >>> "quickstart" in list_recipes()
@@ -33,14 +39,31 @@ from typing import Any, Optional
 from omegaconf import DictConfig, OmegaConf
 
 from steer_torchrl.envs.make_env import EnvConfig
-from steer_torchrl.stage_graph import ARTIFACTS, STAGE_OF, STAGES, StageDef, _write_json
+from steer_torchrl.stage_graph import (
+    ARTIFACTS,
+    ROUND_STAGES,
+    STAGE_OF,
+    STAGES,
+    Node,
+    _write_json,
+    expand,
+    round_name,
+)
 from steer_torchrl.stages.training import TrainConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF_DIR = ROOT / "conf"
 RECIPES_DIR = ROOT / "recipes"
 
-__all__ = ["RecipeError", "RunSchema", "STAGES", "list_recipes", "load_recipe", "run_recipe"]
+__all__ = [
+    "RecipeError",
+    "RunSchema",
+    "STAGES",
+    "graph",
+    "list_recipes",
+    "load_recipe",
+    "run_recipe",
+]
 
 
 class RecipeError(ValueError):
@@ -151,6 +174,10 @@ class RunSchema:
     run_dir: str = ""
     seed: int = 0
     stages: list[str] = dataclasses.field(default_factory=list)
+    #: times stages 3 and 5 run: rounds 2.. label the states the previous round's agent visits
+    rounds: int = 1
+    #: whose Q drives while the instructor labels in rounds 2..; one of ``rl.arms``
+    rounds_arm: str = "il_safety"
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     record: RecordSchema = dataclasses.field(default_factory=RecordSchema)
     model: ModelSchema = dataclasses.field(default_factory=ModelSchema)
@@ -222,6 +249,7 @@ def load_recipe(name: str, overrides: Sequence[str] = ()) -> DictConfig:
     unknown = [s for s in cfg.stages if s not in STAGES]
     if unknown:
         raise RecipeError(f"recipe {name!r}: unknown stage(s) {unknown}; stages are {list(STAGES)}")
+    _check_rounds(name, cfg)
     from steer_torchrl.game import TRACK_SPECS
 
     if cfg.env.game.track not in TRACK_SPECS:
@@ -229,6 +257,27 @@ def load_recipe(name: str, overrides: Sequence[str] = ()) -> DictConfig:
             f"bad value for 'env.game.track': {cfg.env.game.track!r}; choose one of {sorted(TRACK_SPECS)}"
         )
     return cfg
+
+
+def _check_rounds(name: str, cfg: DictConfig) -> None:
+    if cfg.rounds < 1:
+        raise RecipeError(f"recipe {name!r}: bad value for 'rounds': {cfg.rounds}; at least 1")
+    if cfg.rounds == 1:
+        return
+    missing = [s for s in ROUND_STAGES if s not in cfg.stages]
+    if missing:
+        raise RecipeError(
+            f"recipe {name!r}: rounds={cfg.rounds} repeats stages {list(ROUND_STAGES)}; add {missing} to its stages"
+        )
+    if cfg.rounds_arm not in cfg.rl.arms:
+        raise RecipeError(
+            f"recipe {name!r}: bad value for 'rounds_arm': {cfg.rounds_arm!r} (its Q drives in the next round); choose one of rl.arms {list(cfg.rl.arms)}"
+        )
+
+
+def graph(cfg: DictConfig) -> list[Node]:
+    """The recipe's expanded stage graph, in run order (its stages, then each round's)."""
+    return expand(list(cfg.stages), cfg.rounds)
 
 
 def _unknown_keys(given: Any, schema: Any, prefix: str = "") -> list[str]:
@@ -246,22 +295,29 @@ def _unknown_keys(given: Any, schema: Any, prefix: str = "") -> list[str]:
     return out
 
 
-def _hash(cfg: DictConfig, stage: str, inputs: dict[str, Path], run_dir: Path) -> str:
+def _dep_hash(path: Path, run_dir: Path) -> str:
+    """The hash of the stage that made ``path`` (its file time if no stage did)."""
+    parts = path.relative_to(run_dir).parts
+    producer = run_dir.joinpath(*parts[: 2 if parts[0].startswith("round_") else 1])
+    info = producer / "stage.json"
+    return json.loads(info.read_text())["hash"] if info.exists() else str(path.stat().st_mtime_ns)
+
+
+def _hash(cfg: DictConfig, node: Node, inputs: dict[str, Any], run_dir: Path) -> str:
     settings = {
         k: OmegaConf.to_container(OmegaConf.select(cfg, k), resolve=True)
         if isinstance(OmegaConf.select(cfg, k), DictConfig)
         else OmegaConf.select(cfg, k)
-        for k in STAGES[stage].settings
+        for k in node.sdef.settings
     }
-    deps = {}
-    for name, path in sorted(inputs.items()):
-        producer = path.relative_to(run_dir).parts[0]
-        info = run_dir / producer / "stage.json"
-        deps[name] = (
-            json.loads(info.read_text())["hash"] if info.exists() else str(path.stat().st_mtime_ns)
-        )
+    deps = {
+        name: [_dep_hash(p, run_dir) for p in path]
+        if isinstance(path, list)
+        else _dep_hash(path, run_dir)
+        for name, path in sorted(inputs.items())
+    }
     blob = json.dumps(
-        {"stage": stage, "settings": settings, "inputs": deps}, sort_keys=True, default=str
+        {"stage": node.name, "settings": settings, "inputs": deps}, sort_keys=True, default=str
     )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -277,65 +333,84 @@ def run_recipe(
     progress: bool = True,
     log=print,
 ) -> dict[str, Any]:
-    """Run a recipe's stages in order; returns ``{stage: {"status", "metrics"}}``."""
+    """Run a recipe's stages in order (rounds expanded); returns ``{node: {"status", "metrics"}}``."""
     cfg = load_recipe(name, overrides)
     run_dir = run_dir_of(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
-    stages = list(cfg.stages)
-    if from_stage is not None and from_stage not in stages:
+    nodes = graph(cfg)
+    names = [n.name for n in nodes]
+    if from_stage is not None and from_stage not in names:
         raise RecipeError(
-            f"--from {from_stage!r} is not a stage of recipe {name!r}; its stages: {stages}"
+            f"--from {from_stage!r} is not a stage of recipe {name!r}; its stages: {names}"
         )
-    forced = set(stages[stages.index(from_stage) :]) if from_stage else set()
+    forced = set(names[names.index(from_stage) :]) if from_stage else set()
+    # Round 1's artifacts may come from an earlier run; a round's only from its own stages.
     made = {k: run_dir / v for k, v in ARTIFACTS.items() if (run_dir / v).exists()}
     summary: dict[str, Any] = {}
-    for stage in stages:
-        sdef = STAGES[stage]
-        inputs = {}
-        for need in sdef.inputs:
-            optional = need.endswith("?")
-            key = need.rstrip("?")
-            if key in made and (not optional or STAGE_OF[key] in stages):
-                inputs[key] = made[key]
-            elif not optional:
-                raise RecipeError(
-                    f"stage {stage!r} needs {key!r} ({ARTIFACTS[key]}); add stage {STAGE_OF[key]!r} before it in the recipe"
-                )
-        out = run_dir / stage
+    for node in nodes:
+        sdef = node.sdef
+        inputs = _inputs(node, made, list(cfg.stages))
+        out = run_dir / node.name
         info_path = out / "stage.json"
-        digest = _hash(cfg, stage, inputs, run_dir)
-        if stage not in forced and info_path.exists():
+        digest = _hash(cfg, node, inputs, run_dir)
+        if node.name not in forced and info_path.exists():
             info = json.loads(info_path.read_text())
             if info.get("hash") == digest and info.get("status") == "done":
-                log(f"[{stage}] up to date ({digest}), skipped")
-                summary[stage] = {"status": "cached", "metrics": info["metrics"]}
-                _register(made, sdef, run_dir)
+                log(f"[{node.name}] up to date ({digest}), skipped")
+                summary[node.name] = {"status": "cached", "metrics": info["metrics"]}
+                _register(made, node, run_dir)
                 continue
         previous = json.loads(info_path.read_text()) if info_path.exists() else {}
-        if out.exists() and (stage in forced or previous.get("hash") != digest):
+        if out.exists() and (node.name in forced or previous.get("hash") != digest):
             for ckpt in out.glob("**/checkpoint.pt"):
                 ckpt.unlink()  # new settings (or --from) start over; only an interrupted run resumes
         out.mkdir(parents=True, exist_ok=True)
-        _write_json(info_path, {"stage": stage, "hash": digest, "status": "running"})
-        log(f"[{stage}] {sdef.help}")
+        _write_json(info_path, {"stage": node.name, "hash": digest, "status": "running"})
+        log(f"[{node.name}] {sdef.help}")
         t0 = time.time()
         metrics = sdef.fn(cfg, out, inputs, progress)
         metrics = json.loads(json.dumps(metrics, default=str))
         info = {
-            "stage": stage,
+            "stage": node.name,
             "hash": digest,
             "status": "done",
             "seconds": round(time.time() - t0, 1),
             "metrics": metrics,
         }
         _write_json(info_path, info)
-        _register(made, sdef, run_dir)
-        summary[stage] = {"status": "ran", "metrics": metrics}
+        _register(made, node, run_dir)
+        summary[node.name] = {"status": "ran", "metrics": metrics}
     _write_json(run_dir / "summary.json", summary)
     return summary
 
 
-def _register(made: dict[str, Path], sdef: StageDef, run_dir: Path) -> None:
-    for key in sdef.outputs:
-        made[key] = run_dir / ARTIFACTS[key]
+def _inputs(node: Node, made: dict[str, Path], stages: list[str]) -> dict[str, Any]:
+    """A node's inputs by name: ``key`` the latest round's, ``key<`` the previous round's,
+    ``key*`` every round's up to the node's (a list), ``key?`` only if the recipe makes it."""
+    inputs: dict[str, Any] = {}
+    for need in node.sdef.inputs:
+        key = need.rstrip("?<*")
+        k = node.round
+        if need.endswith("*"):
+            rounds = list(range(1, k + 1))
+        elif need.endswith("<"):
+            rounds = [k - 1]
+        else:
+            rounds = [next((j for j in range(k, 0, -1) if round_name(key, j) in made), 1)]
+        have = [made.get(round_name(key, j)) for j in rounds]
+        if all(p is not None for p in have):
+            if need.endswith("?") and STAGE_OF[key] not in stages:
+                continue
+            inputs[key] = have if need.endswith("*") else have[0]
+        elif not need.endswith("?"):
+            producer = round_name(STAGE_OF[key], rounds[0])
+            raise RecipeError(
+                f"stage {node.name!r} needs {key!r} ({round_name(ARTIFACTS[key], rounds[0])}); add stage {producer!r} before it in the recipe"
+            )
+    return inputs
+
+
+def _register(made: dict[str, Path], node: Node, run_dir: Path) -> None:
+    for key in node.sdef.outputs:
+        made[round_name(key, node.round)] = run_dir / round_name(ARTIFACTS[key], node.round)

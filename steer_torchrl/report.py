@@ -5,7 +5,8 @@ training periods, the paper's 0-3 / 3-12 / 12-39 / 39-120 of 120 epochs scaled t
 budget), average reward and average action value per epoch for each arm with P's reward as a
 line, the takeover fraction, random initialisation with and without safety, the reward-quality
 ablation (when the run has it), sample frames with R's and S's values in the lower-right corner,
-and an MP4 of the trained agent with those overlays.
+an MP4 of the trained agent with those overlays and, for a run with ``rounds: N``, a table of
+the rounds (R's accuracy, each arm's average reward and accidents per round).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import cv2
 import numpy as np
 import torch
 
-__all__ = ["PAPER_PERIODS", "periods", "write_report"]
+__all__ = ["PAPER_PERIODS", "periods", "rounds_section", "write_report"]
 
 #: The paper's Table 1 periods, in epochs of its 120.
 PAPER_PERIODS = ((0, 3), (3, 12), (12, 39), (39, 120))
@@ -215,9 +216,71 @@ def write_report(run_dir: str | Path, video_steps: int = 300) -> Path:
                   f"![sample frames]({drive['frames']})", "", f"Video: [{drive['video']}]({drive['video']})"]  # fmt: skip
     else:
         lines += ["", "No RL stage in this run: Table 1 and the RL figures need stage `rl`."]
+    lines += rounds_section(run_dir)
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def _stage_metrics(stage_dir: Path) -> dict[str, Any]:
+    info = stage_dir / "stage.json"
+    return json.loads(info.read_text()).get("metrics", {}) if info.exists() else {}
+
+
+def rounds_section(run_dir: str | Path) -> list[str]:
+    """Markdown lines comparing the rounds of stages 3 and 5 (empty for a one-round run).
+
+    Per round: who drove while the labels were given, how many labelled samples R saw (all
+    rounds so far), R's validation sign accuracy, P's average reward under that round's R and,
+    per arm, the last epoch's average reward and the accidents per epoch.
+    """
+    from omegaconf import OmegaConf
+
+    run_dir = Path(run_dir)
+    config = run_dir / "config.yaml"
+    n = int(OmegaConf.load(config).get("rounds", 1)) if config.exists() else 1
+    # Only the rounds of the last run: a round_3/ left by an earlier rounds=3 run is stale.
+    rounds = sorted(
+        (int(d.name.removeprefix("round_")), d)
+        for d in run_dir.glob("round_*")
+        if d.is_dir()
+        and d.name.removeprefix("round_").isdigit()
+        and int(d.name.removeprefix("round_")) <= n
+    )
+    if not rounds:
+        return []
+    rows = []
+    for k, base in [(1, run_dir), *rounds]:
+        rec = _stage_metrics(base / "record_reward")
+        rew = _stage_metrics(base / "reward_induction")
+        arms_json = base / "rl" / "arms.json"
+        arms = json.loads(arms_json.read_text()) if arms_json.exists() else {}
+        per_arm = {}
+        for csv_path in sorted((base / "rl").glob("*/metrics.csv")):
+            epochs = _rows(csv_path)
+            if epochs:
+                per_arm[csv_path.parent.name] = (
+                    epochs[-1]["avg_reward"],
+                    float(np.mean([r["accidents"] for r in epochs])),
+                )
+        labelled = rew.get("union_samples", rec.get("samples"))
+        rows.append((k, rec.get("driver", "P (imitation)"), labelled, rew.get("accuracy"),
+                     arms.get("policy_avg_reward"), per_arm))  # fmt: skip
+    names = sorted({a for *_, per_arm in rows for a in per_arm})
+    head = ["round", "labels driven by", "label samples", "R val. accuracy", "P avg reward"]
+    head += [f"{ARM_NAMES.get(a, a)}: avg reward / accidents per epoch" for a in names]
+    lines = ["", "## Rounds: stages 3 and 5 repeated", "",
+             "Each round after the first labels the states the previous round's agent visits; R is "
+             "trained on all rounds' labels. Average rewards are under each round's own R; accidents "
+             "(from the truth) compare across rounds.", "",
+             "| " + " | ".join(head) + " |", "|---|---|---:|---:|---:|" + "---:|" * len(names)]  # fmt: skip
+    for k, driver, labelled, acc, p_reward, per_arm in rows:
+        cells = [str(k), f"`{driver}`", _fmt(labelled), _fmt(acc), _fmt(p_reward)]
+        cells += [
+            f"{per_arm[a][0]:+.3f} / {per_arm[a][1]:.1f}" if a in per_arm else "-" for a in names
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
 
 
 def _fmt(v: Any) -> str:

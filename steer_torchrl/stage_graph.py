@@ -4,6 +4,15 @@ A node's function is an adapter from a resolved recipe (``DictConfig``, see
 :class:`steer_torchrl.recipes.RunSchema`) to the stage's own function in
 :mod:`steer_torchrl.stages` (or :func:`steer_torchrl.record.record`); the runner in
 :mod:`steer_torchrl.recipes` decides which nodes run.
+
+Rounds (paper section 1: "stages three and five can be iteratively repeated"): with
+``rounds: N`` a recipe's graph is its own stages (round 1) followed, for each round
+``k = 2..N``, by ``round_k/record_reward``, ``round_k/reward_induction`` and ``round_k/rl``
+(:func:`expand`). In round ``k`` the instructor labels the states that round ``k-1``'s agent
+visits (the Q of arm ``rounds_arm``, greedy, with the labeller's exploration bursts and, for a
+safety arm, P taking over while S is below its threshold: :class:`AgentDriver`); R is trained on
+the labels of rounds ``1..k`` together; stage 5 runs again on that R. A round's artifacts are in
+``<run_dir>/round_k/<stage>/``.
 """
 
 from __future__ import annotations
@@ -15,12 +24,24 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import torch
 from omegaconf import DictConfig, OmegaConf
+from tensordict.nn import TensorDictModuleBase
 
 from steer_torchrl.envs.make_env import EnvConfig
 from steer_torchrl.stages.training import TrainConfig
 
-__all__ = ["ARTIFACTS", "STAGES", "STAGE_OF", "StageDef"]
+__all__ = [
+    "ARTIFACTS",
+    "ROUND_STAGES",
+    "STAGES",
+    "STAGE_OF",
+    "AgentDriver",
+    "Node",
+    "StageDef",
+    "expand",
+    "round_name",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -243,3 +264,220 @@ def _write_json(path: Path, obj: Any) -> None:
 
 
 STAGE_OF = {out: name for name, s in STAGES.items() for out in s.outputs}
+
+
+# --- Rounds: stages 3 and 5 repeated, each round labelling the states the current agent visits.
+
+#: The stages a round repeats, in order.
+ROUND_STAGES = ("record_reward", "reward_induction", "rl")
+
+
+def round_name(name: str, k: int) -> str:
+    """``name`` (a stage, or an artifact's path) in round ``k``; round 1 is the recipe's own."""
+    return name if k == 1 else f"round_{k}/{name}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Node:
+    """A stage of the expanded graph: ``name`` is also its directory under the run.
+
+    Attributes:
+        name: ``imitation``, or ``round_2/rl`` for a repeated stage.
+        stage: the stage it runs (a key of :data:`STAGES`).
+        round: 1 for the recipe's own stages, ``k`` for ``round_k/...``.
+        sdef: what it needs, makes and depends on. In a round's inputs, ``key<`` is the
+            previous round's artifact and ``key*`` every round's up to this one (a list);
+            a plain ``key`` is the latest round's that has it (``policy``: round 1's).
+    """
+
+    name: str
+    stage: str
+    round: int
+    sdef: StageDef
+
+    @property
+    def needs(self) -> list[str]:
+        """The inputs in words: ``reward_labels (rounds 1-2)``, ``q (round 1)``, ``policy``."""
+        if self.round == 1:
+            return list(self.sdef.inputs)
+        k, out = self.round, []
+        for need in self.sdef.inputs:
+            key = need.rstrip("?<*")
+            if need.endswith("*"):
+                out.append(f"{key} (rounds 1-{k})")
+            elif need.endswith("<"):
+                out.append(f"{key} (round {k - 1})")
+            elif STAGE_OF[key] in ROUND_STAGES:
+                out.append(f"{key} (round {k})")
+            else:
+                out.append(need)
+        return out
+
+
+class AgentDriver(TensorDictModuleBase):
+    """The agent of an RL arm as a policy module: greedy Q, P while S says unsafe (safety arms).
+
+    This is who drives while the instructor labels in rounds 2 and later. Q presses its greedy
+    key (no epsilon: the labeller's own exploration bursts do the perturbing, as they did for
+    P); with a safety network, P's greedy key is pressed while ``S(s) < threshold`` and for
+    ``hold`` more decisions, as :class:`~steer_torchrl.transforms.SafetyArbiter` does in
+    stage 5, so the labelled states are those the deployed agent visits.
+
+    Keys: reads ``observation``; writes ``action`` (one-hot, 3 keys) and ``action_value``.
+
+    Args:
+        q_net: Q (``PaperCNN`` with the ``q`` head).
+        safety_net: S, or ``None`` for an arm without the safety module.
+        safe_policy: P (``policy`` head), needed with ``safety_net``.
+        threshold: S below it is unsafe.
+        hold: decisions P keeps driving after S recovers.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from steer_torchrl.models import PaperCNN
+        >>> agent = AgentDriver(PaperCNN(head="q"), PaperCNN(head="safety"), PaperCNN(head="policy"), 2.0)
+        >>> td = agent(TensorDict({"observation": torch.rand(6, 144, 192)}, []))
+        >>> td["action"].shape, agent.takeovers  # S < 2 always: P drove
+        (torch.Size([3]), 1)
+    """
+
+    def __init__(
+        self,
+        q_net: torch.nn.Module,
+        safety_net: torch.nn.Module | None = None,
+        safe_policy: torch.nn.Module | None = None,
+        threshold: float = 0.0,
+        hold: int = 0,
+    ) -> None:
+        from steer_torchrl.models import make_qvalue_module
+
+        super().__init__()
+        if safety_net is not None and safe_policy is None:
+            raise ValueError("a safety network needs the safe policy P that takes over")
+        self.in_keys, self.out_keys = ["observation"], ["action", "action_value"]
+        self.q_actor = make_qvalue_module(q_net.eval())
+        self.safety_net, self.safe_policy = safety_net, safe_policy
+        self.threshold, self.hold = float(threshold), int(hold)
+        self.decisions, self.takeovers, self._left = 0, 0, 0
+
+    def forward(self, td):
+        from steer_torchrl.transforms.learned_reward import run_frozen
+        from steer_torchrl.transforms.safety_arbiter import greedy_keys
+
+        with torch.no_grad():
+            td = self.q_actor(td)
+        self.decisions += 1
+        if self.safety_net is None:
+            return td
+        obs = td["observation"]
+        unsafe = bool((run_frozen(self.safety_net, obs) < self.threshold).all())
+        takeover = unsafe or self._left > 0
+        self._left = self.hold if unsafe else max(self._left - 1, 0)
+        if takeover:
+            self.takeovers += 1
+            td.set("action", greedy_keys(self.safe_policy, obs, td["action"].dtype))
+        return td
+
+
+def _agent_labeller(driver: AgentDriver, who: str, explore: float, seed: int):
+    """The scripted reward labeller watching ``driver``; its name (in the MCAP) names the driver."""
+    from steer_torchrl.instructors import RewardLabeller
+
+    class AgentLabeller(RewardLabeller):
+        name = f"RewardLabeller watching {who}"
+        needs_observation = True  # the recorder's env then builds the network input
+
+    return AgentLabeller(None, policy=driver, explore=explore, seed=seed)
+
+
+def _record_agent(k: int):
+    def run(cfg: DictConfig, out: Path, inputs: dict[str, Any], progress: bool) -> dict[str, Any]:
+        from steer_torchrl.record import record
+        from steer_torchrl.stages.artifacts import load_network
+        from steer_torchrl.stages.rl import RLConfig
+
+        arm = cfg.rounds_arm
+        q_path = Path(inputs["q"]) / arm / "q.pt"
+        q, _ = load_network(q_path, head="q", what=f"Q of arm {arm!r}")
+        s = p = None
+        threshold = 0.0
+        if RLConfig(arm=arm, frames_per_batch=1).uses_safety:
+            s, art = load_network(inputs["safety"], head="safety")
+            p, _ = load_network(inputs["policy"], head="policy")
+            threshold = cfg.rl.safety_threshold
+            threshold = art["extra"]["threshold"] if threshold is None else threshold
+        driver = AgentDriver(q, s, p, threshold, cfg.rl.safety_hold)
+        who = f"{round_name('rl', k - 1)}/{arm}/q.pt"
+        seed = cfg.seed + 1000 * (k - 1)  # other episodes and bursts than round 1's
+        info = record(
+            "reward-labels", out / "reward-labels.mcap", track=cfg.env.game.track,
+            frames=cfg.record.reward_frames, seed=seed, policy=driver,
+            instructor=_agent_labeller(driver, who, cfg.record.explore, seed),
+            config=_record_config(cfg), game=_game_kwargs(cfg), progress=progress,
+        )  # fmt: skip
+        return {
+            "samples": info["samples"], "episodes": info["episodes"], "labels": info["labels"],
+            "driver": who, "instructor": info.get("instructor", ""),
+            "takeover_fraction": round(driver.takeovers / max(1, driver.decisions), 4),
+        }  # fmt: skip
+
+    return run
+
+
+def _reward_union(k: int):
+    def run(cfg: DictConfig, out: Path, inputs: dict[str, Any], progress: bool) -> dict[str, Any]:
+        from steer_torchrl.data.frames import FrameDataset
+        from steer_torchrl.stages import RewardConfig, reward_induction
+
+        paths = list(inputs["reward_labels"])  # rounds 1..k
+        data = FrameDataset.from_recordings(paths, _env(cfg), progress=progress, scratch_dir=out)
+        rcfg = RewardConfig(train=_train(cfg.stage.reward, cfg.seed), cnn=_cnn(cfg, "reward"))
+        res = reward_induction(rcfg, data, out, inputs["policy"], progress)
+        return {**res, "union_samples": len(data), "label_recordings": [str(p) for p in paths]}
+
+    return run
+
+
+def round_stages(k: int) -> dict[str, StageDef]:
+    """The stages of round ``k >= 2``, by the stage they repeat.
+
+    Design choices (the paper says only that stages 3 and 5 "can be iteratively repeated"):
+
+    * R of round ``k`` is trained on the union of rounds ``1..k``'s labels, from P's trunk as
+      in round 1: the labels P's states earned stay true, and the new ones cover the states
+      the agent drifts into, which is the point of a round; starting again from P's trunk
+      (not from round ``k-1``'s R) keeps R a function of its labels, not of the path of rounds.
+    * Q of round ``k`` starts afresh from the same initialisation as round 1 (IL arms: P's
+      trunk, then policy evaluation): round ``k-1``'s Q estimated the returns of another
+      reward, so its values would be wrong under the new R, and every round then gets the
+      same budget from the same start, so rounds are compared on the reward alone.
+      Continuing from round ``k-1``'s Q would need a Q-initialisation input in
+      :func:`steer_torchrl.stages.rl.rl`, which it does not have.
+    """
+    rl_settings = STAGES["rl"].settings
+    return {
+        "record_reward": StageDef(
+            _record_agent(k), ("policy", "safety", "q<"), ("reward_labels",),
+            ("env", "record", "seed", "rounds_arm", "rl.safety_threshold", "rl.safety_hold"),
+            f"round {k}: the instructor labels states round {k - 1}'s agent (rounds_arm) visits",
+        ),
+        "reward_induction": StageDef(
+            _reward_union(k), ("reward_labels*", "policy"), ("reward",),
+            STAGES["reward_induction"].settings,
+            f"round {k}: R(s) from the labels of rounds 1-{k} (MSE), from P's trunk",
+        ),
+        "rl": StageDef(
+            _rl, ("policy", "reward", "safety"), ("q",), rl_settings,
+            f"round {k}: stage 5 again on round {k}'s R, Q afresh from its arm's init, per arm",
+        ),
+    }  # fmt: skip
+
+
+def expand(stages: list[str], rounds: int = 1) -> list[Node]:
+    """The recipe's stages (round 1), then :data:`ROUND_STAGES` for each round ``2..rounds``."""
+    nodes = [Node(s, s, 1, STAGES[s]) for s in stages]
+    for k in range(2, rounds + 1):
+        defs = round_stages(k)
+        nodes += [Node(round_name(s, k), s, k, defs[s]) for s in ROUND_STAGES]
+    return nodes

@@ -1,5 +1,6 @@
 """Recipes by config name: resolution, validation, caching, --from, the run/list/show CLI."""
 
+import json
 import subprocess
 import sys
 
@@ -29,14 +30,14 @@ def test_every_recipe_resolves(name, capsys):
 def test_list_names_every_recipe(capsys):
     assert main(["list"]) == 0
     out = capsys.readouterr().out
-    for name in ("quickstart", "paper", "imitation"):
+    for name in ("quickstart", "paper", "imitation", "rounds"):
         assert name in out
 
 
 @pytest.mark.parametrize(
     "args, expect",
     [
-        (["run", "quickstrat"], "choose one of ['imitation', 'paper', 'quickstart']"),
+        (["run", "quickstrat"], "choose one of ['imitation', 'paper', 'quickstart', 'rounds']"),
         (["run", "quickstart", "env.game.trak=county"], "allowed keys of env.game"),
         (
             ["run", "quickstart", "env.game.track=monza"],
@@ -45,6 +46,8 @@ def test_list_names_every_recipe(capsys):
         (["run", "quickstart", "stage.imitation.epochs=many"], "stage.imitation.epochs"),
         (["run", "quickstart", "stages=[record_demos,fly]"], "unknown stage"),
         (["show", "nope"], "unknown recipe"),
+        (["show", "rounds", "rl.arms=[random,il]"], "choose one of rl.arms"),
+        (["show", "rounds", "stages=[record_demos,imitation]"], "repeats stages"),
     ],
 )
 def test_bad_recipe_or_override_is_one_line_and_exit_2(args, expect):
@@ -98,3 +101,95 @@ def test_rl_schema_mirrors_the_rl_stage_config():
     schema = {f.name: f.default for f in dataclasses.fields(RLSchema)}
     for name in set(stage) - {"arm", "env", "seed"}:
         assert schema[name] == stage[name], name
+
+
+ROUNDS_TINY = [
+    "stages=[record_demos,imitation,record_reward,reward_induction,record_safety,safety,rl]",
+    "record.demos_frames=160",
+    "record.reward_frames=120",
+    "record.safety_frames=120",
+    "stage.imitation.epochs=1",
+    "stage.reward.epochs=1",
+    "stage.safety.epochs=1",
+    "stage.imitation.block_len=30",
+    "stage.reward.block_len=30",
+    "stage.safety.block_len=30",
+    "rl.arms=[il_safety]",
+    "rl.frames=20",
+    "rl.epoch_frames=20",
+    "rl.frames_per_batch=10",
+    "rl.checkpoint_frames=20",
+    "rl.policy_eval_frames=10",
+    "rl.learning_starts=10",
+    "rl.batch_size=4",
+    "rl.target_update_interval=5",
+    "rl.p_reward_seconds=1",
+]
+
+
+def test_show_expands_the_rounds(capsys):
+    assert main(["show", "rounds", "rounds=3"]) == 0
+    out = capsys.readouterr().out
+    for k in (2, 3):
+        for stage in ("record_reward", "reward_induction", "rl"):
+            assert f"round_{k}/{stage}" in out
+    assert "reward_labels (rounds 1-3)" in out and "q (round 2)" in out
+    assert "round_4" not in out
+
+
+def test_two_rounds_label_the_agents_states_cache_and_rerun_from_a_round(tmp_path):
+    from steer_torchrl.data import summarize
+    from steer_torchrl.report import rounds_section
+
+    quiet = {"progress": False, "log": lambda *_: None}
+    over = [*ROUNDS_TINY, f"run_dir={tmp_path}"]
+    first = run_recipe("rounds", over, **quiet)
+    assert {v["status"] for v in first.values()} == {"ran"}
+    assert list(first)[-3:] == ["round_2/record_reward", "round_2/reward_induction", "round_2/rl"]
+    r2 = tmp_path / "round_2"
+    q2 = r2 / "rl" / "il_safety" / "q.pt"
+    for path in (
+        r2 / "record_reward" / "reward-labels.mcap",
+        r2 / "reward_induction" / "reward.pt",
+        q2,
+    ):
+        assert path.exists(), path
+    # Round 2's labels were given while round 1's IL + Safety Q drove (the MCAP names it) ...
+    assert summarize(r2 / "record_reward" / "reward-labels.mcap")["instructor"] == (
+        "RewardLabeller watching rl/il_safety/q.pt"
+    )
+    assert first["round_2/record_reward"]["metrics"]["driver"] == "rl/il_safety/q.pt"
+    assert (
+        summarize(tmp_path / "record_reward" / "reward-labels.mcap")["instructor"]
+        == "RewardLabeller"
+    )
+    # ... and round 2's R was trained on both rounds' labels.
+    m = first["round_2/reward_induction"]["metrics"]
+    assert m["union_samples"] == 120 + 120
+    assert m["label_recordings"] == [
+        str(tmp_path / "record_reward" / "reward-labels.mcap"),
+        str(r2 / "record_reward" / "reward-labels.mcap"),
+    ]
+    assert (
+        m["train_samples"] + m["val_samples"]
+        > first["reward_induction"]["metrics"]["train_samples"]
+        + first["reward_induction"]["metrics"]["val_samples"]
+    )
+    stage = json.loads((r2 / "rl" / "stage.json").read_text())
+    assert stage["stage"] == "round_2/rl" and stage["status"] == "done"
+    # The report has a row per round.
+    table = "\n".join(rounds_section(tmp_path))
+    assert "| 1 | `P (imitation)` | 120 |" in table and "| 2 | `rl/il_safety/q.pt` | 240 |" in table
+    assert "IL + Safety: avg reward" in table
+
+    mtime = q2.stat().st_mtime_ns
+    again = run_recipe("rounds", over, **quiet)
+    assert {v["status"] for v in again.values()} == {"cached"}
+    assert q2.stat().st_mtime_ns == mtime  # no training
+
+    redo = run_recipe("rounds", over, from_stage="round_2/reward_induction", **quiet)
+    assert redo["rl"]["status"] == "cached" and redo["round_2/record_reward"]["status"] == "cached"
+    assert redo["round_2/reward_induction"]["status"] == "ran"
+    assert redo["round_2/rl"]["status"] == "ran"
+    with pytest.raises(RecipeError, match="round_2/rl"):
+        run_recipe("rounds", over, from_stage="round_3/rl", **quiet)
