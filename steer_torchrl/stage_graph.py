@@ -26,7 +26,6 @@ from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict.nn import TensorDictModuleBase
 
 from steer_torchrl.envs.make_env import EnvConfig
 from steer_torchrl.stages.training import TrainConfig
@@ -314,23 +313,37 @@ class Node:
         return out
 
 
-class AgentDriver(TensorDictModuleBase):
+def _agent_driver_class():
+    from steer_torchrl.stages.rl import Driver
+
+    class AgentDriver(Driver):
+        """Stage 5's :class:`~steer_torchrl.stages.rl.Driver` as the deployed agent, counting.
+
+        Who drives while the instructor labels in rounds 2 and later: greedy Q (epsilon 0:
+        the labeller's own exploration bursts do the perturbing, as they did for P) and, for
+        a safety arm, the same safety module as in stage 5, so the labelled states are those
+        the agent visits. Counts its decisions and takeovers for the stage's metrics.
+        """
+
+        def __init__(self, q_net, safety_net=None, safe_policy=None, threshold=0.0, hold=0):
+            super().__init__(q_net, 0.0, safe_policy, safety_net, threshold, hold)
+            self.eval()
+            self.decisions = self.takeovers = 0
+
+        def forward(self, td):
+            td = super().forward(td)
+            self.decisions += 1
+            self.takeovers += int(td.get(("safety", "takeover"), torch.zeros(1)).sum())
+            return td
+
+    return AgentDriver
+
+
+def AgentDriver(q_net, safety_net=None, safe_policy=None, threshold=0.0, hold=0):  # noqa: N802
     """The agent of an RL arm as a policy module: greedy Q, P while S says unsafe (safety arms).
 
-    This is who drives while the instructor labels in rounds 2 and later. Q presses its greedy
-    key (no epsilon: the labeller's own exploration bursts do the perturbing, as they did for
-    P); with a safety network, P's greedy key is pressed while ``S(s) < threshold`` and for
-    ``hold`` more decisions, as :class:`~steer_torchrl.transforms.SafetyArbiter` does in
-    stage 5, so the labelled states are those the deployed agent visits.
-
-    Keys: reads ``observation``; writes ``action`` (one-hot, 3 keys) and ``action_value``.
-
-    Args:
-        q_net: Q (``PaperCNN`` with the ``q`` head).
-        safety_net: S, or ``None`` for an arm without the safety module.
-        safe_policy: P (``policy`` head), needed with ``safety_net``.
-        threshold: S below it is unsafe.
-        hold: decisions P keeps driving after S recovers.
+    A :class:`~steer_torchrl.stages.rl.Driver` with epsilon 0 that counts ``decisions`` and
+    ``takeovers`` (built lazily: importing the stage graph must not import the RL stack).
 
     Examples:
         >>> import torch
@@ -341,46 +354,10 @@ class AgentDriver(TensorDictModuleBase):
         >>> td["action"].shape, agent.takeovers  # S < 2 always: P drove
         (torch.Size([3]), 1)
     """
-
-    def __init__(
-        self,
-        q_net: torch.nn.Module,
-        safety_net: torch.nn.Module | None = None,
-        safe_policy: torch.nn.Module | None = None,
-        threshold: float = 0.0,
-        hold: int = 0,
-    ) -> None:
-        from steer_torchrl.models import make_qvalue_module
-
-        super().__init__()
-        if safety_net is not None and safe_policy is None:
-            raise ValueError("a safety network needs the safe policy P that takes over")
-        self.in_keys, self.out_keys = ["observation"], ["action", "action_value"]
-        self.q_actor = make_qvalue_module(q_net.eval())
-        self.safety_net, self.safe_policy = safety_net, safe_policy
-        self.threshold, self.hold = float(threshold), int(hold)
-        self.decisions, self.takeovers, self._left = 0, 0, 0
-
-    def forward(self, td):
-        from steer_torchrl.transforms.learned_reward import run_frozen
-        from steer_torchrl.transforms.safety_arbiter import greedy_keys
-
-        with torch.no_grad():
-            td = self.q_actor(td)
-        self.decisions += 1
-        if self.safety_net is None:
-            return td
-        obs = td["observation"]
-        unsafe = bool((run_frozen(self.safety_net, obs) < self.threshold).all())
-        takeover = unsafe or self._left > 0
-        self._left = self.hold if unsafe else max(self._left - 1, 0)
-        if takeover:
-            self.takeovers += 1
-            td.set("action", greedy_keys(self.safe_policy, obs, td["action"].dtype))
-        return td
+    return _agent_driver_class()(q_net, safety_net, safe_policy, threshold, hold)
 
 
-def _agent_labeller(driver: AgentDriver, who: str, explore: float, seed: int):
+def _agent_labeller(driver, who: str, explore: float, seed: int):
     """The scripted reward labeller watching ``driver``; its name (in the MCAP) names the driver."""
     from steer_torchrl.instructors import RewardLabeller
 
