@@ -137,7 +137,8 @@ class LoggerSchema:
 def _rl_schema() -> type:
     """Stage 5 in a recipe: :class:`~steer_torchrl.stages.rl.RLConfig`'s fields and defaults
     (the arm, env and seed come from the recipe), plus which arms to run, the arm repeated
-    with the 20%-label reward, and how long P drives to measure its own average reward.
+    with the 20%-label reward, how long P drives to measure its own average reward, and how
+    many arms train side by side (one process each).
 
     Built from ``RLConfig`` so the two cannot drift; OmegaConf needs real types, not the
     string annotations of a ``from __future__ import annotations`` module.
@@ -155,6 +156,8 @@ def _rl_schema() -> type:
         ),
         ("ablation_arm", Optional[str], dataclasses.field(default=None)),  # noqa: UP045
         ("p_reward_seconds", float, dataclasses.field(default=60.0)),
+        # arms trained at once, each in its own process with rl.threads torch threads
+        ("parallel_arms", int, dataclasses.field(default=1)),
     ]
     for f in dataclasses.fields(RLConfig):
         if f.name not in ("arm", "env", "seed"):

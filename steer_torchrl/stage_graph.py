@@ -193,14 +193,31 @@ def _rl(cfg, out, inputs, progress):
     arms = settings.pop("arms", ["random", "il", "il_safety", "random_safety"])
     ablation = settings.pop("ablation_arm", None)
     p_reward_seconds = settings.pop("p_reward_seconds", 60.0)
+    parallel = settings.pop("parallel_arms", 1)
     env = _env(cfg)
     results = {}
     plan = [(arm, arm, inputs["reward"]) for arm in arms]
     if ablation and "reward_ablation" in inputs:
         plan.append((f"{ablation}_reward_ablation", ablation, inputs["reward_ablation"]))
-    for name, arm, reward in plan:
-        rcfg = RLConfig(**settings, arm=arm, env=env, seed=cfg.seed)
-        res = rl(rcfg, out / name, inputs["policy"], reward, inputs["safety"], progress)
+    jobs = [
+        (RLConfig(**settings, arm=arm, env=env, seed=cfg.seed), out / name, inputs["policy"],
+         reward, inputs["safety"])
+        for name, arm, reward in plan
+    ]  # fmt: skip
+    if parallel > 1 and len(jobs) > 1:
+        # Arms side by side, one process each (spawned: no forked torch state), each with
+        # its progress bar on its own line; every arm still resumes from its checkpoint.
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(
+            min(parallel, len(jobs)), mp_context=mp.get_context("spawn")
+        ) as ex:
+            futures = [ex.submit(rl, *job, progress, i) for i, job in enumerate(jobs)]
+            done = [f.result() for f in futures]
+    else:
+        done = [rl(*job, progress) for job in jobs]
+    for (name, _, _), res in zip(plan, done):
         results[name] = {k: v for k, v in res.items() if k != "rows"}
     # The paper's yardstick: P's own average reward under R ("-0.45" in the paper).
     p, _ = load_network(inputs["policy"], head="policy")

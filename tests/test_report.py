@@ -28,6 +28,7 @@ TINY = [
     "rl.batch_size=4",
     "rl.target_update_interval=5",
     "rl.p_reward_seconds=2",
+    "rl.parallel_arms=2",  # the two arms side by side, in two processes
 ]
 
 

@@ -379,6 +379,7 @@ def rl(
     reward: str | Path | PaperCNN | None = None,
     safety: str | Path | PaperCNN | None = None,
     progress: bool = True,
+    progress_position: int | None = None,
 ) -> dict[str, Any]:
     """Train Q by double DQN on R(s); writes ``q.pt``, ``metrics.csv``, ``rl_curves.png``.
 
@@ -389,6 +390,7 @@ def rl(
         reward: R (``reward.pt`` or a network): the only reward the agent gets.
         safety: S (``safety.pt``, whose ``extra["threshold"]`` is used, or a network).
         progress: show a progress bar with the epoch's live figures.
+        progress_position: the bar's line (tqdm's ``position``), for arms run side by side.
 
     Returns:
         The last epoch's metrics, ``rows`` (one per epoch), ``artifact`` and ``resumed_from``.
@@ -400,11 +402,11 @@ def rl(
         >>> out["avg_reward"], out["takeover_fraction"]  # doctest: +SKIP
     """
     with torch_threads(cfg.threads):  # restored after: the caller's other work keeps its own
-        return _train_q(cfg, Path(out_dir), policy, reward, safety, progress)
+        return _train_q(cfg, Path(out_dir), policy, reward, safety, progress, progress_position)
 
 
 def _train_q(
-    cfg: RLConfig, out_dir: Path, policy, reward, safety, progress: bool
+    cfg: RLConfig, out_dir: Path, policy, reward, safety, progress: bool, position=None
 ) -> dict[str, Any]:
     out_dir.mkdir(parents=True, exist_ok=True)
     for stale in out_dir.glob(".checkpoint.pt.tmp*"):  # a checkpoint write a kill cut short
@@ -484,7 +486,9 @@ def _train_q(
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.frames, initial=frames, desc=f"rl {cfg.arm}", unit="frame")
+        bar = tqdm(
+            total=cfg.frames, initial=frames, desc=f"rl {cfg.arm}", unit="frame", position=position
+        )
     if frames < cfg.frames:
         # Only the safety arms get the module (in the driver): others ignore a safety.pt.
         env = make_rl_env(cfg)
