@@ -175,7 +175,9 @@ class Driver(TensorDictModuleBase):
             if p_net is None:
                 raise ValueError("the safety module needs the safe policy P (p_net=)")
             self.out_keys += [SCORE_KEY, TAKEOVER_KEY]
-        self.q, self.p_net, self.safety_net, self.p_drives = q, p_net, safety_net, False
+        self.q, self.p_net, self.safety_net = q, p_net, safety_net
+        # A buffer, not a bool attribute: collector workers receive buffers with the weights.
+        self.register_buffer("_p_drives", torch.zeros((), dtype=torch.bool))
         # One pass over the observation for Q and the network it is paired with: S in the
         # safety arms, else P (FusedCNNs.first: conv1 once; oneDNN's convolution costs the
         # same up to 16 output channels, so pairs, not triples). The partner's remaining
@@ -188,6 +190,15 @@ class Driver(TensorDictModuleBase):
         self.explore = EGreedyModule(action_spec(), eps_init=epsilon, eps_end=epsilon)
         self.register_buffer("_hold_left", torch.zeros((), dtype=torch.long))
         self.train()
+
+    @property
+    def p_drives(self) -> bool:
+        """P drives (the policy-evaluation phase of the IL arms)."""
+        return bool(self._p_drives)
+
+    @p_drives.setter
+    def p_drives(self, on: bool) -> None:
+        self._p_drives.fill_(bool(on))
 
     def train(self, mode: bool = True) -> Driver:
         super().train(mode)
