@@ -100,6 +100,8 @@ class RLConfig:
         env: the game and transforms (paper: Black Cat County, our ``county``).
         seed: seeds Q's init, exploration, sampling and the game. threads: torch threads
             (1: the loop is many small ops, which extra threads slow down; 0 = torch's default).
+        channels_last: Q's convolutions in NHWC (same values to ~1e-6; oneDNN's kernels for
+            so few channels prefer it: ~1.5x faster updates, ``tools/bench_train.py``).
     """
 
     arm: str = "il_safety"
@@ -123,6 +125,7 @@ class RLConfig:
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     seed: int = 0
     threads: int = 1
+    channels_last: bool = True
 
     def __post_init__(self) -> None:
         if self.arm not in ARMS:
@@ -441,7 +444,11 @@ def _train_q(
         threshold = float(load_network(safety, head="safety")[1]["extra"]["threshold"])
 
     # Q: P's architecture without the softmax; IL initialisation copies P but the last layer.
-    q = PaperCNN(dataclasses.replace((p or r).cfg, head="q", dropout=cfg.q_dropout))
+    q = PaperCNN(
+        dataclasses.replace(
+            (p or r).cfg, head="q", dropout=cfg.q_dropout, channels_last=cfg.channels_last
+        )
+    )
     if cfg.il_init:
         init_q_from_policy(q, p, bound=cfg.init_bound)
     q_actor, loss_fn, target, optim = make_learner(cfg, q)
@@ -556,6 +563,14 @@ def _train_q(
     return {**metrics, "rows": rows, "artifact": str(path), "resumed_from": resumed_from}
 
 
+def _parse_bool(text: str) -> bool:
+    if text.lower() in ("1", "true", "yes", "on"):
+        return True
+    if text.lower() in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """``python -m steer_torchrl.stages.rl --out DIR --reward R.pt ...`` (``--help`` lists all)."""
     parser = argparse.ArgumentParser(
@@ -571,6 +586,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for f in dataclasses.fields(RLConfig):
         if f.name != "env":
             kind = type(f.default) if f.default is not None else float
+            if kind is bool:  # argparse's bool("false") is True
+                kind = _parse_bool
             parser.add_argument(
                 f"--{f.name.replace('_', '-')}",
                 type=kind,
