@@ -182,6 +182,23 @@ def _safety(cfg, out, inputs, progress):
     )
 
 
+def _die_with_parent() -> None:
+    """In an arm's worker process: exit when the run's process dies (even by SIGKILL).
+
+    Otherwise an orphaned arm keeps training and writing its checkpoint while a rerun of the
+    same command resumes that arm too: two writers of one checkpoint. Linux's
+    ``PR_SET_PDEATHSIG``; elsewhere the pool's own shutdown has to do.
+    """
+    import ctypes
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        if os.getppid() == 1:  # the parent died before prctl took effect
+            os._exit(1)
+
+
 def _rl(cfg, out, inputs, progress):
     """Stage 5 once per arm (``rl.arms``), each in ``rl/<arm>/``; plus P's own average reward."""
     from steer_torchrl.models import make_policy_module, make_reward_module
@@ -211,7 +228,9 @@ def _rl(cfg, out, inputs, progress):
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(
-            min(parallel, len(jobs)), mp_context=mp.get_context("spawn")
+            min(parallel, len(jobs)),
+            mp_context=mp.get_context("spawn"),
+            initializer=_die_with_parent,
         ) as ex:
             futures = [ex.submit(rl, *job, progress, i) for i, job in enumerate(jobs)]
             done = [f.result() for f in futures]

@@ -216,3 +216,58 @@ def test_driver_safety_module_decides_as_the_arbiter_and_presses_p_s_key():
         else:
             assert torch.equal(td["action"], key)
     assert got == want and 0 < sum(got) < 12
+
+
+def _spawned_children(pid: int) -> list[int]:
+    """Live processes whose parent is ``pid`` and that multiprocessing spawned (Linux /proc)."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                spawned = b"spawn_main" in f.read()
+        except OSError:
+            continue
+        if ppid == pid and spawned:
+            found.append(int(entry))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_arms_side_by_side_die_with_a_killed_run(nets, tmp_path):
+    # rl.parallel_arms trains arms in spawned processes; a SIGKILLed run must not leave them
+    # training (and writing checkpoints) behind while a rerun resumes the same arms.
+    import shutil
+
+    for name, stage in (("policy", "imitation"), ("reward", "reward_induction"),
+                        ("safety", "safety")):  # fmt: skip
+        (tmp_path / stage).mkdir()
+        shutil.copy(nets[name], tmp_path / stage / f"{name}.pt")
+    cmd = [sys.executable, "-m", "steer_torchrl.cli", "run", "quickstart", f"run_dir={tmp_path}",
+           "stages=[rl]", "rl.arms=[random,il]", "rl.parallel_arms=2", "rl.frames=100000",
+           "rl.epoch_frames=50", "rl.checkpoint_frames=50"]  # fmt: skip
+    env = {**os.environ, "SDL_VIDEODRIVER": "offscreen"}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 150
+    while len(_spawned_children(proc.pid)) < 2 or not list(tmp_path.glob("rl/*/checkpoint.pt")):
+        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+        assert time.monotonic() < deadline, "the arms did not start within 150 s"
+        time.sleep(0.2)
+    workers = _spawned_children(proc.pid)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    deadline = time.monotonic() + 20
+    while any(_alive(w) for w in workers):
+        assert time.monotonic() < deadline, "arm processes outlived the killed run"
+        time.sleep(0.2)
