@@ -38,6 +38,7 @@ from typing import Any, Optional
 
 from omegaconf import DictConfig, OmegaConf
 
+from steer_torchrl.collectors import CollectorConfig
 from steer_torchrl.envs.make_env import EnvConfig
 from steer_torchrl.stage_graph import (
     ARTIFACTS,
@@ -120,14 +121,6 @@ class InstructorSchema:
 
 
 @dataclasses.dataclass
-class CollectorSchema:
-    """TorchRL's ``Collector`` front door: ``backend`` and ``num_collectors``."""
-
-    backend: str = "sync"
-    num_collectors: int = 1
-
-
-@dataclasses.dataclass
 class LoggerSchema:
     """Where metrics go: ``csv`` (always, beside PNG curves) or ``tensorboard`` as well."""
 
@@ -160,7 +153,7 @@ def _rl_schema() -> type:
         ("parallel_arms", int, dataclasses.field(default=1)),
     ]
     for f in dataclasses.fields(RLConfig):
-        if f.name not in ("arm", "env", "seed"):
+        if f.name not in ("arm", "env", "seed", "collector"):
             fields.append((f.name, types[str(f.type)], dataclasses.field(default=f.default)))
     return dataclasses.make_dataclass("RLSchema", fields)
 
@@ -186,7 +179,7 @@ class RunSchema:
     model: ModelSchema = dataclasses.field(default_factory=ModelSchema)
     stage: StageSchema = dataclasses.field(default_factory=StageSchema)
     instructor: InstructorSchema = dataclasses.field(default_factory=InstructorSchema)
-    collector: CollectorSchema = dataclasses.field(default_factory=CollectorSchema)
+    collector: CollectorConfig = dataclasses.field(default_factory=CollectorConfig)
     logger: LoggerSchema = dataclasses.field(default_factory=LoggerSchema)
     rl: RLSchema = dataclasses.field(default_factory=RLSchema)
 
@@ -285,8 +278,8 @@ def graph(cfg: DictConfig) -> list[Node]:
 
 def _unknown_keys(given: Any, schema: Any, prefix: str = "") -> list[str]:
     """Keys of ``given`` absent from ``schema``."""
-    if not isinstance(given, dict) or not isinstance(schema, dict):
-        return []
+    if not isinstance(given, dict) or not isinstance(schema, dict) or not schema:
+        return []  # an empty schema dict is free-form (e.g. collector.ray_init)
     out = []
     for key, value in given.items():
         if key == "hydra":

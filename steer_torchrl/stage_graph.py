@@ -212,13 +212,16 @@ def _rl(cfg, out, inputs, progress):
     p_reward_seconds = settings.pop("p_reward_seconds", 60.0)
     parallel = settings.pop("parallel_arms", 1)
     env = _env(cfg)
+    from steer_torchrl.collectors import CollectorConfig
+
+    collector = CollectorConfig.from_mapping(cfg.collector)
     results = {}
     plan = [(arm, arm, inputs["reward"]) for arm in arms]
     if ablation and "reward_ablation" in inputs:
         plan.append((f"{ablation}_reward_ablation", ablation, inputs["reward_ablation"]))
     jobs = [
-        (RLConfig(**settings, arm=arm, env=env, seed=cfg.seed), out / name, inputs["policy"],
-         reward, inputs["safety"])
+        (RLConfig(**settings, arm=arm, env=env, collector=collector, seed=cfg.seed), out / name,
+         inputs["policy"], reward, inputs["safety"])
         for name, arm, reward in plan
     ]  # fmt: skip
     if parallel > 1 and len(jobs) > 1:

@@ -99,7 +99,7 @@ def test_rl_schema_mirrors_the_rl_stage_config():
 
     stage = {f.name: f.default for f in dataclasses.fields(RLConfig)}
     schema = {f.name: f.default for f in dataclasses.fields(RLSchema)}
-    for name in set(stage) - {"arm", "env", "seed"}:
+    for name in set(stage) - {"arm", "env", "seed", "collector"}:
         assert schema[name] == stage[name], name
 
 

@@ -271,3 +271,28 @@ def test_arms_side_by_side_die_with_a_killed_run(nets, tmp_path):
     while any(_alive(w) for w in workers):
         assert time.monotonic() < deadline, "arm processes outlived the killed run"
         time.sleep(0.2)
+
+
+@pytest.mark.parametrize(
+    "collector",
+    [
+        {"backend": "multiprocess", "num_collectors": 2},
+        {"backend": "ray", "num_collectors": 2, "ray_address": "local", "ray_num_cpus": 2},
+    ],
+    ids=["multiprocess", "ray"],
+)
+def test_rl_stage_with_two_collector_workers(collector, nets, tmp_path):
+    # The RL stage end to end with its env stepped in two worker processes (or Ray actors):
+    # every worker's frames reach its own replay stream, policy evaluation (P driving, a
+    # buffer pushed with the weights) ends on time in the workers too, the run resumes.
+    from steer_torchrl.collectors import CollectorConfig
+
+    cfg = RLConfig(arm="il", collector=CollectorConfig(**collector), **TINY)
+    res = rl(cfg, tmp_path, **nets, progress=False)
+    rows = _rows(tmp_path / "metrics.csv")
+    assert [r["frames"] for r in rows] == ["10", "20", "30"] and res["updates"] > 0
+    assert [float(r["policy_evaluation_fraction"]) for r in rows] == [1.0, 0.0, 0.0]
+    streams = load_artifact(tmp_path / "checkpoint.pt")["memory"]["streams"]
+    assert len(streams) == 2 and all(s["written"] > 0 for s in streams)
+    again = rl(cfg, tmp_path, **nets, progress=False)  # finished: nothing more to collect
+    assert again["resumed_from"] == 30 and again["updates"] == res["updates"]

@@ -40,7 +40,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.envs.transforms import Transform
 
-__all__ = ["FramePairSampler", "FrameReplay", "RebuildFramePairs", "to_uint8"]
+__all__ = ["FramePairSampler", "FrameReplay", "RebuildFramePairs", "StreamReplay", "to_uint8"]
 
 
 def to_uint8(obs: torch.Tensor) -> torch.Tensor:
@@ -287,3 +287,56 @@ class FrameReplay:
         self._episode_start = state["episode_start"]
         self._last_was_end = state["last_was_end"]
         self._pending = state["pending"]
+
+
+class StreamReplay:
+    """One :class:`FrameReplay` per collector worker, sampled as one memory.
+
+    A frame ring rebuilds each transition's frame pairs from the frames around it, so every
+    ring must hold one continuous stream: batches of several workers written into one ring
+    would break an episode at every batch and pair the first ``gap`` frames after each break
+    with the wrong past. Each worker (``steer_torchrl.collectors.worker_batches``) gets its own
+    ring of ``capacity / workers`` screens, so the memory as a whole still holds the
+    ``capacity`` most recent screens; :meth:`sample` draws uniformly over all transitions.
+
+    Examples:
+        >>> memory = StreamReplay(capacity=5000, workers=2)
+        >>> [m.capacity for m in memory.streams]
+        [2500, 2500]
+    """
+
+    def __init__(self, capacity: int = 5000, gap: int = 5, workers: int = 1) -> None:
+        self.streams = [FrameReplay(capacity // workers, gap) for _ in range(workers)]
+
+    def __len__(self) -> int:
+        return sum(len(m) for m in self.streams)
+
+    def extend(self, batch: TensorDictBase, worker: int = 0) -> torch.Tensor:
+        """Write worker ``worker``'s time-ordered steps ``[T]``."""
+        return self.streams[worker].extend(batch)
+
+    def sample(self, batch_size: int) -> TensorDictBase:
+        """``batch_size`` transitions drawn uniformly over every stream (with replacement)."""
+        if len(self.streams) == 1:
+            return self.streams[0].sample(batch_size)
+        sizes = torch.tensor([len(m) for m in self.streams], dtype=torch.float)
+        counts = torch.bincount(
+            torch.multinomial(sizes, batch_size, replacement=True), minlength=len(sizes)
+        )
+        parts = [m.sample(int(n)) for m, n in zip(self.streams, counts) if n > 0]
+        return torch.cat(parts) if len(parts) > 1 else parts[0]
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"streams": [m.state_dict() for m in self.streams]}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if "streams" not in state:  # a one-ring checkpoint (FrameReplay's own layout)
+            state = {"streams": [state]}
+        if len(state["streams"]) != len(self.streams):
+            raise ValueError(
+                f"the checkpoint's replay memory has {len(state['streams'])} worker streams, "
+                f"this run collects with {len(self.streams)}: resume with the same "
+                "collector.num_collectors (or start a new run directory)"
+            )
+        for m, s in zip(self.streams, state["streams"]):
+            m.load_state_dict(s)

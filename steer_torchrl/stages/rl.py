@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import random
 import time
@@ -30,12 +31,18 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torch.optim import Adam
-from torchrl.collectors import Collector
 from torchrl.envs import ExcludeTransform, InitTracker, TransformedEnv
 from torchrl.modules import EGreedyModule
 from torchrl.objectives import DQNLoss, HardUpdate
 
 from steer_torchrl.checkpoint import save_atomic
+from steer_torchrl.collectors import (
+    BACKENDS,
+    CollectorConfig,
+    make_collector,
+    push_policy_weights,
+    worker_batches,
+)
 from steer_torchrl.envs import EnvConfig, make_env
 from steer_torchrl.models import (
     POLICY_EVALUATION_LAYERS,
@@ -47,7 +54,7 @@ from steer_torchrl.models import (
     make_qvalue_module,
 )
 from steer_torchrl.stages.artifacts import load_network, save_network
-from steer_torchrl.stages.replay import FrameReplay
+from steer_torchrl.stages.replay import StreamReplay
 from steer_torchrl.stages.training import _write_csv, seed_everything
 from steer_torchrl.threads import torch_threads
 from steer_torchrl.transforms import LearnedReward, SafetyArbiter
@@ -98,10 +105,13 @@ class RLConfig:
             driving after S recovers (0: the paper's equation).
         q_dropout: Q's dropout (see the module docstring). init_bound: IL head U[-b, b] (1e-3).
         env: the game and transforms (paper: Black Cat County, our ``county``).
+        collector: who steps the env (:mod:`steer_torchrl.collectors`: in-process, worker
+            processes or Ray actors); the learner here is the only writer of checkpoints.
         seed: seeds Q's init, exploration, sampling and the game. threads: torch threads
             (1: the loop is many small ops, which extra threads slow down; 0 = torch's default).
         channels_last: Q's convolutions in NHWC (same values to ~1e-6; oneDNN's kernels for
-            so few channels prefer it: ~1.5x faster updates, ``tools/bench_train.py``).
+            so few channels prefer it: ~1.5x faster updates, ``tools/bench_train.py``). Off
+            with the Ray collector, whose weight transfer needs contiguous tensors.
     """
 
     arm: str = "il_safety"
@@ -123,6 +133,7 @@ class RLConfig:
     q_dropout: float = 0.0
     init_bound: float = 1e-3
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
+    collector: CollectorConfig = dataclasses.field(default_factory=CollectorConfig)
     seed: int = 0
     threads: int = 1
     channels_last: bool = True
@@ -446,13 +457,17 @@ def _train_q(
     # Q: P's architecture without the softmax; IL initialisation copies P but the last layer.
     q = PaperCNN(
         dataclasses.replace(
-            (p or r).cfg, head="q", dropout=cfg.q_dropout, channels_last=cfg.channels_last
+            (p or r).cfg,
+            head="q",
+            dropout=cfg.q_dropout,
+            # TorchRL's Ray weight transfer (gloo) receives into contiguous tensors only
+            channels_last=cfg.channels_last and not cfg.collector.remote,
         )
     )
     if cfg.il_init:
         init_q_from_policy(q, p, bound=cfg.init_bound)
     q_actor, loss_fn, target, optim = make_learner(cfg, q)
-    memory = FrameReplay(cfg.memory_frames, gap=cfg.env.frame_gap)
+    memory = StreamReplay(cfg.memory_frames, cfg.env.frame_gap, cfg.collector.num_collectors)
     driver = Driver(q, cfg.epsilon, p, s if cfg.uses_safety else None, threshold or 0.0,
                     cfg.safety_hold)  # fmt: skip
     # R(s_t) of each collected batch at once, on the learner side (LearnedReward.forward):
@@ -509,17 +524,19 @@ def _train_q(
         )
     if frames < cfg.frames:
         # Only the safety arms get the module (in the driver): others ignore a safety.pt.
-        env = make_rl_env(cfg)
-        env.set_seed(cfg.seed + frames)  # a resumed run drives on from a fresh episode
         evaluating = cfg.il_init and frames < cfg.policy_eval_frames
         set_policy_evaluation(q, driver, evaluating)
-        collector = Collector(
-            env, driver, frames_per_batch=cfg.frames_per_batch, total_frames=cfg.frames - frames
-        )
+        # TorchRL's Collector in this process, in worker processes or on Ray actors
+        # (cfg.collector); a resumed run drives on from fresh episodes (seed + frames).
+        collector = make_collector(
+            cfg.collector, functools.partial(make_rl_env, cfg), driver,
+            cfg.frames_per_batch, cfg.frames - frames, seed=cfg.seed + frames,
+        )  # fmt: skip
         t0 = time.perf_counter()
         for batch in collector:  # frames_per_batch decisions of the driver (and arbiter)
-            learned_reward(batch)  # ("next", "reward") = R(s_t), the only reward there is
-            memory.extend(batch)
+            for worker, part in worker_batches(batch):  # each worker's frames in time order
+                learned_reward(part)  # ("next", "reward") = R(s_t), the only reward there is
+                memory.extend(part, worker)
             for key, value in batch_sums(batch, evaluating).items():
                 epoch[key] = epoch.get(key, 0) + value
             frames += batch.numel()
@@ -535,6 +552,7 @@ def _train_q(
                 updates += 1
                 epoch["loss"] = epoch.get("loss", 0.0) + loss.item()
                 epoch["updates"] = epoch.get("updates", 0) + 1
+            push_policy_weights(collector)  # workers act with the new Q (no-op in-process)
             epoch["seconds"] = epoch.get("seconds", 0.0) + time.perf_counter() - t0
             t0 = time.perf_counter()  # the seconds include collecting the batch
             if frames % cfg.epoch_frames == 0 or frames == cfg.frames:
@@ -583,8 +601,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         parser.add_argument(f"--{name}", help=f"{name}.pt from its stage")
     parser.add_argument("--track", default=EnvConfig().game.track, help="game track")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--collector", default="sync", choices=BACKENDS, help="who steps the env (collectors)"
+    )
+    parser.add_argument("--num-collectors", type=int, default=1, help="collector workers")
     for f in dataclasses.fields(RLConfig):
-        if f.name != "env":
+        if f.name not in ("env", "collector"):
             kind = type(f.default) if f.default is not None else float
             if kind is bool:  # argparse's bool("false") is True
                 kind = _parse_bool
@@ -598,8 +620,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = vars(parser.parse_args(argv))
     env = EnvConfig()
     env.game.track = args.pop("track")
+    collector = CollectorConfig(args.pop("collector"), args.pop("num_collectors"))
     fields = {f.name for f in dataclasses.fields(RLConfig)}
-    cfg = RLConfig(env=env, **{k: v for k, v in args.items() if k in fields})
+    cfg = RLConfig(env=env, collector=collector, **{k: v for k, v in args.items() if k in fields})
     result = rl(
         cfg, args["out"], args["policy"], args["reward"], args["safety"], not args["no_progress"]
     )

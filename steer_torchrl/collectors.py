@@ -1,0 +1,436 @@
+"""Where the RL stage's frames come from: TorchRL's ``Collector`` in-process, in local worker
+processes, or on Ray actors (issue 7, "scale beyond one machine").
+
+One front door, :func:`make_collector`, turns a :class:`CollectorConfig` (``conf/collector/``)
+into TorchRL's ``Collector(..., backend=...)``:
+
+===============  ==========================================  =================================
+``backend``      TorchRL collector                           each batch
+===============  ==========================================  =================================
+``sync``         ``Collector`` in this process (default)     ``[T]`` of the one env
+``multiprocess`` ``MultiSyncCollector`` (``backend="process",  ``[W, T / W]``: every worker's
+                 sync=True``), spawned processes             slice, stacked in worker order
+``async``        ``MultiAsyncCollector`` (``sync=False``)    ``[T]`` of whichever worker was
+                                                             ready first
+``ray``          ``RayCollector``: one ``Collector`` actor   ``[W, T / W]`` (``ray_sync``) or
+                 per worker, local instance or a cluster     ``[T]`` of one worker
+===============  ==========================================  =================================
+
+``T`` is ``frames_per_batch``: every backend yields that many frames a batch, so the stage's
+frame counts (epochs, checkpoints) mean the same whatever collects them.
+
+What the learner has to know:
+
+* **Weights.** Workers hold a copy of the policy. After Q's updates call
+  :func:`push_policy_weights` (TorchRL's ``update_policy_weights_``): the parameters *and
+  buffers* of the whole policy module go out (P's frozen ones too, ~1.4 MB, cheap). Python
+  attributes (a ``bool`` flag on the module) do not: keep such state in a registered buffer.
+  In-process it is a no-op (the collector runs the learner's own module).
+* **Worker streams.** Each env gets a :class:`WorkerTag`: frames carry ``worker`` (int64
+  ``[..., 1]``), so :func:`worker_batches` splits any backend's batch into per-worker,
+  time-ordered ``[t]`` pieces (what a replay memory that checks frame continuity needs).
+* **Seeds.** Worker ``w`` seeds its env (and, in a worker process, torch, numpy and
+  ``random``) with :func:`worker_seed` ``(seed, w)``: worker 0 gets ``seed`` itself, so one
+  in-process collector drives exactly as ``env.set_seed(seed)`` did; the others get distinct
+  seeds derived from it.
+* **Threads.** Each worker runs ``worker_threads`` torch threads (1: batch-1 inference is many
+  small ops that extra threads slow down, see :mod:`steer_torchrl.threads`).
+* **Checkpoints.** Workers only step envs and run the policy; the learner's loop (this process)
+  is the one place that saves. Code that can run on both sides can ask :func:`is_learner`.
+  Worker processes are *spawned* and import the main module as ``__mp_main__``: scripts must
+  keep their work under ``if __name__ == "__main__":``.
+
+The env factory must pickle: a module-level function or a ``functools.partial`` of one over
+picklable arguments (dataclass configs and ``nn.Module`` networks are), e.g.
+``partial(make_rl_env, cfg, reward_net, safety_net, safe_policy, threshold)``. Lambdas work
+too (TorchRL cloudpickles factories).
+
+Examples:
+    >>> from functools import partial
+    >>> from steer_torchrl.collectors import CollectorConfig, make_collector, worker_batches
+    >>> from steer_torchrl.models import PaperCNN, make_qvalue_module
+    >>> from steer_torchrl.stages.rl import RLConfig, make_rl_env
+    >>> env_fn = partial(make_rl_env, RLConfig(), PaperCNN(head="reward"))
+    >>> policy = make_qvalue_module(PaperCNN(head="q"))
+    >>> collector = make_collector(CollectorConfig(), env_fn, policy, 4, 8, seed=0)
+    >>> [(w, b.shape) for batch in collector for w, b in worker_batches(batch)]
+    [(0, torch.Size([4])), (0, torch.Size([4]))]
+    >>> collector.shutdown()
+"""
+
+# No ``from __future__ import annotations``: OmegaConf reads CollectorConfig's annotations as
+# real types, so the dataclass can serve as the recipes' ``collector`` schema.
+
+import dataclasses
+import importlib.util
+import os
+import random
+from collections.abc import Callable, Iterator, Mapping
+from typing import Any, Dict, Optional  # noqa: UP035 -- OmegaConf needs typing's Dict/Optional
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.collectors import BaseCollector, Collector
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import EnvBase
+from torchrl.envs.transforms import Transform
+
+__all__ = [
+    "BACKENDS",
+    "WORKER_ENV_VAR",
+    "WORKER_KEY",
+    "CollectorConfig",
+    "WorkerEnv",
+    "WorkerTag",
+    "is_learner",
+    "make_collector",
+    "push_policy_weights",
+    "ray_init_config",
+    "worker_batches",
+    "worker_seed",
+]
+
+BACKENDS = ("sync", "multiprocess", "async", "ray")
+#: The frame entry naming the worker that collected it.
+WORKER_KEY = "worker"
+#: Set (to the worker's index) in every collector worker process and Ray actor.
+WORKER_ENV_VAR = "STEER_TORCHRL_COLLECTOR_WORKER"
+
+
+@dataclasses.dataclass
+class CollectorConfig:
+    """How the RL stage collects frames (Hydra group ``collector``).
+
+    Attributes:
+        backend: ``sync`` (in-process), ``multiprocess`` (workers in lock step),
+            ``async`` (first ready worker first) or ``ray`` (Ray actors).
+        num_collectors: workers (envs); ``sync`` has exactly one.
+        worker_threads: torch intra-op threads in each worker (1; 0 leaves torch's default).
+        learner_threads: torch threads left to the learner while local workers run;
+            ``None``: TorchRL's rule, the current count minus the workers (at least 1).
+        ray_address: ``None``: Ray's own lookup (``RAY_ADDRESS``, else the cluster last
+            started on this machine, else a new local instance); ``"local"``: always a new
+            local instance; ``"auto"``: the running cluster, or fail; ``"HOST:6379"``: a
+            cluster's head node, the learner on one of the nodes; ``"ray://HOST:10001"``: Ray
+            Client. Either way each actor opens a torch.distributed (gloo) connection back to
+            the learner's host for the weight pushes, so that host must be reachable.
+        ray_num_cpus: CPUs of a new local instance (``None``: all cores). Not sent with a
+            cluster address; with ``ray_address=None`` Ray refuses it if it finds a cluster.
+        ray_sync: ``True``: every batch holds a slice of every worker, like
+            ``multiprocess``; ``False``: one worker's batch, first ready first, like ``async``.
+        ray_worker_cpus: CPUs each collector actor reserves (Ray places actors by it).
+        ray_worker_memory_mb: memory each actor reserves (``None``: none reserved).
+        ray_init: more ``ray.init`` keyword arguments, e.g. ``runtime_env`` (code and env
+            vars for the cluster's nodes) or ``namespace``.
+    """
+
+    backend: str = "sync"
+    num_collectors: int = 1
+    worker_threads: int = 1
+    learner_threads: Optional[int] = None  # noqa: UP045
+    ray_address: Optional[str] = None  # noqa: UP045
+    ray_num_cpus: Optional[int] = None  # noqa: UP045
+    ray_sync: bool = False
+    ray_worker_cpus: float = 1.0
+    ray_worker_memory_mb: Optional[int] = None  # noqa: UP045
+    ray_init: Dict[str, Any] = dataclasses.field(default_factory=dict)  # noqa: UP006
+
+    def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ValueError(f"collector backend must be one of {BACKENDS}, got {self.backend!r}")
+        if int(self.num_collectors) < 1:
+            raise ValueError(f"num_collectors must be at least 1, got {self.num_collectors}")
+        if self.backend == "sync" and self.num_collectors != 1:
+            raise ValueError(
+                f"backend 'sync' collects in this process with one env, got num_collectors="
+                f"{self.num_collectors}; use backend 'multiprocess', 'async' or 'ray' for more"
+            )
+
+    @classmethod
+    def from_mapping(cls, cfg: Mapping[str, Any] | None) -> "CollectorConfig":
+        """From a mapping (e.g. Hydra's ``cfg.collector``); unknown keys are errors."""
+        from omegaconf import DictConfig, OmegaConf
+
+        if isinstance(cfg, DictConfig):  # plain containers all the way down, for ray.init
+            cfg = OmegaConf.to_container(cfg, resolve=True)
+        cfg = dict(cfg or {})
+        allowed = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(cfg) - allowed)
+        if unknown:
+            raise KeyError(f"unknown key(s) {unknown} in collector; allowed: {sorted(allowed)}")
+        if cfg.get("ray_init") is not None:
+            cfg["ray_init"] = dict(cfg["ray_init"])
+        return cls(**cfg)
+
+    @property
+    def remote(self) -> bool:
+        """Whether the envs run outside this process."""
+        return self.backend != "sync"
+
+    @property
+    def lock_step(self) -> bool:
+        """Whether every batch holds a slice of every worker (``[W, T / W]``)."""
+        return self.backend == "multiprocess" or (self.backend == "ray" and self.ray_sync)
+
+
+def is_learner() -> bool:
+    """``False`` inside a collector worker (process or Ray actor), ``True`` elsewhere.
+
+    Examples:
+        >>> is_learner()
+        True
+    """
+    return os.environ.get(WORKER_ENV_VAR) is None
+
+
+def worker_seed(seed: int, worker: int) -> int:
+    """Worker ``worker``'s seed: ``seed`` itself for worker 0, a distinct derived one otherwise.
+
+    Derived with numpy's ``SeedSequence``, not ``seed + worker``: a resumed run reseeds with
+    ``seed + frames``, and a linear rule would hand another run's worker the same stream.
+
+    Examples:
+        >>> worker_seed(7, 0), worker_seed(7, 1) != worker_seed(8, 0)
+        (7, True)
+    """
+    if worker == 0:
+        return int(seed)
+    return int(np.random.SeedSequence([int(seed) % 2**32, int(worker)]).generate_state(1)[0])
+
+
+class WorkerTag(Transform):
+    """Write the collecting worker's index into every frame.
+
+    Keys: writes ``worker`` (int64 ``[..., 1]``, constant) on reset and on every step; reads
+    nothing (no truth, no pixels).
+
+    Args:
+        worker: the index to write.
+
+    Examples:
+        >>> from steer_torchrl.envs import make_env
+        >>> env = make_env().append_transform(WorkerTag(3))
+        >>> env.rollout(2)["next", "worker"].flatten().tolist()
+        [3, 3]
+    """
+
+    def __init__(self, worker: int) -> None:
+        super().__init__(in_keys=[], out_keys=[WORKER_KEY])
+        self.worker = int(worker)
+
+    def _tag(self, td: TensorDictBase) -> TensorDictBase:
+        value = torch.full((*td.batch_size, 1), self.worker, dtype=torch.long, device=td.device)
+        return td.set(WORKER_KEY, value)
+
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        return self._tag(tensordict_reset)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._tag(next_tensordict)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._tag(tensordict)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        observation_spec[WORKER_KEY] = Unbounded(
+            shape=(*observation_spec.shape, 1), dtype=torch.long, device=observation_spec.device
+        )
+        return observation_spec
+
+
+class WorkerEnv:
+    """A worker's env factory: the user's factory, seeded, tagged, in a 1-thread worker.
+
+    Called where the env lives: in this process for ``sync``, in the worker process or Ray
+    actor otherwise, where it first marks the process as a worker (:func:`is_learner`), sets
+    the torch thread count and seeds torch, numpy and ``random``. Picklable when
+    ``create_env_fn`` is.
+
+    Args:
+        create_env_fn: returns the env (a TorchRL ``EnvBase``).
+        worker: the worker's index.
+        seed: the run's seed (the env gets :func:`worker_seed` of it); ``None`` leaves it.
+        threads: torch threads in a worker process (0 leaves torch's default).
+        remote: whether it is called in a worker (process or actor) rather than the learner.
+    """
+
+    def __init__(
+        self,
+        create_env_fn: Callable[..., EnvBase],
+        worker: int = 0,
+        seed: int | None = None,
+        threads: int = 1,
+        remote: bool = False,
+    ) -> None:
+        self.create_env_fn = create_env_fn
+        self.worker, self.seed, self.threads, self.remote = int(worker), seed, int(threads), remote
+
+    def __call__(self, **kwargs: Any) -> EnvBase:
+        seed = None if self.seed is None else worker_seed(self.seed, self.worker)
+        if self.remote:
+            os.environ[WORKER_ENV_VAR] = str(self.worker)
+            if self.threads:
+                torch.set_num_threads(self.threads)
+            if seed is not None:  # exploration (EGreedy draws from torch's global RNG)
+                torch.manual_seed(seed)
+                np.random.seed(seed % 2**32)
+                random.seed(seed)
+        env = self.create_env_fn(**kwargs)
+        if seed is not None:
+            env.set_seed(seed)
+        return env.append_transform(WorkerTag(self.worker))
+
+    def __repr__(self) -> str:
+        return (
+            f"WorkerEnv({self.create_env_fn!r}, worker={self.worker}, seed={self.seed}, "
+            f"remote={self.remote})"
+        )
+
+
+def ray_init_config(cfg: CollectorConfig) -> dict[str, Any]:
+    """``ray.init`` keyword arguments for ``cfg`` (used only if Ray is not initialised yet).
+
+    A new local instance gets ``num_cpus=cfg.ray_num_cpus`` and no dashboard (on a small
+    machine its processes cost a core); ``cfg.ray_init`` overrides either.
+
+    Examples:
+        >>> ray_init_config(CollectorConfig(backend="ray", ray_address="local", ray_num_cpus=2))
+        {'address': 'local', 'num_cpus': 2, 'include_dashboard': False}
+        >>> ray_init_config(CollectorConfig(backend="ray", ray_address="ray://head:10001"))
+        {'address': 'ray://head:10001'}
+    """
+    out: dict[str, Any] = {"address": cfg.ray_address}
+    if cfg.ray_address in (None, "local"):  # may start an instance: size it
+        if cfg.ray_num_cpus is not None:
+            out["num_cpus"] = int(cfg.ray_num_cpus)
+        out["include_dashboard"] = False
+    out.update(cfg.ray_init)
+    return out
+
+
+def make_collector(
+    cfg: CollectorConfig | Mapping[str, Any] | None,
+    create_env_fn: Callable[..., EnvBase],
+    policy: nn.Module,
+    frames_per_batch: int,
+    total_frames: int,
+    seed: int | None = None,
+    **collector_kwargs: Any,
+) -> BaseCollector:
+    """TorchRL's collector for ``cfg``: iterate it for batches, ``shutdown()`` it at the end.
+
+    Args:
+        cfg: a :class:`CollectorConfig`, a mapping of its fields, or ``None`` (in-process).
+        create_env_fn: the env factory (pickled to the workers unless ``sync``).
+        policy: the acting module (``TensorDictModule``); workers get a copy, refreshed by
+            :func:`push_policy_weights`.
+        frames_per_batch: frames in every yielded batch (all workers together); lock-step
+            backends need a multiple of ``num_collectors``.
+        total_frames: frames until the iterator stops (a multiple of ``frames_per_batch``),
+            or -1 for endless.
+        seed: the run's seed: worker ``w``'s env gets :func:`worker_seed` ``(seed, w)``.
+        **collector_kwargs: more ``Collector`` arguments (``exploration_type``, ...).
+
+    Returns:
+        The collector (a ``torchrl.collectors.BaseCollector``).
+
+    Raises:
+        ValueError: frame counts the backend cannot split.
+        ImportError: ``ray`` asked for but not installed.
+    """
+    if not isinstance(cfg, CollectorConfig):
+        cfg = CollectorConfig.from_mapping(cfg)
+    n = int(cfg.num_collectors)
+    if cfg.lock_step and frames_per_batch % n:
+        raise ValueError(
+            f"backend {cfg.backend!r} splits each batch of {frames_per_batch} frames evenly "
+            f"across {n} workers; pick a frames_per_batch divisible by {n}"
+        )
+    if total_frames > 0 and total_frames % frames_per_batch:
+        raise ValueError(
+            f"total_frames={total_frames} is not a multiple of frames_per_batch={frames_per_batch}"
+        )
+    env_fns = [WorkerEnv(create_env_fn, w, seed, cfg.worker_threads, cfg.remote) for w in range(n)]
+    common = dict(frames_per_batch=frames_per_batch, total_frames=total_frames, **collector_kwargs)
+    if cfg.backend == "sync":
+        return Collector(env_fns[0], policy, **common)
+    if cfg.backend in ("multiprocess", "async"):
+        lock_step = cfg.backend == "multiprocess"
+        options: dict[str, Any] = {"num_sub_threads": max(1, cfg.worker_threads)}
+        if cfg.learner_threads is not None:
+            options["num_threads"] = int(cfg.learner_threads)
+        if lock_step:
+            options["cat_results"] = "stack"
+        collector = Collector(
+            env_fns,
+            policy,
+            backend="process",
+            num_collectors=n,
+            sync=lock_step,
+            backend_options=options,
+            **common,
+        )
+    else:
+        if importlib.util.find_spec("ray") is None:
+            raise ImportError(
+                "backend 'ray' needs Ray: pip install 'steer-torchrl[ray]' (or 'ray[default]')"
+            )
+        if total_frames < 0:  # RayCollector stops at once on -1 (torchrl 0.14.1); endless is inf
+            common["total_frames"] = float("inf")
+        remote = {"num_cpus": cfg.ray_worker_cpus}
+        if cfg.ray_worker_memory_mb is not None:
+            remote["memory"] = int(cfg.ray_worker_memory_mb) * 1024**2
+        collector = Collector(
+            env_fns,
+            policy,
+            backend="ray",
+            num_collectors=n,
+            sync=cfg.ray_sync,
+            backend_options={"ray_init_config": ray_init_config(cfg), "remote_configs": remote},
+            **common,
+        )
+    push_policy_weights(collector)  # Ray connects its weight sync on the first push
+    return collector
+
+
+def push_policy_weights(collector: BaseCollector, policy: nn.Module | None = None) -> None:
+    """Send the learner's current policy weights (parameters and buffers) to the workers.
+
+    Call it after the updates of each batch. ``policy`` defaults to the module the collector
+    was built with (the learner's own, updated in place by the optimiser). Lock-step backends
+    collect their next batch with the new weights; ``async`` and async Ray may hand over one
+    batch per worker that was already under way with the previous ones.
+
+    Examples:
+        >>> push_policy_weights(collector)  # doctest: +SKIP
+    """
+    if type(collector) is Collector:  # in-process: it runs the learner's own module
+        return
+    if policy is None:
+        collector.update_policy_weights_()
+    else:
+        collector.update_policy_weights_(policy)
+
+
+def worker_batches(batch: TensorDictBase) -> Iterator[tuple[int, TensorDictBase]]:
+    """Split a batch of any backend into ``(worker, frames)``, each time-ordered ``[t]``.
+
+    Handles ``[T]`` (in-process, or one worker's batch) and ``[W, t]`` (lock step).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> b = TensorDict({"worker": torch.tensor([[[0]] * 3, [[1]] * 3])}, [2, 3])
+        >>> [(w, part.shape) for w, part in worker_batches(b)]
+        [(0, torch.Size([3])), (1, torch.Size([3]))]
+    """
+    parts = batch.unbind(0) if batch.batch_dims == 2 else (batch,)
+    if batch.batch_dims not in (1, 2):
+        raise ValueError(f"expected a batch [T] or [W, T], got batch_size {batch.batch_size}")
+    for part in parts:
+        tag = part.get(WORKER_KEY, None)
+        yield (0 if tag is None else int(tag.reshape(-1)[0])), part

@@ -1,0 +1,196 @@
+"""Collectors (issue 7): in-process, two spawned workers (lock step and async), a local Ray.
+
+The policy is Q with a zeroed head, so its ``action_value`` is the head's bias whatever the
+screen: a worker's frames show which weights it drove with.
+"""
+
+import importlib.util
+from functools import partial
+from pathlib import Path
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from steer_torchrl.collectors import (
+    BACKENDS,
+    WORKER_ENV_VAR,
+    CollectorConfig,
+    is_learner,
+    make_collector,
+    push_policy_weights,
+    ray_init_config,
+    worker_batches,
+    worker_seed,
+)
+from steer_torchrl.models import PaperCNN, make_qvalue_module
+from steer_torchrl.stages.rl import RLConfig, make_rl_env
+
+CONF = Path(__file__).resolve().parents[1] / "conf" / "collector"
+SEED = 11
+OLD, NEW = (1.0, 2.0, 3.0), (3.0, 2.0, 1.0)
+
+
+def _set_q(q: PaperCNN, bias) -> None:
+    with torch.no_grad():
+        q.head.weight.zero_()
+        q.head.bias.copy_(torch.tensor(bias))
+
+
+@pytest.fixture
+def setup():
+    """An arm-free RL env factory (R only) and a greedy Q whose action values are OLD."""
+    torch.manual_seed(0)
+    env_fn = partial(make_rl_env, RLConfig(), PaperCNN(head="reward"))
+    q = PaperCNN(head="q")
+    _set_q(q, OLD)
+    return env_fn, q, make_qvalue_module(q)
+
+
+def _values(part) -> set[tuple[float, ...]]:
+    return {tuple(v) for v in part["action_value"].tolist()}
+
+
+def _first_frame(env_fn, policy) -> torch.Tensor:
+    collector = make_collector(None, env_fn, policy, 2, 2, seed=SEED)
+    try:
+        return next(iter(collector))["observation"][0]
+    finally:
+        collector.shutdown()
+
+
+def test_conf_files_are_collector_configs():
+    names = sorted(p.stem for p in CONF.glob("*.yaml"))
+    assert names == sorted(BACKENDS)
+    schema = OmegaConf.structured(CollectorConfig)  # the dataclass works as a Hydra schema
+    for name in names:
+        text = (CONF / f"{name}.yaml").read_text()
+        assert text.startswith("# "), f"{name}.yaml: first line says what it is"
+        cfg = CollectorConfig.from_mapping(
+            OmegaConf.merge(schema, OmegaConf.load(CONF / f"{name}.yaml"))
+        )
+        assert cfg.backend == name and cfg.remote == (name != "sync")
+        assert type(cfg.ray_init) is dict  # plain containers, as ray.init wants them
+
+
+def test_config_errors_say_what_to_do(setup):
+    with pytest.raises(ValueError, match="one of"):
+        CollectorConfig(backend="threads")
+    with pytest.raises(ValueError, match="use backend 'multiprocess'"):
+        CollectorConfig(backend="sync", num_collectors=2)
+    with pytest.raises(KeyError, match="ray_adress"):
+        CollectorConfig.from_mapping({"backend": "ray", "ray_adress": "auto"})
+    env_fn, _, policy = setup
+    with pytest.raises(ValueError, match="divisible by 2"):  # raised before any worker starts
+        make_collector(
+            CollectorConfig(backend="multiprocess", num_collectors=2), env_fn, policy, 5, 10
+        )
+    with pytest.raises(ValueError, match="multiple of frames_per_batch"):
+        make_collector(None, env_fn, policy, 4, 10)
+
+
+def test_seeds_learner_and_ray_options(monkeypatch):
+    seeds = [worker_seed(SEED, w) for w in range(4)]
+    assert (
+        seeds[0] == SEED
+        and len(set(seeds)) == 4
+        and seeds == [worker_seed(SEED, w) for w in range(4)]
+    )
+    assert worker_seed(SEED, 1) != worker_seed(SEED + 1, 0)
+    assert is_learner()
+    monkeypatch.setenv(WORKER_ENV_VAR, "1")
+    assert not is_learner()
+    local = ray_init_config(CollectorConfig(backend="ray", ray_address="local", ray_num_cpus=2))
+    assert local == {"address": "local", "num_cpus": 2, "include_dashboard": False}
+    cluster = CollectorConfig(
+        backend="ray", ray_address="auto", ray_num_cpus=2, ray_init={"namespace": "x"}
+    )
+    assert ray_init_config(cluster) == {"address": "auto", "namespace": "x"}
+
+
+def test_in_process_collector_runs_the_learners_module(setup):
+    env_fn, q, policy = setup
+    collector = make_collector(CollectorConfig(), env_fn, policy, 3, 6, seed=SEED)
+    batches = []
+    for batch in collector:
+        batches.append(batch)
+        _set_q(q, NEW)
+        push_policy_weights(collector)  # a no-op: the collector runs `policy` itself
+    collector.shutdown()
+    (w0, b0), (w1, b1) = (next(worker_batches(b)) for b in batches)
+    assert (w0, w1, b0.shape, b1.shape) == (0, 0, torch.Size([3]), torch.Size([3]))
+    assert _values(b0) == {OLD} and _values(b1) == {NEW}
+    # worker 0's seed is the run's: the same first screen as the env seeded by hand
+    env = make_rl_env(RLConfig(), PaperCNN(head="reward"))
+    env.set_seed(SEED)
+    assert torch.equal(env.reset()["observation"], b0["observation"][0])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["multiprocess", "async"])
+def test_two_worker_processes(backend, setup):
+    env_fn, q, policy = setup
+    first = _first_frame(env_fn, policy)  # in-process, seed SEED
+    cfg = CollectorConfig(backend=backend, num_collectors=2)
+    fpb = 4
+    collector = make_collector(cfg, env_fn, policy, fpb, 16 * fpb, seed=SEED)
+    seen: dict[int, list] = {0: [], 1: []}  # worker -> [(pushed yet, action values)]
+    pushed, starts = False, {}
+    try:
+        for i, batch in enumerate(collector):
+            assert batch.shape == ((2, fpb // 2) if backend == "multiprocess" else (fpb,))
+            for w, part in worker_batches(batch):
+                assert part.batch_dims == 1 and (part["worker"] == w).all()
+                assert (part["next", "worker"] == w).all()
+                starts.setdefault(w, part["observation"][0])
+                seen[w].append((pushed, _values(part)))
+            if not pushed and i >= 3 and all(seen.values()):  # both have driven with OLD
+                _set_q(q, NEW)  # the learner's update, in place, in this process
+                push_policy_weights(collector)
+                pushed = True
+            if pushed and all(seen[w][-1] == (True, {NEW}) for w in seen):
+                break
+    finally:
+        collector.shutdown()
+    # both workers collected, each its own trajectory from its own seed; worker 0 = in-process
+    assert sorted(starts) == [0, 1] and not torch.equal(starts[0], starts[1])
+    assert torch.equal(starts[0], first)
+    for w, log in seen.items():
+        assert log[0] == (False, {OLD}), f"worker {w} did not start with the learner's weights"
+        assert log[-1] == (True, {NEW}), f"worker {w} never drove with the pushed weights: {log}"
+        if backend == "multiprocess":  # lock step: the very next batch has the new weights
+            assert [vals for was_pushed, vals in log if was_pushed][0] == {NEW}
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(
+    importlib.util.find_spec("ray") is None, reason="needs ray (pip install -e '.[dev]')"
+)
+def test_ray_local_instance(setup):
+    import ray
+
+    env_fn, q, policy = setup
+    cfg = CollectorConfig(
+        backend="ray",
+        num_collectors=2,
+        ray_address="local",  # our own instance, never another job's cluster on this machine
+        ray_num_cpus=2,
+        ray_sync=True,
+        ray_init={"log_to_driver": False},
+    )
+    collector = make_collector(cfg, env_fn, policy, 4, 16, seed=SEED)
+    values = []
+    try:
+        for i, batch in enumerate(collector):
+            assert batch.shape == (2, 2)
+            parts = list(worker_batches(batch))
+            assert [w for w, _ in parts] == [0, 1]
+            assert not torch.equal(parts[0][1]["observation"][0], parts[1][1]["observation"][0])
+            values.append([_values(p) for _, p in parts])
+            if i == 1:
+                _set_q(q, NEW)
+                push_policy_weights(collector)
+    finally:
+        collector.shutdown()
+    assert values == [[{OLD}, {OLD}]] * 2 + [[{NEW}, {NEW}]] * 2
+    assert not ray.is_initialized()  # the collector started Ray, so it stopped it
