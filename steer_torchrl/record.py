@@ -1,9 +1,16 @@
-"""Record an instructor's session into MCAP: demonstrations, reward labels, safety labels.
+"""Record an instructor's session into MCAP: demonstrations, corrections, reward and safety labels.
 
 The session loop is the live env's own: ``make_env`` with CruiseControl and RestartDetector,
 the instructor as the policy, one sample per decision (10 Hz): the frame the agent would see,
 the keys pressed on it (steering from the instructor, the pedal from CruiseControl), the label
 given for it and the truth. RestartDetector's restarts start new episodes.
+
+A ``corrections`` session (DAgger) is the other way round: the agent's policy drives, at the
+agent's cruise speed, and the instructor's key for each state it visits is recorded as the
+demonstration (:class:`~steer_torchrl.instructors.Corrector`). The file is a ``demos``
+recording (its keys are the instructor's, as in any demonstration; the metadata says
+``"session": "corrections"``), readable with the demonstrations for the imitation stage; the
+key the game actually got is kept in truth as ``executed_steer`` (and ``instructor_drove``).
 
 Examples:
     >>> import tempfile
@@ -26,13 +33,19 @@ import torch
 from steer_torchrl.data import Recorder, summarize
 from steer_torchrl.envs import EnvConfig, make_env
 from steer_torchrl.game import GameConfig
-from steer_torchrl.instructors import DriverConfig, RewardLabeller, SafetyDriver, ScriptedDriver
+from steer_torchrl.instructors import (
+    Corrector,
+    DriverConfig,
+    RewardLabeller,
+    SafetyDriver,
+    ScriptedDriver,
+)
 from steer_torchrl.threads import torch_threads
 from steer_torchrl.transforms import CruiseControl
 
 __all__ = ["KINDS", "RecordConfig", "make_instructor", "record"]
 
-KINDS = ("demos", "reward-labels", "safety")
+KINDS = ("demos", "reward-labels", "safety", "corrections")
 
 
 @dataclasses.dataclass
@@ -50,6 +63,9 @@ class RecordConfig:
             the keys look random to it: keep it small.
         burst_prob: the demonstrator's lapses (see ``DriverConfig.burst_prob``).
         explore: the reward labeller's probability of a random-key burst per decision.
+        beta: in a ``corrections`` session, the probability per decision that the
+            instructor's key is executed instead of the policy's (DAgger's mixture; 0: the
+            policy always drives).
     """
 
     demo_kmh: float = 60.0
@@ -59,6 +75,7 @@ class RecordConfig:
     wander: float = 0.15
     burst_prob: float = 0.02
     explore: float = 0.03
+    beta: float = 0.0
 
 
 def make_instructor(kind: str, env, seed: int = 0, policy=None, config: RecordConfig | None = None):
@@ -76,6 +93,12 @@ def make_instructor(kind: str, env, seed: int = 0, policy=None, config: RecordCo
         return RewardLabeller(env, policy=policy, explore=config.explore, seed=seed)
     if kind == "safety":
         return SafetyDriver(env, seed=seed)
+    if kind == "corrections":
+        if policy is None:
+            raise ValueError("a corrections session needs the policy that drives: pass policy=")
+        # The demonstrator's line, without its lapses and key noise: the key it means.
+        cfg = DriverConfig(reaction_delay=config.reaction_delay, wander_std=config.wander)
+        return Corrector(env, policy, beta=config.beta, config=cfg, seed=seed)
     raise ValueError(f"unknown recording kind {kind!r}; choose one of {list(KINDS)}")
 
 
@@ -99,7 +122,7 @@ def record(
     """Record ``frames`` samples of a session of ``kind`` on ``track`` into ``out`` (MCAP).
 
     Args:
-        kind: ``demos``, ``reward-labels`` or ``safety``.
+        kind: ``demos``, ``corrections``, ``reward-labels`` or ``safety``.
         out: the ``.mcap`` file to write; ``None`` runs the session without writing (a dry
             run: the baseline of ``tools/bench_record.py``).
         track: the track to drive.
@@ -107,15 +130,17 @@ def record(
         seed: seeds the game and the instructor.
         instructor: a callable ``td -> td`` writing ``action`` (and ``label``); default the
             scripted instructor of ``kind`` (:func:`make_instructor`).
-        policy: for ``reward-labels``, the policy the labeller watches (e.g. the imitation
-            policy); it reads ``observation``, so the env then builds the network input.
+        policy: for ``reward-labels``, the policy the labeller watches, for ``corrections``
+            the policy that drives (e.g. the imitation policy, ``make_policy_module(P)``); it
+            reads ``observation``, so the env then builds the network input.
         config: recording settings.
         game: extra :class:`~steer_torchrl.game.GameConfig` fields.
         progress: show a progress bar.
 
     Returns:
         :func:`steer_torchrl.data.summarize` of the written file, with ``seconds`` and ``fps``
-        of the session loop.
+        of the session loop; for ``corrections`` also ``corrected``, the fraction of samples
+        whose recorded key differs from the executed one, and ``accidents`` (truth events).
     """
     if kind not in KINDS:
         raise ValueError(f"unknown recording kind {kind!r}; choose one of {list(KINDS)}")
@@ -136,6 +161,9 @@ def record(
         out.parent.mkdir(parents=True, exist_ok=True)
     name = getattr(instructor, "name", type(instructor).__name__)
     meta = {"seed": seed, "cruise_kmh": kmh, "game": dataclasses.asdict(env_cfg.game)}
+    corrections = kind == "corrections"
+    if corrections:
+        meta |= {"session": "corrections", "beta": config.beta}
     bar = None
     if progress:
         from tqdm import tqdm
@@ -144,29 +172,42 @@ def record(
     if out is None:
         rec = _NoRecorder()
     else:
-        rec = Recorder(out, kind=kind, track=track, instructor=name, metadata=meta)
+        file_kind = "demos" if corrections else kind  # corrections are demonstrations
+        rec = Recorder(out, kind=file_kind, track=track, instructor=name, metadata=meta)
     t0 = time.perf_counter()
     with rec, torch.no_grad(), torch_threads(1):
         td = env.reset()
-        episodes = 1
+        episodes, corrected, accidents, samples = 1, 0, 0, 0
         rec.begin_episode()
         for _ in range(frames):
             td = instructor(td)
             if getattr(instructor, "stopped", False):  # the person pressed Esc
                 break
             label = td.get("label", None)
+            steer = executed = int(td.get("action").argmax())
+            truth = _truth(td)
+            if corrections:  # record the instructor's key; the game gets the executed one
+                steer = int(td.get("instructor_action").argmax())
+                truth |= {
+                    "executed_steer": executed,
+                    "instructor_drove": bool(td.get("instructor_drove")),
+                }
+                corrected += int(steer != executed)
             rec.add(
                 td.get("pixels"),
-                steer=int(td.get("action").argmax()),
+                steer=steer,
                 pedal=int(cruise.pedal(td.get(("hud", "speed")))),
-                label=None if label is None or kind == "demos" else int(label),
-                truth=_truth(td),
+                label=None if label is None or kind in ("demos", "corrections") else int(label),
+                truth=truth,
             )
+            samples += 1
             td, nxt = env.step_and_maybe_reset(td)
+            nt = td.get(("next", "truth"))
+            accidents += int(nt.get("off_road_event")) + int(nt.get("crash_event"))
             if td.get(("next", "done")).item():
                 rec.begin_episode()
                 episodes += 1
-            td = nxt.exclude("label")
+            td = nxt.exclude("label", "instructor_action", "instructor_drove")
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(episodes=episodes, refresh=False)
@@ -174,9 +215,12 @@ def record(
         bar.close()
     seconds = time.perf_counter() - t0
     env.close()
+    extra = {"seconds": seconds, "fps": samples / seconds}
+    if corrections:
+        extra |= {"corrected": corrected / max(1, samples), "accidents": accidents}
     if out is None:
-        return {"samples": frames, "seconds": seconds, "fps": frames / seconds}
-    return {**summarize(out), "seconds": seconds, "fps": frames / seconds}
+        return {"samples": samples, **extra}
+    return {**summarize(out), **extra}
 
 
 class _NoRecorder:

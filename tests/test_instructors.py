@@ -127,3 +127,26 @@ def test_window_shows_the_screen():
 def test_unknown_driver_setting(bad):
     with pytest.raises(TypeError):
         ScriptedDriver(track="county", **bad)
+
+
+def test_corrector_executes_the_learners_key_and_mixes_at_beta():
+    from steer_torchrl.instructors import Corrector
+
+    env = make_env()
+    env.set_seed(3)
+
+    def left(td):
+        return td.set("action", torch.nn.functional.one_hot(torch.tensor(1), 3))
+
+    rollout = env.rollout(60, Corrector(env, left, seed=3), break_when_any_done=False)
+    assert set(rollout["action"].argmax(-1).tolist()) == {1}
+    # The instructor's key is the scripted driver's on the same states.
+    driver = ScriptedDriver(env, DriverConfig(), seed=3)
+    expected = [driver.act(rollout[i]["truth"]) for i in range(60)]
+    assert rollout["instructor_action"].argmax(-1).tolist() == expected
+    mixed = env.rollout(200, Corrector(env, left, beta=0.5, seed=3), break_when_any_done=False)
+    drove = mixed["instructor_drove"]
+    assert 0.3 < drove.float().mean() < 0.7
+    assert torch.equal(mixed["action"][drove], mixed["instructor_action"][drove])
+    with pytest.raises(ValueError, match="probability"):
+        Corrector(env, left, beta=1.5)

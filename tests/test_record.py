@@ -154,3 +154,94 @@ def test_record_cli_runs_and_unknown_kind_exits_2(tmp_path):
         "record", "demos", "--track", "monza", "--frames", "5", "--out", str(tmp_path / "x.mcap")
     )
     assert res.returncode == 2 and "unknown track" in res.stderr and "Traceback" not in res.stderr
+
+
+class _HoldKey:
+    """A stand-in learner that always presses one key (and counts its calls)."""
+
+    def __init__(self, key: int):
+        self.key, self.calls = key, 0
+
+    def __call__(self, td):
+        self.calls += 1
+        return td.set("action", torch.nn.functional.one_hot(torch.tensor(self.key), 3))
+
+
+class _Spy:
+    """Wrap the correcting instructor; keep the keys it gave the game and the recorder."""
+
+    needs_observation = True
+
+    def __init__(self, inner):
+        self.inner, self.executed, self.instructor = inner, [], []
+
+    def __call__(self, td):
+        td = self.inner(td)
+        self.executed.append(int(td["action"].argmax()))
+        self.instructor.append(int(td["instructor_action"].argmax()))
+        return td
+
+
+@pytest.fixture(scope="module")
+def corrections_session(tmp_path_factory):
+    """The learner holds "right" (it leaves the road); the instructor says what to press."""
+    from steer_torchrl.envs import make_env
+    from steer_torchrl.instructors import Corrector
+
+    path = tmp_path_factory.mktemp("corr") / "corrections.mcap"
+    learner = _HoldKey(2)
+    spy = _Spy(Corrector(make_env(), learner, seed=4))
+    info = record("corrections", path, frames=400, seed=4, instructor=spy, progress=False)
+    return path, spy, learner, info
+
+
+def test_corrections_record_the_instructors_key_while_the_learner_drives(corrections_session):
+    path, spy, learner, info = corrections_session
+    td = read_recordings(path)
+    recorded = td["action"].float().argmax(-1).tolist()
+    assert recorded == spy.instructor and learner.calls == 400
+    # The game got the learner's key, every decision; the truth channel says so too.
+    assert set(spy.executed) == {2} and set(td["truth", "executed_steer"].tolist()) == {2}
+    assert not td["truth", "instructor_drove"].any()
+    # Holding right, the wheel sits at full right lock; the instructor steers back (left).
+    assert (td["truth", "steering"].abs() > 0.3).float().mean() > 0.8
+    assert 1 in recorded and info["corrected"] > 0.3
+    # It is a demonstration recording, labelled as corrections in its metadata.
+    assert info["kind"] == "demos" and info["metadata"]["session"] == "corrections"
+    assert info["labels"]["pos"] + info["labels"]["neg"] == 0
+
+
+def test_corrections_go_on_across_restarts_after_accidents(corrections_session):
+    path, _, _, info = corrections_session
+    td = read_recordings(path)
+    assert info["accidents"] >= 2 and info["episodes"] == int(td["is_init"].sum()) >= 2
+    # Each restart puts the car back on the road, where the recording goes on.
+    starts = torch.nonzero(td["is_init"]).flatten()
+    assert td["truth", "on_road"][starts].all()
+    ds = FrameDataset(td)
+    assert (ds.prev[starts] == starts).all()  # no frame pair reaches across a restart
+
+
+def test_corrections_with_beta_one_are_the_instructors_own_drive(tmp_path):
+    from steer_torchrl.record import RecordConfig
+
+    learner = _HoldKey(1)
+    info = record(
+        "corrections",
+        tmp_path / "c.mcap",
+        frames=150,
+        seed=2,
+        policy=learner,
+        config=RecordConfig(beta=1.0),
+        progress=False,
+    )
+    td = read_recordings(tmp_path / "c.mcap")
+    assert td["truth", "instructor_drove"].all() and info["corrected"] == 0.0
+    assert torch.equal(td["action"].float().argmax(-1), td["truth", "executed_steer"])
+    assert info["accidents"] == 0 and td["truth", "on_road"].all()
+    assert learner.calls == 150  # the learner is still asked (its key is just not used)
+
+
+def test_corrections_need_a_policy(tmp_path):
+    with pytest.raises(ValueError, match="policy"):
+        record("corrections", tmp_path / "c.mcap", frames=5, progress=False)

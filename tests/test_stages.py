@@ -169,3 +169,61 @@ def test_missing_artifact_is_a_clear_error(recordings, tmp_path):
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ArtifactError, match="cannot read"):
         load_network(tmp_path / "bad.pt")
+
+
+def test_corrections_join_the_demonstrations_without_moving_their_split(recordings, tmp_path):
+    from steer_torchrl.stages.imitation import split_by_recording
+    from steer_torchrl.stages.training import split
+
+    demos, extra = recordings["demos"], recordings["safety"]
+    both = FrameDataset.concat([demos, extra])
+    n = len(demos)
+    assert len(both) == n + len(extra)
+    assert both.meta["recording"].unique().tolist() == [0, 1]
+    head = torch.arange(n)
+    assert torch.equal(both.batch(head)["observation"], demos.batch(head)["observation"])
+    assert torch.equal(both.prev[n:] - n, extra.prev)
+    cfg = TrainConfig(**TINY)
+    train, val = split_by_recording(both, cfg)
+    d_train, d_val = split(demos, cfg)
+    assert torch.equal(train[train < n], d_train) and torch.equal(val[val < n], d_val)
+    assert (val >= n).any() and (train >= n).any()  # the new recording is split too
+
+
+def test_imitation_can_start_from_a_previous_policy(recordings, tmp_path):
+    cfg = ImitationConfig(train=TrainConfig(**TINY))
+    first = imitation(cfg, recordings["demos"], tmp_path / "a", progress=False)
+    frozen = ImitationConfig(train=TrainConfig(**{**TINY, "lr": 0.0}))
+    res = imitation(
+        frozen, recordings["demos"], tmp_path / "b", progress=False, init=first["artifact"]
+    )
+    assert res["initialised_from_policy"]
+    a, _ = load_network(first["artifact"])
+    b, _ = load_network(res["artifact"])
+    for (n, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
+        assert torch.equal(x, y), n  # lr 0: the start is what comes out
+
+
+def test_dagger_round_records_corrections_and_retrains_p(recordings, tmp_path):
+    from steer_torchrl.stages.dagger import DAggerConfig, dagger
+
+    first = imitation(
+        ImitationConfig(train=TrainConfig(**TINY)), recordings["demos"], tmp_path / "p0",
+        progress=False,
+    )  # fmt: skip
+    cfg = DAggerConfig(
+        rounds=1,
+        frames=60,
+        imitation=ImitationConfig(train=TrainConfig(**TINY)),
+        eval_runs=1,
+        eval_seconds=2.0,
+    )
+    res = dagger(cfg, recordings["demos"], first["artifact"], tmp_path / "dagger", progress=False)
+    (row,) = res["rounds"]
+    assert row["corrections"] == 60 and row["samples"] == 240 + 60
+    assert 0.0 <= row["corrected"] <= 1.0 and row["eval_runs"] == 1
+    assert (tmp_path / "dagger" / "policy.pt").exists()
+    corr = read_recordings(tmp_path / "dagger" / "round1" / "corrections.mcap")
+    assert "executed_steer" in corr["truth"].keys()
+    _, art = load_network(res["artifact"], head="policy")
+    assert art["metrics"]["initialised_from_policy"]

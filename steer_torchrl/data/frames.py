@@ -32,7 +32,7 @@ from steer_torchrl.transforms import Preprocess, SpeedIndicatorMask, pair_indice
 
 __all__ = ["FrameDataset"]
 
-_KEEP = ("action", "label", "has_label", "is_init", "episode", "truth")
+_KEEP = ("action", "label", "has_label", "is_init", "episode", "recording", "truth")
 
 
 class FrameDataset:
@@ -120,6 +120,58 @@ class FrameDataset:
             return cls(td, env, progress=progress)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
+
+    @classmethod
+    def concat(cls, datasets: Iterable[FrameDataset]) -> FrameDataset:
+        """Several datasets as one (e.g. demonstrations plus DAgger's corrections, each read
+        once). Episodes stay apart and get fresh numbers; ``recording`` numbers the source
+        recordings across all of them (a dataset without it counts as one); truth keys one
+        lacks read 0.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> td = TensorDict(pixels=torch.zeros(4, 288, 384, 3, dtype=torch.uint8),
+            ...                 is_init=torch.tensor([1, 0, 0, 0], dtype=torch.bool),
+            ...                 episode=torch.zeros(4, dtype=torch.long), batch_size=[4])
+            >>> both = FrameDataset.concat([FrameDataset(td), FrameDataset(td)])
+            >>> len(both), both.meta["episode"].tolist(), both.meta["recording"].tolist()
+            (8, [0, 0, 0, 0, 1, 1, 1, 1], [0, 0, 0, 0, 1, 1, 1, 1])
+        """
+        datasets = list(datasets)
+        if not datasets:
+            raise ValueError("FrameDataset.concat needs at least one dataset")
+        out = cls.__new__(cls)
+        out.env = datasets[0].env
+        out.frames = torch.cat([d.frames for d in datasets])
+        offsets = [0]
+        for d in datasets:
+            offsets.append(offsets[-1] + len(d))
+        out.prev = torch.cat([d.prev + o for d, o in zip(datasets, offsets)])
+        metas = [d.meta.clone() for d in datasets]
+        truth_keys = sorted({k for m in metas if "truth" in m.keys() for k in m["truth"].keys()})
+        dtypes = {}
+        for m in metas:
+            for k in truth_keys:
+                if "truth" in m.keys() and k in m["truth"].keys():
+                    dtypes.setdefault(k, m["truth", k].dtype)
+        base = recs = 0
+        for m in metas:
+            if "episode" in m.keys():
+                m["episode"] = m["episode"] - m["episode"].min() + base
+                base = int(m["episode"].max()) + 1
+            if "recording" not in m.keys():
+                m["recording"] = torch.zeros(m.batch_size, dtype=torch.long)
+            m["recording"] = m["recording"] - m["recording"].min() + recs
+            recs = int(m["recording"].max()) + 1
+            if truth_keys:
+                if "truth" not in m.keys():
+                    m["truth"] = TensorDict({}, batch_size=m.batch_size)
+                for k in truth_keys:
+                    if k not in m["truth"].keys():
+                        m["truth", k] = torch.zeros(m.batch_size, dtype=dtypes[k])
+        out.meta = torch.cat(metas)
+        return out
 
     def __len__(self) -> int:
         return self.frames.shape[0]

@@ -4,6 +4,7 @@ Every instructor is a TorchRL-style policy for one (unbatched) env: ``instructor
 ``action`` (one-hot over none/left/right) and, for labellers, ``label`` (+1 / -1).
 """
 
+from steer_torchrl.instructors.corrections import Corrector
 from steer_torchrl.instructors.labellers import (
     RewardLabeller,
     SafetyDriver,
@@ -13,6 +14,7 @@ from steer_torchrl.instructors.labellers import (
 from steer_torchrl.instructors.scripted import DriverConfig, ScriptedDriver
 
 __all__ = [
+    "Corrector",
     "DriverConfig",
     "RewardLabeller",
     "SafetyDriver",

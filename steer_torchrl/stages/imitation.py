@@ -2,7 +2,8 @@
 
 NLL of the demonstrator's key under P's softmax, Adam, dropout, an 80/20 split by blocks of
 consecutive frames, and the parameters with the best validation accuracy kept. With an
-encoder from stage 1, P's convolutions start from it (the paper's F0).
+encoder from stage 1, P's convolutions start from it (the paper's F0). With ``init``, P starts
+from a previous policy (DAgger's next round, retrained on demonstrations + corrections).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from steer_torchrl.models import CNNConfig, PaperCNN, init_from
 from steer_torchrl.stages.artifacts import load_network, save_network
 from steer_torchrl.stages.training import TrainConfig, fit, seed_everything, split
 
-__all__ = ["ImitationConfig", "imitation", "policy_loss", "subsample_blocks"]
+__all__ = ["ImitationConfig", "imitation", "policy_loss", "split_by_recording", "subsample_blocks"]
 
 
 @dataclasses.dataclass
@@ -49,6 +50,30 @@ def policy_loss(model: torch.nn.Module, batch: TensorDict) -> tuple[torch.Tensor
     return loss, {"accuracy": float(acc)}
 
 
+def split_by_recording(data: FrameDataset, cfg: TrainConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """The stage's split (:func:`~steer_torchrl.stages.training.split`), made per recording.
+
+    With several recordings (demonstrations plus DAgger's corrections, say), each is split on
+    its own with the same seed, so adding a recording never moves another one's samples
+    between train and validation: a P trained on the demonstrations alone has never seen the
+    demonstrations' validation blocks of the aggregate.
+    """
+    rec = data.meta.get("recording", None)
+    if rec is None or int(rec.min()) == int(rec.max()):
+        return split(data, cfg)
+    from steer_torchrl.data.splits import block_split
+
+    train, val = [], []
+    for r in torch.unique(rec).tolist():
+        idx = torch.nonzero(rec == r).flatten()
+        tr, va = block_split(
+            data.meta["episode"][idx], cfg.val_fraction, cfg.block_len, gap=5, seed=cfg.seed
+        )
+        train.append(idx[tr])
+        val.append(idx[va])
+    return torch.cat(train).sort().values, torch.cat(val).sort().values
+
+
 def subsample_blocks(idx: torch.Tensor, fraction: float, block_len: int, seed: int) -> torch.Tensor:
     """Keep a seeded random ``fraction`` of ``idx``'s blocks of ``block_len`` samples."""
     if fraction >= 1.0:
@@ -66,6 +91,7 @@ def imitation(
     out_dir: str | Path,
     encoder: str | Path | None = None,
     progress: bool = True,
+    init: str | Path | None = None,
 ) -> dict[str, Any]:
     """Train P on demonstrations; writes ``out_dir/policy.pt`` and the stage's metrics.
 
@@ -75,6 +101,8 @@ def imitation(
         out_dir: the stage's directory.
         encoder: a stage-1 ``encoder.pt`` to initialise P's convolutions from.
         progress: show a progress bar.
+        init: a ``policy.pt`` to start from (all its parameters; e.g. the previous DAgger
+            round's P). Its network shape must match ``cfg.cnn``.
 
     Returns:
         The validation metrics of the kept parameters, the split sizes and the artifact path.
@@ -86,7 +114,10 @@ def imitation(
     if encoder is not None:
         enc, _ = load_network(encoder, what="encoder")
         copied = init_from(model, enc, cfg.encoder_layers)
-    train_idx, val_idx = split(data, cfg.train)
+    if init is not None:
+        start, _ = load_network(init, head="policy", what="policy")
+        model.load_state_dict(start.state_dict())
+    train_idx, val_idx = split_by_recording(data, cfg.train)
     train_idx = subsample_blocks(train_idx, cfg.data_fraction, cfg.train.block_len, cfg.train.seed)
     result = fit(
         "imitation", model, data, train_idx, val_idx, policy_loss, cfg.train, out_dir, progress
@@ -97,6 +128,7 @@ def imitation(
         "train_samples": len(train_idx),
         "val_samples": len(val_idx),
         "initialised_from_encoder": bool(copied),
+        "initialised_from_policy": init is not None,
     }
     path = save_network(model, out_dir / "policy.pt", "imitation", metrics)
     return {"artifact": str(path), **metrics}
