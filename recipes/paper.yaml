@@ -11,7 +11,7 @@ defaults:
   - _self_
 
 description: the paper's design at its data sizes (70k demos, 30k reward labels); hours on a CPU
-stages: [record_demos, unsupervised, imitation, evaluate_policy, record_reward, reward_induction, reward_ablation, record_safety, safety, rl]
+stages: [record_demos, unsupervised, imitation, dagger, evaluate_policy, record_reward, reward_induction, reward_ablation, record_safety, safety, rl]
 record:
   demos_frames: 70000
   reward_frames: 30000

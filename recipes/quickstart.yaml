@@ -10,7 +10,8 @@ defaults:
   - _self_
 
 description: every stage of the paper on tiny budgets, county track, scripted instructor
-stages: [record_demos, imitation, evaluate_policy, record_reward, reward_induction, record_safety, safety, rl]
+stages: [record_demos, imitation, dagger, evaluate_policy, record_reward, reward_induction, record_safety, safety, rl]
+dagger: {rounds: 2, frames: 1000, epochs: 2}
 record:
   demos_frames: 3000
   reward_frames: 1500

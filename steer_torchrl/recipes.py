@@ -87,6 +87,20 @@ class RecordSchema:
 
 
 @dataclasses.dataclass
+class DaggerSchema:
+    """DAgger after imitation (stage ``dagger``): P drives, the instructor's keys correct it.
+
+    Retraining uses ``stage.imitation`` with ``epochs`` epochs, warm-started from the last P.
+    """
+
+    rounds: int = 2
+    frames: int = 5000
+    beta: float = 0.0
+    epochs: int = 3
+    warm_start: bool = True
+
+
+@dataclasses.dataclass
 class ModelSchema:
     """The paper's CNN's free settings (the layer sizes are the paper's)."""
 
@@ -176,6 +190,7 @@ class RunSchema:
     rounds_arm: str = "il_safety"
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     record: RecordSchema = dataclasses.field(default_factory=RecordSchema)
+    dagger: DaggerSchema = dataclasses.field(default_factory=DaggerSchema)
     model: ModelSchema = dataclasses.field(default_factory=ModelSchema)
     stage: StageSchema = dataclasses.field(default_factory=StageSchema)
     instructor: InstructorSchema = dataclasses.field(default_factory=InstructorSchema)
@@ -388,6 +403,10 @@ def _inputs(node: Node, made: dict[str, Path], stages: list[str]) -> dict[str, A
     for need in node.sdef.inputs:
         key = need.rstrip("?<*")
         k = node.round
+        if key == "policy" and "dagger" in stages and node.name != "dagger":
+            if "corrected_policy" in made:  # DAgger's P replaces imitation's downstream
+                inputs[key] = made["corrected_policy"]
+                continue
         if need.endswith("*"):
             rounds = list(range(1, k + 1))
         elif need.endswith("<"):

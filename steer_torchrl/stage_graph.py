@@ -131,6 +131,24 @@ def _imitation(cfg, out, inputs, progress):
     )
 
 
+def _dagger(cfg, out, inputs, progress):
+    from steer_torchrl.models import CNNConfig
+    from steer_torchrl.stages import ImitationConfig
+    from steer_torchrl.stages.dagger import DAggerConfig, dagger
+
+    d = cfg.dagger
+    train = dataclasses.replace(_train(cfg.stage.imitation, cfg.seed), epochs=d.epochs, threads=1)
+    cnn = CNNConfig(head="policy", dropout=cfg.model.dropout, channels_last=True)
+    dcfg = DAggerConfig(
+        rounds=d.rounds, frames=d.frames, beta=d.beta, warm_start=d.warm_start,
+        imitation=ImitationConfig(train=train, cnn=cnn), record=_record_config(cfg), seed=cfg.seed,
+    )  # fmt: skip
+    res = dagger(
+        dcfg, _frames(cfg, inputs["demos"], progress), inputs["policy"], out, _env(cfg), progress
+    )
+    return {k: v for k, v in res.items() if k != "rounds"} | {"rounds": len(res["rounds"])}
+
+
 def _evaluate(cfg, out, inputs, progress):
     from steer_torchrl.models import make_policy_module
     from steer_torchrl.stages.artifacts import load_network
@@ -264,6 +282,9 @@ STAGES: dict[str, StageDef] = {
                              "stage 1: a convolutional autoencoder on the recorded frames (F0)"),
     "imitation": StageDef(_imitation, ("demos", "encoder?"), ("policy",), ("env", "model", "stage.imitation", "stage.use_encoder", "seed"),
                           "stage 2: the policy P from demonstrations (NLL)"),
+    "dagger": StageDef(_dagger, ("demos", "policy"), ("corrected_policy",),
+                       ("env", "model", "stage.imitation", "record", "dagger", "seed"),
+                       "DAgger: P drives, the instructor's keys correct it, P retrains (replaces P downstream)"),
     "evaluate_policy": StageDef(_evaluate, ("policy",), (), ("env", "stage.eval_seconds", "stage.eval_runs", "seed"),
                                 "P drives the track; accidents counted from truth"),
     "record_reward": StageDef(_record("reward-labels", "reward_frames", "reward-labels.mcap"), ("policy",), ("reward_labels",),
@@ -286,6 +307,7 @@ ARTIFACTS = {
     "demos": "record_demos/demos.mcap",
     "encoder": "unsupervised/encoder.pt",
     "policy": "imitation/policy.pt",
+    "corrected_policy": "dagger/policy.pt",
     "reward_labels": "record_reward/reward-labels.mcap",
     "reward": "reward_induction/reward.pt",
     "reward_ablation": "reward_ablation/reward_ablation.pt",

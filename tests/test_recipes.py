@@ -86,6 +86,23 @@ def test_rerun_is_cached_and_from_reruns_downstream(tmp_path):
         run_recipe("quickstart", over, from_stage="safety", progress=False)
 
 
+def test_dagger_policy_replaces_imitations_downstream(tmp_path):
+    stages = "stages=[record_demos,imitation,dagger,evaluate_policy]"
+    over = [*TINY, stages, "dagger.rounds=1", "dagger.frames=40", "dagger.epochs=1",
+            f"run_dir={tmp_path}"]  # fmt: skip
+    first = run_recipe("quickstart", over, progress=False, log=lambda *_: None)
+    assert first["dagger"]["status"] == "ran" and (tmp_path / "dagger" / "policy.pt").exists()
+    # evaluate_policy depends on DAgger's P: a DAgger setting reruns it, not imitation.
+    changed = run_recipe("quickstart", [*over[:-1], "dagger.beta=0.5", over[-1]], progress=False,
+                         log=lambda *_: None)  # fmt: skip
+    assert changed["imitation"]["status"] == "cached"
+    assert changed["dagger"]["status"] == "ran" and changed["evaluate_policy"]["status"] == "ran"
+    # Without the dagger stage, the same run directory's imitation P is used again.
+    plain = run_recipe("quickstart", [*TINY, f"run_dir={tmp_path}"], progress=False,
+                       log=lambda *_: None)  # fmt: skip
+    assert plain["evaluate_policy"]["status"] == "ran"
+
+
 def test_missing_upstream_stage_is_named(tmp_path):
     with pytest.raises(RecipeError, match="add stage 'imitation'"):
         run_recipe("quickstart", [f"run_dir={tmp_path}", "stages=[record_reward]"], progress=False)

@@ -29,6 +29,9 @@ TINY = [
     "rl.target_update_interval=5",
     "rl.p_reward_seconds=2",
     "rl.parallel_arms=2",  # the two arms side by side, in two processes
+    "dagger.rounds=1",
+    "dagger.frames=40",
+    "dagger.epochs=1",
 ]
 
 
