@@ -46,7 +46,14 @@ def _cmd_record(args: argparse.Namespace) -> int:
 
     if args.frames < 1:
         raise UserError("--frames must be at least 1")
-    instructor = None
+    instructor = policy = None
+    if args.kind == "corrections" and args.policy is None:
+        raise UserError("record corrections needs --policy PATH (the policy.pt that drives)")
+    if args.policy is not None:
+        from steer_torchrl.models import make_policy_module
+        from steer_torchrl.stages.artifacts import load_network
+
+        policy = make_policy_module(load_network(args.policy, head="policy")[0])
     if args.instructor == "keyboard":
         from steer_torchrl.instructors.keyboard import KeyboardInstructor
 
@@ -60,6 +67,7 @@ def _cmd_record(args: argparse.Namespace) -> int:
         frames=args.frames,
         seed=args.seed,
         instructor=instructor,
+        policy=policy,
         progress=not args.quiet,
     )
     _print_summary(info)
@@ -196,7 +204,14 @@ def build_parser() -> argparse.ArgumentParser:
         description="Record a session to MCAP: one sample per decision (10 Hz) with the "
         "screen, the keys, the instructor's label and the truth. See docs/recording-format.md.",
     )
-    p.add_argument("kind", choices=["demos", "reward-labels", "safety"], help="what to record")
+    p.add_argument(
+        "kind",
+        choices=["demos", "reward-labels", "safety", "corrections"],
+        help="what to record (corrections: P drives, the instructor's keys are recorded)",
+    )
+    p.add_argument(
+        "--policy", default=None, help="policy.pt that drives (corrections; reward-labels)"
+    )
     p.add_argument("--track", default="county", help="track name (see `steer-torchrl tracks`)")
     p.add_argument("--frames", type=int, default=1000, help="samples to record (10 per second)")
     p.add_argument("--out", required=True, help="the .mcap file to write")

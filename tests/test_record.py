@@ -154,6 +154,20 @@ def test_record_cli_runs_and_unknown_kind_exits_2(tmp_path):
         "record", "demos", "--track", "monza", "--frames", "5", "--out", str(tmp_path / "x.mcap")
     )
     assert res.returncode == 2 and "unknown track" in res.stderr and "Traceback" not in res.stderr
+    res = _cli("record", "corrections", "--frames", "5", "--out", str(tmp_path / "c.mcap"))
+    assert res.returncode == 2 and "needs --policy" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_record_cli_corrections_with_a_policy(tmp_path):
+    from steer_torchrl.models import PaperCNN
+    from steer_torchrl.stages.artifacts import save_network
+
+    policy = save_network(PaperCNN(head="policy"), tmp_path / "policy.pt", "imitation")
+    out = tmp_path / "c.mcap"
+    res = _cli("record", "corrections", "--policy", str(policy), "--frames", "20", "--out",
+               str(out), "--quiet")  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert "instructor: Corrector" in res.stdout and "samples:     20" in res.stdout
 
 
 class _HoldKey:
