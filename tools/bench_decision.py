@@ -82,7 +82,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    q, s, p = PaperCNN(head="q", dropout=0.0), PaperCNN(head="safety"), PaperCNN(head="policy")
+    # As the RL stage builds them (RLConfig.channels_last): NHWC convolutions.
+    q, s, p = (PaperCNN(head=h, dropout=0.0).to_channels_last() for h in ("q", "safety", "policy"))
     frames = screens(args.decisions)
     naive_s, naive_q = torch_pools(PaperCNN(head="safety")).eval(), torch_pools(PaperCNN(head="q"))
 
@@ -112,7 +113,7 @@ def main() -> None:
             times[name].append((time.perf_counter() - t) / len(frames) * 1e3)
             cpu[name].append((time.process_time() - c) / len(frames) * 1e3)
     # R on the learner side: one batch of 50 collected observations at once.
-    reward = LearnedReward(PaperCNN(head="reward"))
+    reward = LearnedReward(PaperCNN(head="reward").to_channels_last())
     batch = TensorDict(observation=torch.rand(50, 6, 144, 192), batch_size=[50])
     r_ms = []
     for _ in range(args.repeats):

@@ -183,6 +183,16 @@ class PaperCNN(nn.Module):
         if cfg.channels_last:
             self.features.to(memory_format=torch.channels_last)
 
+    def to_channels_last(self) -> PaperCNN:
+        """Convert the conv weights to channels-last in place (see ``CNNConfig.channels_last``).
+
+        Same outputs to ~1e-6; on CPU a batch-32 forward pass is ~2x faster (oneDNN prefers
+        NHWC for so few channels) and batch 1 ~10%. Returns ``self``.
+        """
+        self.cfg = replace(self.cfg, channels_last=True)
+        self.features.to(memory_format=torch.channels_last)
+        return self
+
     @property
     def head_type(self) -> Head:
         """Which network this is."""

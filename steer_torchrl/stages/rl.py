@@ -455,13 +455,19 @@ def _train_q(
         threshold = float(load_network(safety, head="safety")[1]["extra"]["threshold"])
 
     # Q: P's architecture without the softmax; IL initialisation copies P but the last layer.
+    # NHWC convolutions (cfg.channels_last): R scores whole batches, S, P and Q act at batch
+    # 1 and Q learns at batch 32, all faster so. Not for the networks a Ray collector
+    # receives: its weight transfer (gloo) takes contiguous tensors only.
+    nhwc = cfg.channels_last
+    for net, sent in ((r, False), (p, True), (s, True)):
+        if isinstance(net, PaperCNN) and nhwc and not (sent and cfg.collector.remote):
+            net.to_channels_last()
     q = PaperCNN(
         dataclasses.replace(
             (p or r).cfg,
             head="q",
             dropout=cfg.q_dropout,
-            # TorchRL's Ray weight transfer (gloo) receives into contiguous tensors only
-            channels_last=cfg.channels_last and not cfg.collector.remote,
+            channels_last=nhwc and not cfg.collector.remote,
         )
     )
     if cfg.il_init:
