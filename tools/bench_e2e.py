@@ -1,0 +1,357 @@
+"""Benchmark RL end to end: frames per second of stage 5 (``rl()``) against SB3's DQN.learn.
+
+Both sides drive the same game (county by default) through the same TorchRL env,
+``make_rl_env`` (game, CruiseControl, RestartDetector, Preprocess, mask, FramePair) and are
+paid the same learned reward R(s) of a ``PaperCNN(head="reward")`` (same weights). SB3 gets
+the env through a gymnasium adapter (``tools/sb3_baseline.py``) with R inside it
+(``make_rl_env(cfg, R)``: one batch-1 forward per step, the only way SB3 can receive a
+reward); ``rl()`` scores R(s) itself, batched per collector batch on the learner side (its
+design: same values, a fraction of the cost), and that difference is part of what is
+measured. Same network (the
+paper's CNN, SB3 via a features extractor with the same parameters), same ratio of one
+update (batch 32) per 4 frames, replay of 5000, learning from frame ``--learning-starts``
+on, epsilon 0.05 constant, gamma 0.9, Adam 1e-4, target copied every 1000 updates (SB3 counts
+env steps: 4000), the same torch thread count (``RLConfig.threads``, 1 by default).
+
+Ours is ``rl(RLConfig(arm="random", ...), reward=PaperCNN(head="reward"), progress=False)``,
+the stage's own loop, so speed-ups made there show up here.
+
+The figure is the steady state: a pass-through ``FrameClock`` transform (in both env stacks)
+stamps every step, and the rate is taken between frame ``learning_starts`` and the first
+frame of ours' last collector batch (a window of ``--window`` frames with ``window / 4``
+updates on both sides). Outside it: env construction, the warm-up, ours' catch-up updates for
+the warm-up frames (rl() gives the credit back at once), the end-of-run checkpoint. Whole-run
+rates (and rl()'s own ``seconds_per_frame``) are printed too. Also timed each round: the limit
+of the env alone (``SteerGameEnv`` step + render; ``make_rl_env`` with random keys) and both
+loops with learning off, to split a frame's cost into env, acting/collection and learning.
+
+Examples:
+    python tools/bench_e2e.py                           # ~5-10 minutes on 2 busy cores
+    python tools/bench_e2e.py --repeats 1               # a rough look
+    python tools/bench_e2e.py --learning-starts 200 --window 400 --repeats 5  # fuller
+    python tools/bench_e2e.py --profile 25              # + cProfile of one run of each side
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import dataclasses
+import io
+import json
+import os
+import platform
+import pstats
+import random
+import statistics
+import sys
+import tempfile
+import time
+
+os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import sb3_baseline  # noqa: E402
+import torch  # noqa: E402
+from sb3_baseline import FrameClock  # noqa: E402
+
+from steer_torchrl.envs import EnvConfig  # noqa: E402
+from steer_torchrl.game import SteerGameEnv  # noqa: E402
+from steer_torchrl.models import PaperCNN  # noqa: E402
+from steer_torchrl.stages.rl import RLConfig, make_rl_env, rl  # noqa: E402
+from steer_torchrl.threads import torch_threads  # noqa: E402
+
+CLOCK = {"_target_": "sb3_baseline.FrameClock"}
+
+
+def rl_config(args: argparse.Namespace, learn: bool = True, frames: int | None = None) -> RLConfig:
+    env = EnvConfig(extra_transforms=[CLOCK])
+    env.game.track = args.track
+    frames = frames or args.learning_starts + args.window + args.frames_per_batch
+    return RLConfig(
+        arm="random",
+        frames=frames,
+        epoch_frames=frames,  # one epoch, one checkpoint: at the end, outside the window
+        checkpoint_frames=frames,
+        frames_per_batch=args.frames_per_batch,
+        learning_starts=args.learning_starts,
+        utd=args.utd if learn else 0.0,
+        batch_size=args.batch,
+        threads=args.threads,
+        seed=args.seed,
+        env=env,
+    )
+
+
+def reward_net(seed: int) -> PaperCNN:
+    torch.manual_seed(seed)  # the same R on both sides
+    return PaperCNN(head="reward")
+
+
+def window_fps(args: argparse.Namespace, stamps: list[float]) -> float:
+    """Frames per second between frame ``learning_starts`` and ``learning_starts + window``."""
+    a, b = args.learning_starts, args.learning_starts + args.window
+    if len(stamps) <= b:
+        raise RuntimeError(f"only {len(stamps)} steps stamped, need {b + 1}")
+    return args.window / (stamps[b] - stamps[a])
+
+
+def run_ours(args: argparse.Namespace, learn: bool = True, frames: int | None = None) -> dict:
+    cfg = rl_config(args, learn, frames)
+    FrameClock.clear()
+    with tempfile.TemporaryDirectory(prefix="bench_e2e_") as out_dir:
+        t0 = time.perf_counter()
+        out = rl(cfg, out_dir, reward=reward_net(args.seed), progress=False)
+        wall = time.perf_counter() - t0
+    stamps = list(FrameClock.stamps)
+    res = {
+        "wall_s": wall,
+        "frames": cfg.frames,
+        "fps_run": cfg.frames / wall,
+        "updates": out.get("updates"),
+        "episode_ends": out.get("restarts"),
+        "rl_seconds_per_frame": out.get("seconds_per_frame"),
+    }
+    if learn:
+        res["fps"] = window_fps(args, stamps)
+    else:  # everything after the first batch: the loop's steady collection rate
+        n = len(stamps) - 1 - args.frames_per_batch
+        res["fps"] = n / (stamps[-1] - stamps[args.frames_per_batch])
+    return res
+
+
+def run_sb3(args: argparse.Namespace, learn: bool = True, frames: int | None = None) -> dict:
+    cfg = rl_config(args, learn, frames)
+    FrameClock.clear()
+    with torch_threads(cfg.threads):
+        t0 = time.perf_counter()
+        env = sb3_baseline.TorchRLGymEnv(make_rl_env(cfg, reward_net(args.seed)))
+        model = sb3_baseline.make_dqn(
+            env,
+            buffer_size=cfg.memory_frames,
+            # Learning off: learning_starts 0 so that Q acts from the first step (before it,
+            # SB3 draws random actions without a forward pass) and no gradient steps.
+            learning_starts=cfg.learning_starts if learn else 0,
+            batch_size=cfg.batch_size,
+            gamma=cfg.gamma,
+            learning_rate=cfg.lr,
+            train_freq=round(1 / args.utd),
+            gradient_steps=1 if learn else 0,
+            # Ours copies the target every target_update_interval updates; SB3 counts steps.
+            target_update_interval=round(cfg.target_update_interval / args.utd),
+            exploration_initial_eps=cfg.epsilon,
+            exploration_final_eps=cfg.epsilon,
+            seed=cfg.seed,
+        )
+        model.learn(total_timesteps=cfg.frames, log_interval=10**9)
+        wall = time.perf_counter() - t0
+    stamps = list(FrameClock.stamps)
+    res = {
+        "wall_s": wall,
+        "frames": cfg.frames,
+        "fps_run": cfg.frames / wall,
+        "updates": int(model._n_updates),
+        "episode_ends": env.episodes_ended,
+    }
+    env.close()
+    del model
+    if learn:
+        res["fps"] = window_fps(args, stamps)
+    else:
+        n = len(stamps) - 1 - args.frames_per_batch
+        res["fps"] = n / (stamps[-1] - stamps[args.frames_per_batch])
+    return res
+
+
+def game_fps(args: argparse.Namespace, steps: int) -> float:
+    """The game alone: ``SteerGameEnv.step`` (physics + screen + HUD), random steering keys."""
+    cfg = EnvConfig()
+    cfg.game.track = args.track
+    env = SteerGameEnv(cfg.game)
+    env.reset(seed=args.seed)
+    rng = random.Random(args.seed)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        env.step((rng.randrange(3), 0))
+    return steps / (time.perf_counter() - t0)
+
+
+def rl_env_fps(args: argparse.Namespace, steps: int, with_reward: bool) -> float:
+    """``make_rl_env`` (with R(s) inside or not) stepped with random one-hot keys, no policy."""
+    cfg = rl_config(args, learn=False)
+    with torch_threads(cfg.threads):
+        env = make_rl_env(cfg, reward_net(args.seed) if with_reward else None)
+        env.set_seed(args.seed)
+        td = env.reset()
+        keys = torch.eye(3, dtype=env.full_action_spec["action"].dtype)
+        rng = random.Random(args.seed)
+        for _ in range(5):  # first steps: oneDNN primitive creation
+            td["action"] = keys[rng.randrange(3)]
+            _, td = env.step_and_maybe_reset(td)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            td["action"] = keys[rng.randrange(3)]
+            _, td = env.step_and_maybe_reset(td)
+        fps = steps / (time.perf_counter() - t0)
+        env.close()
+    return fps
+
+
+def profile(args: argparse.Namespace, top: int) -> str:
+    """cProfile of one learning run of each side: the ``top`` functions by own time."""
+    out = io.StringIO()
+    for name, fn in (("ours: rl()", run_ours), ("SB3: DQN.learn", run_sb3)):
+        prof = cProfile.Profile()
+        prof.enable()
+        fn(args)
+        prof.disable()
+        out.write(f"\n=== {name}: top {top} by own time ===\n")
+        pstats.Stats(prof, stream=out).sort_stats("tottime").print_stats(top)
+    return out.getvalue()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        epilog="Goal (issue 7): ours >= 2x SB3 frames per second at one update per 4 frames.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument("--repeats", type=int, default=3, help="paired rounds (median)")
+    parser.add_argument("--window", type=int, default=200, help="steady-state frames timed")
+    parser.add_argument("--learning-starts", type=int, default=100, help="warm-up frames")
+    parser.add_argument("--frames-per-batch", type=int, default=50, help="ours' collector batch")
+    parser.add_argument("--utd", type=float, default=0.25, help="updates per frame")
+    parser.add_argument("--batch", type=int, default=32, help="minibatch")
+    parser.add_argument("--threads", type=int, default=RLConfig.threads, help="torch threads")
+    parser.add_argument("--track", default=EnvConfig().game.track, help="game track")
+    parser.add_argument("--env-steps", type=int, default=300, help="steps of the env-only rates")
+    parser.add_argument(
+        "--no-learning-runs",
+        type=int,
+        default=300,
+        help="frames of each side's loop with learning off (0: skip)",
+    )
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--profile", type=int, default=0, metavar="N",
+                        help="also cProfile one run of each side, print the top N")  # fmt: skip
+    parser.add_argument("--json", metavar="PATH", help="write every figure to this JSON file")
+    args = parser.parse_args(argv)
+    for name in ("window", "learning_starts"):
+        if getattr(args, name) % args.frames_per_batch:
+            parser.error(f"--{name.replace('_', '-')} must be a multiple of --frames-per-batch")
+    if round(1 / args.utd) * args.utd != 1:
+        parser.error("--utd must be 1/k (SB3's train_freq is an integer)")
+
+    t_start = time.perf_counter()
+    load0 = os.getloadavg()
+    print(
+        f"torch {torch.__version__}, {platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} cores, torch threads {args.threads} (both sides), "
+        f"load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}"
+    )
+    frames = args.learning_starts + args.window + args.frames_per_batch
+    print(
+        f"track {args.track}; {frames} frames a run: warm-up {args.learning_starts}, timed "
+        f"window {args.window} frames = {args.window * args.utd:.0f} updates of batch "
+        f"{args.batch} on each side"
+    )
+    if args.no_learning_runs and args.no_learning_runs <= args.frames_per_batch:
+        parser.error("--no-learning-runs must exceed --frames-per-batch")
+
+    rng = random.Random(args.seed)
+    keys = ("game", "rl_env", "rl_env_reward", "ours_nolearn", "sb3_nolearn")
+    samples: dict[str, list] = {k: [] for k in keys}
+    runs: dict[str, list] = {"ours": [], "sb3": []}
+    ratios: list[float] = []
+    for r in range(args.repeats):
+        print(f"  round {r + 1}/{args.repeats}", file=sys.stderr, flush=True)
+        samples["game"].append(game_fps(args, args.env_steps))
+        samples["rl_env"].append(rl_env_fps(args, args.env_steps, with_reward=False))
+        samples["rl_env_reward"].append(rl_env_fps(args, args.env_steps, with_reward=True))
+        if args.no_learning_runs:
+            pair = [("ours_nolearn", run_ours), ("sb3_nolearn", run_sb3)]
+            rng.shuffle(pair)
+            for key, fn in pair:
+                samples[key].append(fn(args, learn=False, frames=args.no_learning_runs)["fps"])
+        order = [("ours", run_ours), ("sb3", run_sb3)]
+        rng.shuffle(order)
+        got = {}
+        for key, fn in order:
+            print(f"    {key} ...", file=sys.stderr, flush=True)
+            got[key] = fn(args)
+            runs[key].append(got[key])
+        ratios.append(got["ours"]["fps"] / got["sb3"]["fps"])
+
+    def med(xs):
+        return statistics.median(xs) if xs else float("nan")
+
+    print()
+    header = f"{'what':58} {'median fps':>10} {'per frame':>10}"
+    print(header)
+    print("-" * len(header))
+
+    def row(name: str, xs: list[float], extra: str = "") -> None:
+        m = med(xs)
+        print(f"{name:58} {m:10.1f} {1e3 / m:8.1f}ms {extra}")
+
+    row("game alone: SteerGameEnv.step (+ screen, HUD)", samples["game"])
+    row("make_rl_env(cfg), random keys: the env rl() steps", samples["rl_env"])
+    row("make_rl_env(cfg, R), random keys: SB3's env (+ R(s) a step)", samples["rl_env_reward"])
+    if args.no_learning_runs:
+        row("ours rl(), learning off (+ Q acting, batched R, replay)", samples["ours_nolearn"])
+        row("SB3 DQN.learn, learning off (+ Q acting, its buffer)", samples["sb3_nolearn"])
+    row(f"ours rl(), 1 update / {1 / args.utd:.0f} frames, steady state",
+        [x["fps"] for x in runs["ours"]])  # fmt: skip
+    row(f"SB3 DQN.learn, 1 update / {1 / args.utd:.0f} frames, steady state",
+        [x["fps"] for x in runs["sb3"]])  # fmt: skip
+    speedup = med(ratios)
+    print(
+        f"{'ours / SB3 (median of per-round ratios)':58} {speedup:9.2f}x   rounds: "
+        + ", ".join(f"{x:.2f}" for x in ratios)
+    )
+    print()
+    for key, label in (("ours", "ours rl()"), ("sb3", "SB3 learn")):
+        xs = runs[key]
+        print(
+            f"{label:10} whole run {med([x['fps_run'] for x in xs]):6.1f} fps "
+            f"({med([x['wall_s'] for x in xs]):5.1f} s for {frames} frames, with set-up, warm-up"
+            f"{', catch-up, checkpoint' if key == 'ours' else ''}); updates "
+            f"{[x['updates'] for x in xs]}"
+            + (
+                f"; rl() seconds_per_frame {med([x['rl_seconds_per_frame'] for x in xs]):.4f}"
+                if key == "ours"
+                else ""
+            )
+            + f"; episode ends {[x['episode_ends'] for x in xs]}"
+        )
+    goal = speedup >= 2.0
+    load1 = os.getloadavg()
+    print(
+        f"\nGoal ours >= 2x SB3 frames/s: {'met' if goal else 'NOT met'}. "
+        f"load average after {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}; "
+        f"total {time.perf_counter() - t_start:.0f} s"
+    )
+    prof = profile(args, args.profile) if args.profile else ""
+    if prof:
+        print(prof)
+    if args.json:
+        out = {
+            "args": vars(args),
+            "torch": torch.__version__,
+            "cores": os.cpu_count(),
+            "loadavg_before": load0,
+            "loadavg_after": load1,
+            "env_rates_fps": samples,
+            "runs": runs,
+            "ratios": ratios,
+            "speedup": speedup,
+            "config": dataclasses.asdict(rl_config(args)),
+        }
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2, default=str)
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
