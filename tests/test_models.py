@@ -418,9 +418,7 @@ def test_fused_networks_equal_each_network_alone(channels_last):
     from steer_torchrl.models import FusedCNNs
 
     torch.manual_seed(0)
-    nets = [
-        PaperCNN(head=h, channels_last=channels_last).eval() for h in ("safety", "q", "policy")
-    ]
+    nets = [PaperCNN(head=h, channels_last=channels_last).eval() for h in ("safety", "q", "policy")]
     for shape in ((6, 144, 192), (1, 6, 144, 192), (2, 3, 6, 144, 192)):
         x = torch.rand(shape)
         with torch.no_grad():
