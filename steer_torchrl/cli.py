@@ -230,6 +230,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _is_write_failure(err: BaseException) -> bool:
+    """A full disk, an unwritable ``--out``, a recording's writer gone: one line, exit 1.
+
+    Looked up lazily: the CLI imports no torch before a command needs it, and a
+    :class:`~steer_torchrl.data.RecordingWriteError` exists only once the recorder ran.
+    """
+    recorder = sys.modules.get("steer_torchrl.data.recorder")
+    return isinstance(err, OSError) or (
+        recorder is not None and isinstance(err, recorder.RecordingWriteError)
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -243,6 +255,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         msg = err.args[0] if isinstance(err, KeyError) and err.args else str(err)
         print(f"steer-torchrl {args.command}: error: {msg}", file=sys.stderr)
         return 2
+    except Exception as err:
+        if not _is_write_failure(err):
+            raise
+        keep = "" if isinstance(err, OSError) else "; the file keeps what was recorded before it"
+        print(f"steer-torchrl {args.command}: error: {err}{keep}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"steer-torchrl {args.command}: interrupted", file=sys.stderr)
         return 130

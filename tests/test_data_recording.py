@@ -27,7 +27,8 @@ def _check_sample(td, j: int, i: int, frame) -> None:
 
 
 @pytest.mark.parametrize(
-    "compression, background", [("zstd", True), ("lz4", False), ("none", True)]
+    "compression, background",
+    [("zstd", True), ("lz4", False), ("none", True), ("zstd", "process"), ("none", "process")],
 )
 def test_round_trip(tmp_path, compression, background):
     n = 57  # not a multiple of the chunk: the last chunk is partial
@@ -173,7 +174,7 @@ def test_summarize_reads_no_chunk_of_a_closed_file(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
-@pytest.mark.parametrize("background", [True, False])
+@pytest.mark.parametrize("background", ["thread", "inline", "process"])
 def test_caller_may_reuse_its_frame_buffer(tmp_path, compression, background):
     """Games render into one buffer; what is recorded is the frame at add() time."""
     buf = np.empty((48, 64, 3), np.uint8)

@@ -259,3 +259,29 @@ def test_corrections_with_beta_one_are_the_instructors_own_drive(tmp_path):
 def test_corrections_need_a_policy(tmp_path):
     with pytest.raises(ValueError, match="policy"):
         record("corrections", tmp_path / "c.mcap", frames=5, progress=False)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs POSIX resource limits")
+def test_record_cli_on_a_full_disk_says_so_in_one_line_and_keeps_what_it_wrote(tmp_path):
+    """A file-size limit (what a full disk looks like to the writer) stops the recording."""
+    import resource
+
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (5_000_000, resource.RLIM_INFINITY))
+
+    out = tmp_path / "full.mcap"
+    res = subprocess.run(
+        [sys.executable, "-m", "steer_torchrl.cli", "record", "demos", "--frames", "1000"]
+        + ["--out", str(out), "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        preexec_fn=limit,
+    )
+    assert res.returncode == 1, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert "Traceback" not in res.stderr and len(lines) == 1, res.stderr
+    assert "File too large" in lines[0] and "keeps what was recorded" in lines[0]
+    with pytest.warns(UserWarning, match="truncated"):
+        td = read_recordings(out)
+    assert 50 < td.shape[0] < 1000  # ~13 kB a sample: the chunks before the limit, read back

@@ -4,15 +4,18 @@ Both variants run the real session loop (``steer_torchrl.record.record``: make_e
 CruiseControl and RestartDetector, the scripted demonstrator), one writing the recording
 (``out=path``), one a dry run (``out=None``), interleaved ``--repeats`` times. Reports the
 median frames per second of each, the ratio (goal: recording keeps at least 90%), and the
-bytes per 1000 samples of the files written.
+bytes per 1000 samples of the files written. ``--background`` compares where the Recorder
+writes (its ``background`` argument; ``default``: what the Recorder picks), all interleaved.
 
 Usage:
     python tools/bench_record.py --frames 1000 --repeats 5 [--json out.json]
+    python tools/bench_record.py --frames 600 --repeats 5 --background process,inline,thread
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import statistics
@@ -22,7 +25,12 @@ os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
 import torch  # noqa: E402
 
+import steer_torchrl.record as session  # noqa: E402
+from steer_torchrl.data import Recorder  # noqa: E402
+from steer_torchrl.data.recorder import default_background  # noqa: E402
 from steer_torchrl.record import record  # noqa: E402
+
+MODES = ("default", "process", "inline", "thread")
 
 
 def main() -> None:
@@ -33,27 +41,57 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5, help="sessions per variant (median)")
     parser.add_argument("--kind", default="demos", choices=["demos", "reward-labels", "safety"])
     parser.add_argument("--json", default=None, help="write the figures here")
+    parser.add_argument(
+        "--background",
+        default="default",
+        help=f"comma-separated Recorder background modes to compare, of {', '.join(MODES)}",
+    )
     args = parser.parse_args()
+    modes = args.background.split(",")
+    if not set(modes) <= set(MODES):
+        parser.error(f"--background: choose among {', '.join(MODES)}")
     torch.set_num_threads(1)
-    bare, rec, sizes = [], [], []
+    bare: list[float] = []
+    rec: dict[str, list[float]] = {m: [] for m in modes}
+    sizes: list[float] = []
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.repeats):
             bare.append(record(args.kind, None, frames=args.frames, seed=i, progress=False)["fps"])
-            path = os.path.join(tmp, f"{i}.mcap")
-            rec.append(record(args.kind, path, frames=args.frames, seed=i, progress=False)["fps"])
-            sizes.append(os.path.getsize(path) / args.frames * 1000)
-    mb, mr = statistics.median(bare), statistics.median(rec)
-    print(f"session without recording: {mb:8.1f} frames/s (median of {args.repeats})")
-    print(f"session recording MCAP:    {mr:8.1f} frames/s")
-    print(f"ratio recording / bare:    {mr / mb:8.3f}   (goal >= 0.90)")
-    print(f"bytes per 1000 samples:    {statistics.median(sizes) / 1e6:8.2f} MB")
+            for mode in modes:
+                session.Recorder = (
+                    Recorder if mode == "default" else functools.partial(Recorder, background=mode)
+                )
+                path = os.path.join(tmp, f"{i}-{mode}.mcap")
+                out = record(args.kind, path, frames=args.frames, seed=i, progress=False)
+                rec[mode].append(out["fps"])
+                sizes.append(os.path.getsize(path) / args.frames * 1000)
+    session.Recorder = Recorder
+    mb = statistics.median(bare)
+    ratios = {m: statistics.median(v) / mb for m, v in rec.items()}
+    tag = {m: "" if modes == ["default"] else f" ({m})" for m in modes}
+    print(f"{'session without recording:':36s}{mb:8.1f} frames/s (median of {args.repeats})")
+    for m in modes:
+        label = f"session recording MCAP{tag[m]}:"
+        print(f"{label:36s}{statistics.median(rec[m]):8.1f} frames/s")
+    for m in modes:
+        print(f"{f'ratio recording{tag[m]} / bare:':36s}{ratios[m]:8.3f}   (goal >= 0.90)")
+    for m in modes:  # each recording session against the bare one run just before it
+        paired = sorted(r / b for r, b in zip(rec[m], bare, strict=True))
+        print(
+            f"{f'  paired ratios{tag[m]}:':36s}{statistics.median(paired):8.3f}   median"
+            f" (range {paired[0]:.3f}-{paired[-1]:.3f})"
+        )
+    print(f"{'load average (1 min) at the end:':36s}{os.getloadavg()[0]:8.2f}")
+    print(f"{'Recorder default background:':36s}{default_background():>8s}")
+    print(f"{'bytes per 1000 samples:':36s}{statistics.median(sizes) / 1e6:8.2f} MB")
     if args.json:
+        figures = {"bare_fps": bare, "bytes_per_1000": sizes}
+        if modes == ["default"]:
+            figures |= {"record_fps": rec["default"], "ratio": ratios["default"]}
+        else:
+            figures |= {"record_fps": rec, "ratio": ratios}
         with open(args.json, "w") as f:
-            json.dump(
-                {"bare_fps": bare, "record_fps": rec, "bytes_per_1000": sizes, "ratio": mr / mb},
-                f,
-                indent=2,
-            )
+            json.dump(figures, f, indent=2)
 
 
 if __name__ == "__main__":

@@ -126,7 +126,7 @@ def _busy(ms: float) -> None:
 
 def bench_recorder(frames: list[np.ndarray], step_ms: float, repeat: int) -> None:
     """Frames per second of a fake env step (``step_ms`` of GIL-holding Python + a cv2 road
-    render) bare and recording every step (inline and background Recorder), runs interleaved
+    render) bare and recording every step (inline, thread and process Recorder), interleaved
     ``repeat`` times, with the CPU time ``add()`` takes in the caller inside that loop (caches
     cold from the env's work, as in real use); then the Recorder alone on ready frames."""
     import os
@@ -137,7 +137,7 @@ def bench_recorder(frames: list[np.ndarray], step_ms: float, repeat: int) -> Non
     def add(rec, i: int, f: np.ndarray) -> None:
         rec.add(f, steer=i % 3, pedal=1, label=1 if i % 2 else -1, truth=TRUTH)
 
-    def run(path: str | None, background: bool) -> tuple[float, float]:
+    def run(path: str | None, background: str) -> tuple[float, float]:
         rec = None if path is None else Recorder(path, kind="reward-labels", background=background)
         t0, cpu = time.perf_counter(), 0.0
         for i in range(len(frames)):
@@ -151,16 +151,16 @@ def bench_recorder(frames: list[np.ndarray], step_ms: float, repeat: int) -> Non
             rec.close()
         return len(frames) / (time.perf_counter() - t0), cpu / len(frames) * 1e3
 
-    modes = ("inline", "background")
-    fps: dict[str, list[tuple[float, float]]] = {"bare": [], "inline": [], "background": []}
+    modes = ("inline", "thread", "process")
+    fps: dict[str, list[tuple[float, float]]] = {"bare": [], **{m: [] for m in modes}}
     alone: dict[str, list[tuple[float, float, float]]] = {m: [] for m in modes}
     with tempfile.TemporaryDirectory() as d:
         path = f"{d}/bench.mcap"
         for _ in range(repeat):
-            fps["bare"].append(run(None, False))
+            fps["bare"].append(run(None, "inline"))
             for mode in modes:
-                fps[mode].append(run(path, mode == "background"))
-                rec = Recorder(path, kind="reward-labels", background=mode == "background")
+                fps[mode].append(run(path, mode))
+                rec = Recorder(path, kind="reward-labels", background=mode)
                 t0, c0 = time.perf_counter(), time.thread_time()
                 for i, f in enumerate(frames):
                     add(rec, i, f)

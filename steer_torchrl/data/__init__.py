@@ -7,7 +7,7 @@ The on-disk format is documented in :mod:`steer_torchrl.data.mcap_format` and
 from .dataset import RecordingDataset
 from .mcap_format import RecordingError
 from .reader import RecordingTruncatedWarning, read_recordings
-from .recorder import Recorder
+from .recorder import Recorder, RecordingWriteError
 from .splits import block_split
 from .summary import summarize
 
@@ -16,6 +16,7 @@ __all__ = [
     "RecordingDataset",
     "RecordingError",
     "RecordingTruncatedWarning",
+    "RecordingWriteError",
     "block_split",
     "read_recordings",
     "summarize",

@@ -67,6 +67,7 @@ class ChunkWriter:
             raise ValueError(f"compression must be zstd, lz4 or none, got {compression!r}")
         self._f = stream
         self._compression = "" if compression == "none" else compression
+        self._level = level
         self._zstd = zstandard.ZstdCompressor(level=level, write_checksum=True)
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
@@ -77,6 +78,38 @@ class ChunkWriter:
         self._end_time = 0
         self._pos = 0  # bytes written so far
         self._reset_chunk()
+
+    def state(self) -> dict:
+        """What another ChunkWriter needs to go on writing this file (see :meth:`resume`).
+
+        Call it between chunks (it flushes the chunk in progress); afterwards only the
+        resumed writer may write to the stream. Everything in it pickles.
+        """
+        self.flush()
+        return {
+            "compression": self._compression or "none",
+            "level": self._level,
+            "schemas": list(self._schemas),
+            "channels": list(self._channels),
+            "chunk_indexes": list(self._chunk_indexes),
+            "metadata_indexes": list(self._metadata_indexes),
+            "counts": dict(self._counts),
+            "start_time": self._start_time,
+            "end_time": self._end_time,
+            "pos": self._pos,
+        }
+
+    @classmethod
+    def resume(cls, stream: IO[bytes], state: dict) -> ChunkWriter:
+        """A writer that continues, on ``stream`` (positioned at the end of what was written),
+        the file whose :meth:`state` was taken: e.g. in a writer process."""
+        w = cls(stream, compression=state["compression"], level=state["level"])
+        w._schemas, w._channels = list(state["schemas"]), list(state["channels"])
+        w._chunk_indexes = list(state["chunk_indexes"])
+        w._metadata_indexes = list(state["metadata_indexes"])
+        w._counts.update(state["counts"])
+        w._start_time, w._end_time, w._pos = state["start_time"], state["end_time"], state["pos"]
+        return w
 
     def _reset_chunk(self) -> None:
         self._chunk_size = 0  # uncompressed bytes in the chunk so far

@@ -15,6 +15,25 @@ import numpy as np
 
 from . import mcap_format as fmt
 from .mcap_writer import ChunkWriter
+from .writer_process import WriterProcess, WriterProcessError
+
+BACKGROUNDS = ("inline", "thread", "process")
+
+
+class RecordingWriteError(RuntimeError):
+    """Writing a recording failed (a full disk, the writer process gone, ...).
+
+    The file keeps every chunk written before the failure and reads back as a recording cut
+    short (see :func:`steer_torchrl.data.read_recordings`).
+    """
+
+
+def default_background() -> str:
+    """What ``background=None`` picks: ``"process"`` where a process may use 2 or more CPUs
+    (POSIX), else ``"inline"``; measured in ``BENCHMARKS.md`` (issue 3)."""
+    usable = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    cpus = len(usable) if usable else os.cpu_count() or 1
+    return "process" if os.name == "posix" and cpus >= 2 else "inline"
 
 
 def _scalar(name: str, v: Any) -> bool | int | float:
@@ -34,15 +53,22 @@ class Recorder:
     before any call opens episode 0. Sample ``i`` gets ``log_time = start + i / sample_rate_hz``.
 
     Crash safety: samples are flushed to the OS in chunks of ``chunk_samples`` (0.5 s by
-    default); with ``background=True`` at most ``chunk_samples`` more wait in the writer
-    queue. A process killed with SIGKILL therefore loses at most ``2 * chunk_samples`` samples
-    (10 = one second); the reader reads such a file up to its last complete chunk.
+    default); in the background at most ``chunk_samples`` more wait for the writer. A process
+    killed with SIGKILL therefore loses at most ``2 * chunk_samples`` samples (10 = one
+    second); the reader reads such a file up to its last complete chunk. The writer process
+    dies with the recording process (on Linux; elsewhere it first writes what it was handed).
 
-    Cost (288x384 road frames, ``tools/bench_record_io.py``, 2-core shared machine): inline,
-    ``add`` takes 0.18 ms CPU alone, 0.27-0.39 ms between env steps (cold caches), zstd
-    included, and never copies the frame. In the background, the caller pays ~0.05 ms (one
-    copy of the frame) and a thread compresses: cheaper when a core is free, dearer on a
-    busy 2-core machine (GIL hand-offs under preemption), hence the automatic default.
+    Where the writing happens (``background``):
+
+    - ``"process"`` (the default where 2 or more CPUs may be used): a writer process
+      (:mod:`.writer_process`) compresses and writes; ``add`` copies the frame into a
+      shared-memory slot and sends a small message, ~0.1 ms in the session loop.
+    - ``"inline"`` (``False``): ``add`` compresses and writes itself, 0.4-0.6 ms a sample in
+      the session loop (0.18 ms alone; caches are cold after the game's step), no copy.
+    - ``"thread"`` (``True``): a thread compresses; on a busy 2-core machine slower than
+      inline (GIL hand-offs under preemption).
+
+    Measured in ``BENCHMARKS.md``, "Recording overhead (issue 3)".
 
     Args:
         path: the ``.mcap`` file to create (overwritten).
@@ -53,8 +79,8 @@ class Recorder:
         metadata: free-form JSON-serializable dict kept with the recording.
         chunk_samples: samples per MCAP chunk (smaller: less lost on a crash, more overhead).
         compression: chunk compression, ``"zstd"`` (default), ``"lz4"`` or ``"none"``.
-        background: compress and write in a background thread (see Cost); None (default):
-            only when the process may use more than 2 CPUs, i.e. a core is likely free.
+        background: where to compress and write: ``"process"``, ``"inline"`` (or False),
+            ``"thread"`` (or True); None (default): :func:`default_background`.
 
     Examples:
         >>> import numpy as np, tempfile
@@ -80,7 +106,7 @@ class Recorder:
         metadata: dict[str, Any] | None = None,
         chunk_samples: int = 5,
         compression: str = "zstd",
-        background: bool | None = None,
+        background: bool | str | None = None,
     ) -> None:
         if kind not in fmt.KINDS:
             raise ValueError(f"kind must be one of {fmt.KINDS}, got {kind!r}")
@@ -88,6 +114,13 @@ class Recorder:
             raise ValueError(f"compression must be zstd, lz4 or none, got {compression!r}")
         if chunk_samples < 1 or sample_rate_hz <= 0:
             raise ValueError("chunk_samples must be >= 1 and sample_rate_hz > 0")
+        if background is None:
+            background = default_background()
+        elif type(background) is bool:
+            background = "thread" if background else "inline"
+        if background not in BACKGROUNDS:
+            raise ValueError(f"background must be one of {BACKGROUNDS}, got {background!r}")
+        self.background = background
         self.path = Path(path)
         self.kind, self.track = kind, track
         self.start_time_ns = time.time_ns()
@@ -114,20 +147,26 @@ class Recorder:
         self._tracks: set[str] = set()
         self._error: BaseException | None = None
         self._closed = False
+        self._pid = os.getpid()
         self._file = open(self.path, "wb")  # noqa: SIM115 (closed in close())
         try:
             self._writer = ChunkWriter(self._file, compression=compression)
             self._writer.start(profile=fmt.PROFILE, library=f"steer-torchrl/{fmt.FORMAT_VERSION}")
             self._ids = fmt.register_channels(self._writer)
             self._writer.flush()  # even a file killed before its first chunk names its channels
+            self._process: WriterProcess | None = None
+            if background == "process":  # it goes on writing the file; we write no more
+                ids = {topic.strip("/"): cid for topic, cid in self._ids.items()}
+                self._process = WriterProcess(self._file, self._writer, ids, chunk_samples)
+                self._file.close()
+        except (WriterProcessError, OSError) as e:
+            self._file.close()
+            raise RecordingWriteError(f"{self.path}: cannot record: {e}") from e
         except BaseException:
             self._file.close()
             raise
         self._queue: queue.Queue | None = None
-        if background is None:
-            usable = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
-            background = (len(usable) if usable else os.cpu_count() or 1) > 2
-        if background:
+        if background == "thread":
             self._queue = queue.Queue(maxsize=chunk_samples)
             self._thread = threading.Thread(target=self._drain, name="Recorder", daemon=True)
             self._thread.start()
@@ -171,7 +210,7 @@ class Recorder:
         if self._closed:
             raise RuntimeError(f"{self.path}: Recorder is closed")
         if self._error is not None:
-            raise RuntimeError(f"{self.path}: writing failed: {self._error!r}")
+            raise RecordingWriteError(f"{self.path}: writing failed: {self._error!r}")
         frame = np.asarray(frame.numpy() if hasattr(frame, "numpy") else frame)
         if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
             raise ValueError(f"frame must be uint8 H x W x 3, got {frame.dtype} {frame.shape}")
@@ -192,9 +231,16 @@ class Recorder:
         truth = {k: _scalar(k, v) for k, v in (truth or {}).items()}
         # the sample is valid: only now change the recorder's state
         if self._shape is None:
-            self._shape = frame.shape
-            self._prefix = fmt.raw_image_prefix(frame.shape[0], frame.shape[1])
-            self._meta |= {"frame_height": str(frame.shape[0]), "frame_width": str(frame.shape[1])}
+            prefix = fmt.raw_image_prefix(frame.shape[0], frame.shape[1])
+            meta = self._meta | {
+                "frame_height": str(frame.shape[0]),
+                "frame_width": str(frame.shape[1]),
+            }
+            if self._process is not None:  # the child writes this metadata before sample 0
+                self._call(
+                    self._process.set_frame, frame.shape, prefix, fmt.RECORDING_METADATA, meta
+                )
+            self._shape, self._prefix, self._meta = frame.shape, prefix, meta
         if label is not None:
             self._counts["label_pos" if int(label) > 0 else "label_neg"] += 1
         if self._samples == 0 and not self._episode_open:
@@ -207,6 +253,12 @@ class Recorder:
             self._episodes_written += 1
         i = self._samples
         t = self.start_time_ns + i * self.period_ns
+        if self._process is not None:
+            label = None if label is None else int(label)
+            item = (i, t, time.time_ns(), int(steer), int(pedal), label, truth, episode)
+            self._call(self._process.put, frame, item)
+            self._samples += 1
+            return i
         if self._queue is None:  # inline: the compressor reads the frame itself, no copy
             image = fmt.raw_image_parts(frame, t, self._prefix)
         else:  # background: one copy, as the caller may reuse its frame buffer
@@ -215,13 +267,23 @@ class Recorder:
         if self._queue is None:
             try:
                 self._write(item)
-            except BaseException as e:  # a half-written sample: refuse further samples
+            except OSError as e:  # a half-written sample: refuse further samples
+                self._error = e
+                raise RecordingWriteError(f"{self.path}: writing failed: {e}") from e
+            except BaseException as e:
                 self._error = e
                 raise
         else:
             self._queue.put(item)  # blocks when the writer lags: bounds what a crash loses
         self._samples += 1
         return i
+
+    def _call(self, method, *args) -> None:
+        try:
+            method(*args)
+        except (WriterProcessError, OSError) as e:
+            self._error = e
+            raise RecordingWriteError(f"{self.path}: writing failed: {e}") from e
 
     def _drain(self) -> None:
         while (item := self._queue.get()) is not None:
@@ -248,31 +310,48 @@ class Recorder:
 
     def close(self) -> None:
         """Write the remaining samples, the summary and the MCAP footer; idempotent."""
-        if self._closed:
+        if self._closed or os.getpid() != self._pid:  # a fork's copy (its atexit) owns nothing
             return
         self._closed = True
         atexit.unregister(self.close)
         if self._queue is not None:
             self._queue.put(None)
             self._thread.join()
+        if self._process is not None:
+            self._close_process()
+            return
         try:
             if self._error is None:
                 self._writer.flush()
                 if self._samples == 0:
                     self._writer.add_metadata(fmt.RECORDING_METADATA, self._meta)
-                summary = {
-                    "samples": str(self._samples),
-                    "episodes": str(self._episodes_written),
-                    "label_pos": str(self._counts["label_pos"]),
-                    "label_neg": str(self._counts["label_neg"]),
-                    "tracks": json.dumps(sorted(self._tracks)),
-                }
-                self._writer.add_metadata(fmt.SUMMARY_METADATA, summary)
+                self._writer.add_metadata(fmt.SUMMARY_METADATA, self._summary())
                 self._writer.finish()
         finally:
             self._file.close()
         if self._error is not None:
-            raise RuntimeError(f"{self.path}: writing failed: {self._error!r}")
+            raise RecordingWriteError(f"{self.path}: writing failed: {self._error!r}")
+
+    def _summary(self) -> dict[str, str]:
+        return {
+            "samples": str(self._samples),
+            "episodes": str(self._episodes_written),
+            "label_pos": str(self._counts["label_pos"]),
+            "label_neg": str(self._counts["label_neg"]),
+            "tracks": json.dumps(sorted(self._tracks)),
+        }
+
+    def _close_process(self) -> None:
+        metadata = [(fmt.RECORDING_METADATA, self._meta)] if self._samples == 0 else []
+        metadata.append((fmt.SUMMARY_METADATA, self._summary()))
+        if self._error is not None:
+            self._process.kill()
+            raise RecordingWriteError(f"{self.path}: writing failed: {self._error}")
+        try:
+            self._process.close(metadata)
+        except (WriterProcessError, OSError) as e:
+            self._error = e
+            raise RecordingWriteError(f"{self.path}: writing failed: {e}") from e
 
     def __enter__(self) -> Recorder:
         return self
