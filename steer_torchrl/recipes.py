@@ -197,6 +197,11 @@ class RunSchema:
     collector: CollectorConfig = dataclasses.field(default_factory=CollectorConfig)
     logger: LoggerSchema = dataclasses.field(default_factory=LoggerSchema)
     rl: RLSchema = dataclasses.field(default_factory=RLSchema)
+    #: write ``<run_dir>/report/report.md`` once the stages are done (when a stage ran or there
+    #: is none yet); ``steer-torchrl report RUN_DIR`` writes it by hand
+    report: bool = True
+    #: decisions in the report's MP4 of the trained agent
+    report_video_steps: int = 300
 
 
 def list_recipes() -> dict[str, str]:
@@ -393,6 +398,12 @@ def run_recipe(
         _register(made, node, run_dir)
         summary[node.name] = {"status": "ran", "metrics": metrics}
     _write_json(run_dir / "summary.json", summary)
+    report = run_dir / "report" / "report.md"
+    if cfg.report and (not report.exists() or any(v["status"] == "ran" for v in summary.values())):
+        from steer_torchrl.report import write_report
+
+        log("[report] Table 1, curves, frames with R and S, the agent's MP4")
+        log(f"[report] {write_report(run_dir, video_steps=cfg.report_video_steps)}")
     return summary
 
 

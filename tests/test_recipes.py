@@ -10,6 +10,7 @@ from steer_torchrl.cli import main
 from steer_torchrl.recipes import RecipeError, list_recipes, load_recipe, run_recipe
 
 TINY = [
+    "report=false",  # the report has its own test (test_report.py)
     "stages=[record_demos,imitation,evaluate_policy]",
     "record.demos_frames=200",
     "stage.imitation.epochs=1",
@@ -121,6 +122,7 @@ def test_rl_schema_mirrors_the_rl_stage_config():
 
 
 ROUNDS_TINY = [
+    "report=false",
     "stages=[record_demos,imitation,record_reward,reward_induction,record_safety,safety,rl]",
     "record.demos_frames=160",
     "record.reward_frames=120",

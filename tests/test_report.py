@@ -42,9 +42,9 @@ def test_periods_scale_the_papers_table():
 
 
 def test_report_from_a_tiny_quickstart(tmp_path, capsys):
-    run_recipe("quickstart", [*TINY, f"run_dir={tmp_path}"], progress=False, log=lambda *_: None)
-    assert main(["report", str(tmp_path), "--video-steps", "12"]) == 0
-    report = (tmp_path / "report" / "report.md").read_text()
+    over = [*TINY, f"run_dir={tmp_path}", "report_video_steps=12"]
+    run_recipe("quickstart", over, progress=False, log=lambda *_: None)
+    report = (tmp_path / "report" / "report.md").read_text()  # the run wrote it
     assert "## Table 1: accidents per epoch" in report
     assert "| Random |" in report and "| IL + Safety |" in report
     assert "P's own average reward" in report
@@ -57,6 +57,15 @@ def test_report_from_a_tiny_quickstart(tmp_path, capsys):
         assert (tmp_path / "report" / png).stat().st_size > 1000, png
     video = cv2.VideoCapture(str(tmp_path / "report" / "agent_il_safety.mp4"))
     assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 12
+    (tmp_path / "report" / "report.md").unlink()  # by hand, with the CLI, as a user does
+    assert main(["report", str(tmp_path), "--video-steps", "5"]) == 0
+    assert "## Table 1: accidents per epoch" in (tmp_path / "report" / "report.md").read_text()
+    video = cv2.VideoCapture(str(tmp_path / "report" / "agent_il_safety.mp4"))
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 5
+    mtime = (tmp_path / "report" / "report.md").stat().st_mtime_ns
+    again = run_recipe("quickstart", over, progress=False, log=lambda *_: None)
+    assert {v["status"] for v in again.values()} == {"cached"}
+    assert (tmp_path / "report" / "report.md").stat().st_mtime_ns == mtime  # nothing new
 
 
 def test_report_of_a_non_run_is_a_one_line_error(tmp_path, capsys):
