@@ -20,8 +20,10 @@ from steer_torchrl.stages.rl import (
     ARMS,
     Driver,
     RLConfig,
+    batch_sums,
     main,
     make_learner,
+    margin_loss,
     rl,
     set_policy_evaluation,
 )
@@ -73,9 +75,38 @@ def test_every_arm_runs_a_tiny_budget(arm, nets, tmp_path):
     assert res["takeover_fraction"] == (1.0 if arm.endswith("safety") else 0.0)
     evaluating = [float(r["policy_evaluation_fraction"]) for r in rows]
     assert evaluating == ([1.0, 0.0, 0.0] if arm.startswith("il") else [0.0, 0.0, 0.0])
-    for key in ("avg_reward", "avg_action_value", "lane_fraction", "reward_lane_agreement"):
+    for key in ("avg_reward", "avg_action_value", "lane_fraction", "reward_lane_agreement",
+                "q_p_agreement"):  # fmt: skip
         assert all(math.isfinite(float(r[key])) for r in rows), key
+    assert all(0 <= float(r["q_p_agreement"]) <= 1 for r in rows)
     assert -1 <= res["avg_reward"] <= 1 and res["td_loss"] >= 0
+
+
+def test_q_p_agreement_compares_qs_greedy_key_with_ps():
+    p = PaperCNN(head="policy").eval()
+    obs = torch.rand(2, 3, 6, 144, 192)  # [workers, T, ...] as a 2-worker collector gives
+    with torch.no_grad():
+        logits = p(obs)
+    n = obs.shape[0] * obs.shape[1]
+    for values, expect in ((logits, n), (-logits, 0)):  # Q ranks keys as P does, or reversed
+        b = TensorDict(
+            {
+                "observation": obs,
+                "action_value": values,
+                "truth": {"in_designated_lane": torch.ones(2, 3, 1, dtype=torch.bool)},
+                "next": {
+                    "reward": torch.zeros(2, 3, 1),
+                    "restart_reason": torch.zeros(2, 3, 1, dtype=torch.long),
+                    "truth": {
+                        "off_road_event": torch.zeros(2, 3, 1, dtype=torch.bool),
+                        "crash_event": torch.zeros(2, 3, 1, dtype=torch.bool),
+                    },
+                },
+            },
+            batch_size=[2, 3],
+        )
+        assert batch_sums(b, False, p)["q_p_agree"] == expect
+        assert "q_p_agree" not in batch_sums(b, False)
 
 
 def test_il_initialisation_is_wired_into_the_stage(nets, tmp_path):
@@ -296,3 +327,31 @@ def test_rl_stage_with_two_collector_workers(collector, nets, tmp_path):
     assert len(streams) == 2 and all(s["written"] > 0 for s in streams)
     again = rl(cfg, tmp_path, **nets, progress=False)  # finished: nothing more to collect
     assert again["resumed_from"] == 30 and again["updates"] == res["updates"]
+
+
+def test_margin_loss_is_zero_once_ps_key_leads_by_the_margin():
+    keys = torch.tensor([[0, 1, 0], [0, 1, 0]])
+    ahead = torch.tensor([[0.0, 1.0, 0.2], [-1.0, 0.0, -0.8]])  # P's key first by >= 0.8
+    assert margin_loss(ahead, keys, 0.8) == 0
+    behind = torch.tensor([[0.5, 0.0, 0.0], [0.0, 0.0, 0.0]], requires_grad=True)
+    loss = margin_loss(behind, keys, 0.8)
+    assert loss.item() == pytest.approx((1.3 + 0.8) / 2)
+    loss.backward()  # raises the demonstrated key, lowers the leading other one
+    assert behind.grad[:, 1].tolist() == [-0.5, -0.5] and behind.grad[0, 0] == 0.5
+
+
+def test_pe_margin_makes_q_rank_ps_key_first_after_policy_evaluation(nets, tmp_path):
+    p, _ = load_network(nets["policy"])
+    obs = torch.rand(64, 6, 144, 192)
+    with torch.no_grad():
+        p_key = p.eval()(obs).argmax(-1)
+    ranked = {}
+    for margin in (0.0, 1.0):
+        cfg = RLConfig(arm="il", **{**TINY, "frames": 60, "policy_eval_frames": 60,
+                                    "utd": 1.0, "batch_size": 8, "lr": 3e-3},  # fmt: skip
+                       pe_margin=margin)  # fmt: skip
+        rl(cfg, tmp_path / str(margin), **nets, progress=False)
+        q, _ = load_network(tmp_path / str(margin) / "q.pt", head="q")
+        with torch.no_grad():
+            ranked[margin] = float((q.eval()(obs).argmax(-1) == p_key).float().mean())
+    assert ranked[1.0] > 0.9 and ranked[1.0] > ranked[0.0], ranked

@@ -26,7 +26,7 @@ Examples:
     (288, 384, 3)
     >>> obs, reward, terminated, truncated, info = env.step([0, 1])
     >>> sorted(obs["truth"])[:3]
-    ['crash_event', 'heading_error', 'lane_index']
+    ['crash_event', 'heading_error', 'in_designated_lane']
 """
 
 from __future__ import annotations

@@ -66,6 +66,12 @@ class CNNConfig:
             and, on the 2-core CPU of ``tools/bench_train.py``, a training step about 1.4x
             faster, because oneDNN's convolutions with so few channels prefer NHWC; inputs
             may stay NCHW (the first convolution converts them).
+
+    Examples:
+        >>> from steer_torchrl.models import CNNConfig, PaperCNN
+        >>> cfg = CNNConfig(head="reward", dropout=0.0)
+        >>> PaperCNN(cfg).head.out_features  # the reward head: one tanh unit
+        1
     """
 
     head: Head | str = Head.POLICY

@@ -71,6 +71,7 @@ __all__ = [
     "Driver",
     "RLConfig",
     "batch_sums",
+    "margin_loss",
     "epoch_row",
     "main",
     "make_learner",
@@ -99,6 +100,13 @@ class RLConfig:
         learning_starts: frames collected before the first update (not in the paper).
         policy_eval_frames: IL arms only: frames in which P drives and only Q's last two FC
             layers learn, before all of Q does (length not in the paper).
+        pe_margin: IL arms, policy evaluation only (not in the paper; 0 = off): add DQfD's
+            large-margin loss (Hester et al. 2018), ``max_a [Q(s,a) + m [a != a_P]] -
+            Q(s, a_P)`` on P's transitions, so that Q ranks P's key first by ``m`` when it takes
+            over. Without it the TD updates lower the values of P's keys (the learned reward
+            is mostly negative) and leave the keys P never pressed at their initial ~0: Q then
+            ranks P's key first on ~2% of P's states and drives unlike P after the hand-off
+            (measured, BENCHMARKS.md "The hand-off from P to Q").
         frames_per_batch: collector batch; every other frame count must be a multiple.
         checkpoint_frames: frames between checkpoints (and at every epoch's end).
         safety_threshold: overrides ``safety.pt``'s threshold. safety_hold: decisions P keeps
@@ -126,6 +134,7 @@ class RLConfig:
     utd: float = 0.25
     learning_starts: int = 500
     policy_eval_frames: int = 5000
+    pe_margin: float = 0.0
     frames_per_batch: int = 50
     checkpoint_frames: int = 5000
     safety_threshold: float | None = None
@@ -296,11 +305,40 @@ def set_policy_evaluation(q: PaperCNN, driver: Driver, on: bool) -> None:
         freeze_all_but(q, POLICY_EVALUATION_LAYERS)
 
 
-def batch_sums(b, evaluating: bool) -> dict[str, float]:
-    """A batch's share of the epoch's figures. Truth is read here, for the curves only."""
+def margin_loss(values: torch.Tensor, action: torch.Tensor, margin: float) -> torch.Tensor:
+    """DQfD's supervised large-margin loss (Hester et al. 2018, eq. 2), batch mean.
+
+    ``max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E)`` with ``l = margin`` for ``a != a_E``, 0 for the
+    demonstrator's key ``a_E`` (here P's, one-hot ``action``): zero once Q ranks ``a_E`` first
+    by at least ``margin``.
+
+    Examples:
+        >>> import torch
+        >>> q = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.5, 0.0]])
+        >>> keys = torch.tensor([[1, 0, 0], [1, 0, 0]])
+        >>> margin_loss(q, keys, 0.8)  # first: ranked first by 1 >= 0.8; second: 0.5 + 0.8
+        tensor(0.6500)
+    """
+    index = action.argmax(-1, keepdim=True)
+    penalty = torch.full_like(values, margin).scatter(-1, index, 0.0)
+    return ((values + penalty).max(-1).values - values.gather(-1, index).squeeze(-1)).mean()
+
+
+def batch_sums(b, evaluating: bool, p_net: nn.Module | None = None) -> dict[str, float]:
+    """A batch's share of the epoch's figures. Truth is read here, for the curves only.
+
+    With ``p_net``, P's greedy key on the batch's states (batched, on the learner side, ~1/4
+    of a batch-1 pass per state) is compared with Q's greedy key at decision time
+    (``q_p_agreement``): how far Q's policy has moved from P's (at the hand-off after policy
+    evaluation, how much of P an IL arm keeps).
+    """
     r, lane = b["next", "reward"].reshape(-1), b["truth", "in_designated_lane"].reshape(-1)
     truth = b["next", "truth"]
-    return {
+    extra = {}
+    if p_net is not None:
+        p_key = greedy_keys(p_net, b["observation"], torch.long).argmax(-1)
+        extra["q_p_agree"] = int((b["action_value"].argmax(-1) == p_key).sum())
+    return extra | {
         "frames": b.numel(),
         "evaluating": b.numel() * evaluating,
         "reward": float(r.sum()),  # R(s_t) of the states visited
@@ -333,6 +371,7 @@ def epoch_row(sums: dict[str, float], epoch: int, frames: int, updates: int) -> 
         "restarts": int(sums.get("restarts", 0)),
         "lane_fraction": per("in_lane"),
         "reward_lane_agreement": per("agree"),
+        "q_p_agreement": per("q_p_agree") if "q_p_agree" in sums else float("nan"),
         "td_loss": per("loss", sums.get("updates", 0)),
         "updates": updates,
         "policy_evaluation_fraction": per("evaluating"),
@@ -342,7 +381,7 @@ def epoch_row(sums: dict[str, float], epoch: int, frames: int, updates: int) -> 
 
 LIVE = ("epoch", "avg_reward", "avg_action_value", "accidents", "takeover_fraction")
 CURVES = ("avg_reward", "avg_action_value", "accidents", "takeover_fraction", "restarts",
-          "lane_fraction", "reward_lane_agreement", "td_loss")  # fmt: skip
+          "lane_fraction", "reward_lane_agreement", "q_p_agreement", "td_loss")  # fmt: skip
 
 
 def plot_rl_curves(rows: list[dict[str, Any]], path: Path, title: str) -> None:
@@ -352,7 +391,7 @@ def plot_rl_curves(rows: list[dict[str, Any]], path: Path, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 4, figsize=(13, 5.5))
+    fig, axes = plt.subplots(3, 3, figsize=(12, 8))
     epochs = [int(r["epoch"]) for r in rows]
     for ax, key in zip(axes.flat, CURVES):
         ax.plot(epochs, [float(r[key]) for r in rows], "o-", ms=3)
@@ -543,20 +582,23 @@ def _train_q(
             for worker, part in worker_batches(batch):  # each worker's frames in time order
                 learned_reward(part)  # ("next", "reward") = R(s_t), the only reward there is
                 memory.extend(part, worker)
-            for key, value in batch_sums(batch, evaluating).items():
+            for key, value in batch_sums(batch, evaluating, p).items():
                 epoch[key] = epoch.get(key, 0) + value
             frames += batch.numel()
             credit += cfg.utd * batch.numel()
             while credit >= 1 and frames >= cfg.learning_starts and len(memory) >= cfg.batch_size:
                 credit -= 1
                 sample = memory.sample(cfg.batch_size)  # (s, a, r = R(s), s') ~ B, uniformly
-                loss = loss_fn(sample)["loss"]
+                loss = td_loss = loss_fn(sample)["loss"]
+                if evaluating and cfg.pe_margin > 0:  # every stored key is P's (P drove)
+                    loss = loss + margin_loss(q(sample["observation"]), sample["action"],
+                                              cfg.pe_margin)  # fmt: skip
                 optim.zero_grad(set_to_none=True)
                 loss.backward()
                 optim.step()
                 target.step()  # theta~ <- theta once per iteration
                 updates += 1
-                epoch["loss"] = epoch.get("loss", 0.0) + loss.item()
+                epoch["loss"] = epoch.get("loss", 0.0) + td_loss.item()
                 epoch["updates"] = epoch.get("updates", 0) + 1
             push_policy_weights(collector)  # workers act with the new Q (no-op in-process)
             epoch["seconds"] = epoch.get("seconds", 0.0) + time.perf_counter() - t0

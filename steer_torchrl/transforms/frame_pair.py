@@ -24,6 +24,12 @@ def pair_indices(is_init: torch.Tensor, gap: int) -> torch.Tensor:
 
     Returns:
         int64 ``[T]``: ``max(t - gap, start of t's episode)``.
+
+    Examples:
+        >>> import torch
+        >>> is_init = torch.tensor([True, False, False, False, True, False, False])
+        >>> pair_indices(is_init, gap=2).tolist()  # a new episode starts at step 4
+        [0, 0, 0, 1, 4, 4, 4]
     """
     t = torch.arange(is_init.shape[0], device=is_init.device)
     starts = torch.where(is_init, t, torch.zeros_like(t))
