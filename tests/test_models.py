@@ -431,3 +431,12 @@ def test_fused_networks_equal_each_network_alone(channels_last):
         assert torch.allclose(FusedCNNs(nets)(x)[1], nets[1](x), atol=1e-5)
     with pytest.raises(ValueError, match="first layer"):
         FusedCNNs([nets[0], PaperCNN(head="q", kernel_size=3)])
+    # Block-diagonal conv2..conv4 with networks of different widths, and of different depths
+    # (which run one after the other).
+    other = [PaperCNN(head="q", conv_channels=(6, 4, 12, 8)).eval(),
+             PaperCNN(head="reward", conv_channels=(6, 8, 16)).eval()]  # fmt: skip
+    for pair in ([nets[0], other[0]], [nets[0], other[1]]):
+        with torch.no_grad():
+            outs = FusedCNNs(pair)(x)
+        for net, out in zip(pair, outs):
+            assert torch.allclose(out, net(x), atol=1e-6)

@@ -99,3 +99,21 @@ def test_memory_of_5000_frames_fits_half_a_gigabyte(rollout):
     memory.extend(rollout[:2])
     naive = 5000 * 2 * 6 * 144 * 192 * 4  # float32 observation + next observation
     assert memory.nbytes < 0.5e9 < naive / 10
+
+
+def test_reused_sample_buffer_gives_the_same_transitions_and_is_overwritten(rollout):
+    plain, _ = _fill(rollout)
+    reused = FrameReplay(capacity=CAPACITY, reuse_sample_buffer=True)
+    for i in range(0, len(rollout), CHUNK):
+        reused.extend(rollout[i : i + CHUNK])
+    torch.manual_seed(3)
+    a = plain.sample(16)
+    torch.manual_seed(3)
+    b = reused.sample(16)
+    assert torch.equal(a["index"], b["index"])
+    assert torch.equal(a["observation"], b["observation"])
+    assert torch.equal(a["next", "observation"], b["next", "observation"])
+    kept = b["observation"].clone()
+    c = reused.sample(16)  # the next sample writes into the same floats, as documented
+    assert c["observation"].data_ptr() == b["observation"].data_ptr()
+    assert not torch.equal(kept, b["observation"]) or torch.equal(kept, c["observation"])

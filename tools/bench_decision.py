@@ -10,7 +10,9 @@ Variants, interleaved in rounds so the machine's noise hits them alike:
 
 * ``naive``: the same transforms, then S and Q one after the other with PyTorch's
   ``nn.MaxPool2d`` (what the stage did before);
-* ``ours``: the Driver as the stage runs it (fast inference pool, S and Q fused: conv1 once);
+* ``ours``: the Driver as the stage runs it (fast inference pool, S and Q fused: conv1 once,
+  conv2..conv4 as block-diagonal convolutions);
+* ``ours, conv2-4 per network``: the same Driver with only conv1 fused (the step before);
 * ``ours, takeover``: every state unsafe, so P also runs;
 * ``ours, no safety``: the IL / random arms (Q alone).
 
@@ -94,9 +96,15 @@ def main() -> None:
         td["action"] = nn.functional.one_hot(td["action_value"].argmax(-1), 3)
         return td
 
+    per_network = Driver(q, 0.05, p, s, threshold=-2.0)
+    fused = per_network.fused
+    fused.forward = lambda x: (lambda z, b: (fused.tail(0, z, b), fused.tail(1, z, b)))(
+        *fused.first(x)
+    )
     variants = {
         "naive (S then Q, nn.MaxPool2d)": naive,
         "ours (S+Q fused)": Driver(q, 0.05, p, s, threshold=-2.0),
+        "ours, conv2-4 per network": per_network,
         "ours, takeover (S+Q fused, then P)": Driver(q, 0.05, p, s, threshold=2.0),
         "ours, no safety (Q)": Driver(q, 0.05, p),
     }

@@ -126,6 +126,38 @@ def conv_output_shape(cfg: CNNConfig) -> tuple[int, int, int]:
     return cfg.conv_channels[-1], h, w
 
 
+def channels_last_like(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``x`` (``[B, C, H, W]``) in channels-last where the convolution's ``weight`` is.
+
+    oneDNN converts an NCHW input for an NHWC weight itself, at a higher cost than doing it
+    first: conv1 at batch 1 takes 0.87 ms on NCHW input, 0.65 + 0.07 ms converted first.
+    """
+    if x.dim() == 4 and weight.is_contiguous(memory_format=torch.channels_last):
+        return x.contiguous(memory_format=torch.channels_last)
+    return x
+
+
+def run_layers(layers: list[nn.Module], x: torch.Tensor, conv=None) -> torch.Tensor:
+    """Apply a conv / ReLU / max-pool stack to ``x``, each ReLU that precedes a max-pool after it.
+
+    Max-pooling and ReLU commute exactly (``relu(max(a, b)) == max(relu(a), relu(b))``, and
+    the gradients are the same), so pooling first runs the ReLU on a quarter of the elements:
+    0.2 ms less at conv1, batch 1. ``conv(j, layer, x)``, if given, runs convolution ``layer``
+    (the ``j``-th layer) instead of ``layer(x)`` (see :class:`~steer_torchrl.models.FusedCNNs`).
+    """
+    i = 0
+    while i < len(layers):
+        layer = layers[i]
+        if isinstance(layer, nn.ReLU) and i + 1 < len(layers):
+            if isinstance(layers[i + 1], nn.MaxPool2d):
+                x = torch.relu(layers[i + 1](x))
+                i += 2
+                continue
+        x = conv(i, layer, x) if conv is not None and isinstance(layer, nn.Conv2d) else layer(x)
+        i += 1
+    return x
+
+
 def make_features(cfg: CNNConfig) -> nn.Sequential:
     """The convolution stack ``conv1, relu1, pool1, ..., conv4, relu4, pool4``.
 
@@ -212,8 +244,8 @@ class PaperCNN(nn.Module):
         return x.reshape(-1, *x.shape[-3:]), batch
 
     def _trunk_flat(self, x: torch.Tensor) -> torch.Tensor:
-        z = self.features(x).flatten(1)
-        return torch.relu(self.fc(z))
+        z = run_layers(list(self.features), channels_last_like(x, self.features.conv1.weight))
+        return torch.relu(self.fc(z.flatten(1)))
 
     def trunk(self, x: torch.Tensor) -> torch.Tensor:
         """The 100-d feature: convolutions + FC100 + ReLU (no dropout, no head).

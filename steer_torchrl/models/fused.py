@@ -5,9 +5,12 @@ At a decision the agent needs S(s) and Q(s) (and P(s) when the safety module tak
 reads the 6x144x192 input and pays conv1 (the biggest layer, memory-bound: 0.85 ms at batch 1
 on one core) on its own. Here conv1's weights of all networks are concatenated into one
 convolution with ``k x 6`` output channels, which costs what one does (0.87 ms for 12
-channels), and one pool serves them all; conv2..head then run per network (they are small and
-a grouped convolution was 4x slower than separate ones). Measured by
-``tools/bench_decision.py``.
+channels), and one pool serves them all. conv2..conv4 then run as one convolution per layer
+too, with a block-diagonal weight (network i's input channels feed only network i's outputs):
+oneDNN's dense kernels for so few channels cost about the same for the zeros, so S and Q's
+conv2..conv4 cost ~0.65x of running them one after the other (a *grouped* convolution, the
+textbook way, was 4x slower than separate ones). FC100 and the heads run per network.
+Measured by ``tools/bench_decision.py``.
 
 The weights are read from the networks at every call (the concatenation costs microseconds),
 so a network that learns (Q) is always up to date and nothing has to be synchronised.
@@ -24,7 +27,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from steer_torchrl.models.cnn import Head, PaperCNN
+from steer_torchrl.models.cnn import Head, PaperCNN, channels_last_like, run_layers
 
 __all__ = ["FusedCNNs"]
 
@@ -70,17 +73,20 @@ class FusedCNNs(nn.Module):
         """
         flat, batch = self.nets[0]._flatten_batch(x)
         convs = [net.features.conv1 for net in self.nets]
-        weight = torch.cat([c.weight for c in convs])
+        first = convs[0].weight
+        weight = channels_last_like(torch.cat([c.weight for c in convs]), first)
         bias = torch.cat([c.bias for c in convs])
-        return self.nets[0].features.pool1(torch.relu(F.conv2d(flat, weight, bias))), batch
+        flat = channels_last_like(flat, first)
+        return run_layers(
+            list(self.nets[0].features)[:3], flat, lambda j, c, h: F.conv2d(h, weight, bias)
+        ), batch
 
     def tail(self, i: int, z: torch.Tensor, batch: torch.Size | None = None) -> torch.Tensor:
         """Network ``i``'s output from :meth:`first`'s features (any subset of its rows)."""
         net = self.nets[i]
         start = sum(n.features.conv1.out_channels for n in self.nets[:i])
         h = z[:, start : start + net.features.conv1.out_channels]
-        for layer in list(net.features.children())[3:]:  # conv2 onwards
-            h = layer(h)
+        h = run_layers(list(net.features.children())[3:], h)  # conv2 onwards
         out = net.head(net.dropout(torch.relu(net.fc(h.flatten(1)))))
         if net.head_type in (Head.REWARD, Head.SAFETY):
             out = torch.tanh(out)
@@ -88,4 +94,37 @@ class FusedCNNs(nn.Module):
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
         z, batch = self.first(x)
-        return tuple(self.tail(i, z, batch) for i in range(len(self.nets)))
+        layers = [list(net.features.children())[3:] for net in self.nets]  # conv2 onwards
+        if len(self.nets) == 1 or len({len(stack) for stack in layers}) > 1:
+            return tuple(self.tail(i, z, batch) for i in range(len(self.nets)))
+
+        def block_conv(j: int, _, h: torch.Tensor) -> torch.Tensor:
+            convs = [stack[j] for stack in layers]  # one block-diagonal convolution for all
+            weight = _block_diagonal([c.weight for c in convs], h)
+            return F.conv2d(h, weight, torch.cat([c.bias for c in convs]))
+
+        # ReLU and pools have no parameters: the first network's serve all
+        h = run_layers(layers[0], z, block_conv)
+        outs, start = [], 0
+        for net in self.nets:
+            width = [m for m in net.features if isinstance(m, nn.Conv2d)][-1].out_channels
+            out = net.head(net.dropout(torch.relu(net.fc(h[:, start : start + width].flatten(1)))))
+            if net.head_type in (Head.REWARD, Head.SAFETY):
+                out = torch.tanh(out)
+            outs.append(out if batch is None else out.reshape(*batch, out.shape[-1]))
+            start += width
+        return tuple(outs)
+
+
+def _block_diagonal(weights: Sequence[torch.Tensor], like: torch.Tensor) -> torch.Tensor:
+    """``[sum out, sum in, k, k]``: weight i maps input block i to output block i, zeros
+    elsewhere; differentiable, in ``like``'s memory format (channels-last stays so)."""
+    total = sum(w.shape[1] for w in weights)
+    blocks, before = [], 0
+    for w in weights:
+        blocks.append(F.pad(w, (0, 0, 0, 0, before, total - before - w.shape[1])))
+        before += w.shape[1]
+    out = torch.cat(blocks)
+    if like.dim() == 4 and like.is_contiguous(memory_format=torch.channels_last):
+        out = out.contiguous(memory_format=torch.channels_last)
+    return out

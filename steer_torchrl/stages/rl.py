@@ -100,13 +100,15 @@ class RLConfig:
         learning_starts: frames collected before the first update (not in the paper).
         policy_eval_frames: IL arms only: frames in which P drives and only Q's last two FC
             layers learn, before all of Q does (length not in the paper).
-        pe_margin: IL arms, policy evaluation only (not in the paper; 0 = off): add DQfD's
+        pe_margin: IL arms, policy evaluation only (not in the paper: 0.8, DQfD's; 0 = off,
+            the paper's loss alone): add DQfD's
             large-margin loss (Hester et al. 2018), ``max_a [Q(s,a) + m [a != a_P]] -
             Q(s, a_P)`` on P's transitions, so that Q ranks P's key first by ``m`` when it takes
             over. Without it the TD updates lower the values of P's keys (the learned reward
             is mostly negative) and leave the keys P never pressed at their initial ~0: Q then
-            ranks P's key first on ~2% of P's states and drives unlike P after the hand-off
-            (measured, BENCHMARKS.md "The hand-off from P to Q").
+            ranks P's key first on ~2% of P's states and drives unlike P after the hand-off:
+            2.6x the accidents in the epoch after it (3 seeds; BENCHMARKS.md "The hand-off
+            from P to Q").
         frames_per_batch: collector batch; every other frame count must be a multiple.
         checkpoint_frames: frames between checkpoints (and at every epoch's end).
         safety_threshold: overrides ``safety.pt``'s threshold. safety_hold: decisions P keeps
@@ -134,7 +136,7 @@ class RLConfig:
     utd: float = 0.25
     learning_starts: int = 500
     policy_eval_frames: int = 5000
-    pe_margin: float = 0.0
+    pe_margin: float = 0.8
     frames_per_batch: int = 50
     checkpoint_frames: int = 5000
     safety_threshold: float | None = None
@@ -230,34 +232,30 @@ class Driver(TensorDictModuleBase):
                 judge.eval()
         return self
 
-    def _p_keys(self, obs, z, rows) -> torch.Tensor:
-        """P's greedy one-hot keys on the states ``rows`` (a bool mask, or all with None)."""
-        if self.safety_net is not None or self.fused is None:
-            return greedy_keys(self.p_net, obs if rows is None else obs[rows], torch.long)
-        logits = self.fused.tail(1, z if rows is None else z[rows])
+    def _p_keys(self, obs: torch.Tensor, logits: torch.Tensor | None = None) -> torch.Tensor:
+        """P's greedy one-hot keys on ``obs`` (from its ``logits`` where the pass gave them)."""
+        if logits is None:
+            return greedy_keys(self.p_net, obs, torch.long)
         return nn.functional.one_hot(logits.argmax(-1), logits.shape[-1])
 
     @torch.no_grad()
     def forward(self, td):
         obs = td["observation"]
-        z = None
-        if self.fused is not None:
-            z, batch = self.fused.first(obs)
-            values = self.fused.tail(0, z, batch)
+        partner = None  # the fused partner's output: S's score, or P's logits (IL arms)
+        if self.fused is not None and (self.safety_net is not None or self.p_drives):
+            values, partner = self.fused(obs)  # Q and its partner in one pass
         else:
             values = self.q(obs)
         td.set("action_value", values)
         if self.p_drives:
-            td.set("action", self._p_keys(obs, z, None).reshape(values.shape))
+            logits = partner if self.safety_net is None else None
+            td.set("action", self._p_keys(obs, logits).reshape(values.shape))
         else:
             td.set("action", nn.functional.one_hot(values.argmax(-1), values.shape[-1]))
             td = self.explore(td)
         if self.safety_net is None:
             return td
-        if z is not None:
-            score = self.fused.tail(1, z, batch)
-        else:
-            score = run_frozen(self.safety_net, obs)
+        score = partner if partner is not None else run_frozen(self.safety_net, obs)
         left = self._hold_left
         if left.shape != score.shape[:-1]:
             left = torch.zeros(score.shape[:-1], dtype=torch.long)
@@ -271,7 +269,7 @@ class Driver(TensorDictModuleBase):
         if mask.any() and not self.p_drives:
             action = td["action"].clone()
             flat = mask.reshape(-1)
-            keys = self._p_keys(obs.reshape(-1, *obs.shape[-3:]), z, flat)
+            keys = self._p_keys(obs.reshape(-1, *obs.shape[-3:])[flat])
             action.view(-1, action.shape[-1])[flat] = keys.to(action.dtype)
             td.set("action", action)
         return td
@@ -512,7 +510,9 @@ def _train_q(
     if cfg.il_init:
         init_q_from_policy(q, p, bound=cfg.init_bound)
     q_actor, loss_fn, target, optim = make_learner(cfg, q)
-    memory = StreamReplay(cfg.memory_frames, cfg.env.frame_gap, cfg.collector.num_collectors)
+    # Each sample is consumed by one update before the next is drawn: reuse its float buffer.
+    memory = StreamReplay(cfg.memory_frames, cfg.env.frame_gap, cfg.collector.num_collectors,
+                          reuse_sample_buffer=True)  # fmt: skip
     driver = Driver(q, cfg.epsilon, p, s if cfg.uses_safety else None, threshold or 0.0,
                     cfg.safety_hold)  # fmt: skip
     # R(s_t) of each collected batch at once, on the learner side (LearnedReward.forward):
