@@ -6,21 +6,26 @@ import os
 import resource
 import signal
 
-import numpy as np
 import pytest
 
 from steer_torchrl.data import Recorder, read_recordings, summarize
 from steer_torchrl.data import mcap_format as fmt
+from steer_torchrl.data.mcap_writer import raw_image_head
 from steer_torchrl.data.recorder import default_background
 from steer_torchrl.data.synthetic import noise_frame, synthetic_sample, write_synthetic
-from steer_torchrl.data.writer_child import raw_image_head
 
 
-def test_raw_image_head_is_the_formats():
+def test_raw_image_head_and_pixels_parse_as_foxglove_raw_image():
+    """What the writer process sends is a real RawImage (protobuf's own parser reads it)."""
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+
     prefix = fmt.raw_image_prefix(288, 384)
-    frame = np.zeros((288, 384, 3), np.uint8)
+    frame = noise_frame(3, 288, 384)
     for t in (0, 1, 10**9 + 7, 1_765_000_000_123_456_789):
-        assert raw_image_head(t, frame.nbytes, prefix) == fmt.raw_image_parts(frame, t, prefix)[0]
+        img = RawImage.FromString(raw_image_head(t, frame.nbytes, prefix) + frame.tobytes())
+        assert (img.timestamp.seconds, img.timestamp.nanos) == divmod(t, 10**9)
+        assert (img.height, img.width, img.step, img.encoding) == (288, 384, 384 * 3, "rgb8")
+        assert img.frame_id == "screen" and img.data == frame.tobytes()
 
 
 def test_background_values(tmp_path):

@@ -59,6 +59,8 @@ from typing import Any
 
 import numpy as np
 
+from .mcap_writer import raw_image_head, varint
+
 FORMAT_NAME = "steer-torchrl-recording"
 FORMAT_VERSION = "1"
 PROFILE = ""  # no MCAP profile: our channels mix protobuf and json, which no profile covers
@@ -172,15 +174,6 @@ def register_channels(writer: Any, topics: tuple[str, ...] = TOPICS) -> dict[str
 # step=5 (fixed32), encoding=4, frame_id=7 (string), data=6 (bytes); any order is valid protobuf.
 
 
-def _varint(v: int) -> bytes:
-    out = bytearray()
-    while v > 0x7F:
-        out.append((v & 0x7F) | 0x80)
-        v >>= 7
-    out.append(v)
-    return bytes(out)
-
-
 def raw_image_prefix(height: int, width: int, frame_id: str = "screen") -> bytes:
     """The constant part of a frame's RawImage message (size, encoding, frame id)."""
     fid = frame_id.encode()
@@ -190,7 +183,7 @@ def raw_image_prefix(height: int, width: int, frame_id: str = "screen") -> bytes
             b"\x1d" + struct.pack("<I", height),
             b"\x22\x04rgb8",
             b"\x2d" + struct.pack("<I", width * 3),
-            b"\x3a" + _varint(len(fid)) + fid,
+            b"\x3a" + varint(len(fid)) + fid,
         )
     )
 
@@ -198,10 +191,8 @@ def raw_image_prefix(height: int, width: int, frame_id: str = "screen") -> bytes
 def raw_image_parts(frame: np.ndarray, time_ns: int, prefix: bytes) -> tuple[bytes, memoryview]:
     """A frame's RawImage message as ``(fields, pixels)``: joined, they are the message; the
     pixels are a view of ``frame``, not a copy."""
-    sec, nsec = divmod(time_ns, 1_000_000_000)
-    ts = b"\x08" + _varint(sec) + b"\x10" + _varint(nsec)
-    head = b"\x0a" + _varint(len(ts)) + ts + b"\x32" + _varint(frame.nbytes)
-    return prefix + head, memoryview(np.ascontiguousarray(frame)).cast("B")
+    pixels = memoryview(np.ascontiguousarray(frame)).cast("B")
+    return raw_image_head(time_ns, frame.nbytes, prefix), pixels
 
 
 def encode_raw_image(frame: np.ndarray, time_ns: int, prefix: bytes) -> bytes:

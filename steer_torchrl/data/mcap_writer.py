@@ -305,3 +305,24 @@ class ChunkWriter:
         )
         self._write(MAGIC)
         self._f.flush()
+
+
+# --- protobuf wire helpers (numpy-free: the writer process imports this module alone) --------
+
+
+def varint(v: int) -> bytes:
+    """``v`` (>= 0) as a protobuf base-128 varint."""
+    out = bytearray()
+    while v > 0x7F:
+        out.append((v & 0x7F) | 0x80)
+        v >>= 7
+    out.append(v)
+    return bytes(out)
+
+
+def raw_image_head(time_ns: int, nbytes: int, prefix: bytes) -> bytes:
+    """The fields of a ``foxglove.RawImage`` message before its ``nbytes`` of pixels:
+    ``prefix`` (:func:`.mcap_format.raw_image_prefix`), the timestamp and the data length."""
+    sec, nsec = divmod(time_ns, 1_000_000_000)
+    ts = b"\x08" + varint(sec) + b"\x10" + varint(nsec)
+    return prefix + b"\x0a" + varint(len(ts)) + ts + b"\x32" + varint(nbytes)

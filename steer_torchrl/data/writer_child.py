@@ -40,27 +40,10 @@ import struct
 import sys
 import traceback
 
-from .mcap_writer import ChunkWriter
+from .mcap_writer import ChunkWriter, raw_image_head
 
 HEAD = struct.Struct("<I")  # the length of each message on the pipe
 ACK, READY, DONE, ERROR = b".", b"R", b"D", b"!"
-
-
-def raw_image_head(time_ns: int, nbytes: int, prefix: bytes) -> bytes:
-    """The fields of a ``foxglove.RawImage`` message before its pixels (as
-    :func:`.mcap_format.raw_image_parts` writes them; numpy-free for this process)."""
-    sec, nsec = divmod(time_ns, 1_000_000_000)
-    ts = b"\x08" + _varint(sec) + b"\x10" + _varint(nsec)
-    return prefix + b"\x0a" + _varint(len(ts)) + ts + b"\x32" + _varint(nbytes)
-
-
-def _varint(v: int) -> bytes:
-    out = bytearray()
-    while v > 0x7F:
-        out.append((v & 0x7F) | 0x80)
-        v >>= 7
-    out.append(v)
-    return bytes(out)
 
 
 class _ParentGone(Exception):
