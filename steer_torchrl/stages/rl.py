@@ -100,15 +100,14 @@ class RLConfig:
         learning_starts: frames collected before the first update (not in the paper).
         policy_eval_frames: IL arms only: frames in which P drives and only Q's last two FC
             layers learn, before all of Q does (length not in the paper).
-        pe_margin: IL arms, policy evaluation only (not in the paper: 0.8, DQfD's; 0 = off,
-            the paper's loss alone): add DQfD's
-            large-margin loss (Hester et al. 2018), ``max_a [Q(s,a) + m [a != a_P]] -
-            Q(s, a_P)`` on P's transitions, so that Q ranks P's key first by ``m`` when it takes
-            over. Without it the TD updates lower the values of P's keys (the learned reward
-            is mostly negative) and leave the keys P never pressed at their initial ~0: Q then
-            ranks P's key first on ~2% of P's states and drives unlike P after the hand-off:
-            2.6x the accidents in the epoch after it (3 seeds; BENCHMARKS.md "The hand-off
-            from P to Q").
+        pe_margin: IL arms, policy evaluation only: DQfD's large-margin loss (Hester et al.
+            2018), ``max_a [Q(s,a) + m [a != a_P]] - Q(s, a_P)`` on P's transitions, added so
+            that Q ranks P's key first by ``m`` when it takes over (not in the paper: 0.8 is
+            DQfD's; 0 = the paper's loss alone). Without it the TD updates lower the values
+            of P's keys (the learned reward is mostly negative) and leave the keys P never
+            pressed at their initial ~0: Q ranks P's key first on ~2% of P's states and has
+            2.6x the accidents in the epoch after the hand-off (3 seeds; BENCHMARKS.md "The
+            hand-off from P to Q").
         frames_per_batch: collector batch; every other frame count must be a multiple.
         checkpoint_frames: frames between checkpoints (and at every epoch's end).
         safety_threshold: overrides ``safety.pt``'s threshold. safety_hold: decisions P keeps
