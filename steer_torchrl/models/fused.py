@@ -86,11 +86,7 @@ class FusedCNNs(nn.Module):
         net = self.nets[i]
         start = sum(n.features.conv1.out_channels for n in self.nets[:i])
         h = z[:, start : start + net.features.conv1.out_channels]
-        h = run_layers(list(net.features.children())[3:], h)  # conv2 onwards
-        out = net.head(net.dropout(torch.relu(net.fc(h.flatten(1)))))
-        if net.head_type in (Head.REWARD, Head.SAFETY):
-            out = torch.tanh(out)
-        return out if batch is None else out.reshape(*batch, out.shape[-1])
+        return _head(net, run_layers(list(net.features.children())[3:], h), batch)  # conv2 on
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
         z, batch = self.first(x)
@@ -108,12 +104,17 @@ class FusedCNNs(nn.Module):
         outs, start = [], 0
         for net in self.nets:
             width = [m for m in net.features if isinstance(m, nn.Conv2d)][-1].out_channels
-            out = net.head(net.dropout(torch.relu(net.fc(h[:, start : start + width].flatten(1)))))
-            if net.head_type in (Head.REWARD, Head.SAFETY):
-                out = torch.tanh(out)
-            outs.append(out if batch is None else out.reshape(*batch, out.shape[-1]))
+            outs.append(_head(net, h[:, start : start + width], batch))
             start += width
         return tuple(outs)
+
+
+def _head(net: PaperCNN, h: torch.Tensor, batch: torch.Size | None) -> torch.Tensor:
+    """``net``'s FC100, dropout, head (tanh for reward / safety) on its last conv features."""
+    out = net.head(net.dropout(torch.relu(net.fc(h.flatten(1)))))
+    if net.head_type in (Head.REWARD, Head.SAFETY):
+        out = torch.tanh(out)
+    return out if batch is None else out.reshape(*batch, out.shape[-1])
 
 
 def _block_diagonal(weights: Sequence[torch.Tensor], like: torch.Tensor) -> torch.Tensor:
