@@ -106,6 +106,8 @@ def test_q_p_agreement_compares_qs_greedy_key_with_ps():
             batch_size=[2, 3],
         )
         assert batch_sums(b, False, p)["q_p_agree"] == expect
+        b["action"] = torch.nn.functional.one_hot(logits.argmax(-1), 3)  # P drove: its keys
+        assert batch_sums(b, True, p)["q_p_agree"] == expect
         assert "q_p_agree" not in batch_sums(b, False)
 
 

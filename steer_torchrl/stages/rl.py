@@ -332,9 +332,9 @@ def batch_sums(b, evaluating: bool, p_net: nn.Module | None = None) -> dict[str,
     r, lane = b["next", "reward"].reshape(-1), b["truth", "in_designated_lane"].reshape(-1)
     truth = b["next", "truth"]
     extra = {}
-    if p_net is not None:
-        p_key = greedy_keys(p_net, b["observation"], torch.long).argmax(-1)
-        extra["q_p_agree"] = int((b["action_value"].argmax(-1) == p_key).sum())
+    if p_net is not None:  # while P drives (policy evaluation) its greedy key is the action
+        keys = b["action"] if evaluating else greedy_keys(p_net, b["observation"], torch.long)
+        extra["q_p_agree"] = int((b["action_value"].argmax(-1) == keys.argmax(-1)).sum())
     return extra | {
         "frames": b.numel(),
         "evaluating": b.numel() * evaluating,
