@@ -117,3 +117,23 @@ def test_reused_sample_buffer_gives_the_same_transitions_and_is_overwritten(roll
     c = reused.sample(16)  # the next sample writes into the same floats, as documented
     assert c["observation"].data_ptr() == b["observation"].data_ptr()
     assert not torch.equal(kept, b["observation"]) or torch.equal(kept, c["observation"])
+
+
+@pytest.mark.parametrize("reuse", [False, True])
+def test_channels_last_samples_are_the_same_transitions_laid_out_nhwc(rollout, reuse):
+    plain, _ = _fill(rollout)
+    nhwc = FrameReplay(capacity=CAPACITY, reuse_sample_buffer=reuse, channels_last=True)
+    for i in range(0, len(rollout), CHUNK):
+        nhwc.extend(rollout[i : i + CHUNK])
+    for _ in range(2):  # the second sample goes through the kept buffers too
+        seed = torch.seed()
+        torch.manual_seed(seed)
+        a = plain.sample(8)
+        torch.manual_seed(seed)
+        b = nhwc.sample(8)
+        assert torch.equal(a["index"], b["index"])
+        for key in ("observation", ("next", "observation")):
+            assert b[key].shape == a[key].shape
+            assert b[key].is_contiguous(memory_format=torch.channels_last)
+            assert not a[key].is_contiguous(memory_format=torch.channels_last)
+            assert torch.equal(a[key], b[key])

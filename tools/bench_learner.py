@@ -142,7 +142,12 @@ def build(args: argparse.Namespace):
     # NHWC convolutions (RLConfig.channels_last); SB3 gets the same weights in its NCHW default.
     q = PaperCNN(CNNConfig(head="q", dropout=cfg.q_dropout, channels_last=cfg.channels_last))
     q_actor, loss_fn, target, optim = make_learner(cfg, q)
-    memory = FrameReplay(cfg.memory_frames, gap=cfg.env.frame_gap, reuse_sample_buffer=True)
+    memory = FrameReplay(
+        cfg.memory_frames,
+        gap=cfg.env.frame_gap,
+        reuse_sample_buffer=True,
+        channels_last=cfg.channels_last,
+    )  # as stage 5 builds it
     model = sb3_baseline.make_dqn(
         sb3_baseline.BoxEnv(),
         buffer_size=cfg.memory_frames,

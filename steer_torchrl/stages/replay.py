@@ -123,36 +123,56 @@ class RebuildFramePairs(Transform):
     transition's absolute position in the stream).
 
     Args:
-        reuse_buffer: write the floats of every sample into one buffer, kept between calls:
-            a sample's observations are then overwritten by the next sample, so use it only
+        reuse_buffer: write the floats of every sample into buffers kept between calls: a
+            sample's observations are then overwritten by the next sample, so use it only
             where each sample is consumed before the next is drawn (a learner's update). A
             fresh 42 MB float buffer per batch of 32 costs its page faults: the uint8 -> float
             conversion takes 20 ms into new memory and 5 ms into the kept buffer.
+        channels_last: lay both observations out NHWC (``[B, 6, h, w]`` with channels-last
+            strides) for a network whose convolutions are NHWC. Otherwise each of the DQN
+            loss's three passes (online on s and s', target on s') converts its input itself:
+            at batch 32 that is 3 x 21 MB copies, against two 2 ms uint8 transposes here.
     """
 
-    def __init__(self, reuse_buffer: bool = False) -> None:
+    def __init__(self, reuse_buffer: bool = False, channels_last: bool = False) -> None:
         super().__init__(in_keys=["frame"], out_keys=["observation"])
         self.reuse_buffer = reuse_buffer
-        self._buffer: torch.Tensor | None = None
+        self.channels_last = channels_last
+        self._buffers: dict[str, torch.Tensor] = {}
 
-    def _floats(self, frames: torch.Tensor) -> torch.Tensor:
-        if not self.reuse_buffer:
-            return frames.to(torch.float32).div_(255.0)
-        if self._buffer is None or self._buffer.shape != frames.shape:
-            self._buffer = torch.empty(frames.shape, dtype=torch.float32)
-        return self._buffer.copy_(frames).div_(255.0)  # the same values as above
+    def _empty(self, name: str, like: torch.Tensor, dtype: torch.dtype, nhwc: bool) -> torch.Tensor:
+        """A tensor shaped as ``like`` (kept under ``name`` with ``reuse_buffer``)."""
+        kept = self._buffers.get(name)
+        if kept is not None and kept.shape == like.shape:
+            return kept
+        fmt = torch.channels_last if nhwc else torch.contiguous_format
+        out = torch.empty(like.shape, dtype=dtype, memory_format=fmt)
+        if self.reuse_buffer:
+            self._buffers[name] = out
+        return out
+
+    def _pairs(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``[B, 4, 3, h, w]`` uint8 frames to the float pairs (t, t-gap) and (t+1, t+1-gap)."""
+        if not self.channels_last:  # two [B, 6, h, w] views of one buffer, no copy
+            f = self._empty("floats", frames, torch.float32, False).copy_(frames).div_(255.0)
+            return f[:, :2].flatten(1, 2), f[:, 2:].flatten(1, 2)
+        pairs = []
+        for name, half in (("observation", frames[:, :2]), ("next", frames[:, 2:])):
+            u8 = half.flatten(1, 2)  # [B, 6, h, w]: transposed to NHWC as bytes, the cheap way
+            nhwc = self._empty(name + "_u8", u8, torch.uint8, True).copy_(u8)
+            pairs.append(self._empty(name, u8, torch.float32, True).copy_(nhwc).div_(255.0))
+        return pairs[0], pairs[1]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        # [B, 4, 3, h, w] -> two [B, 6, h, w] views: (t, t-gap) and (t+1, t+1-gap), no copy.
-        f = self._floats(tensordict.get("frame"))
+        obs, nxt = self._pairs(tensordict.get("frame"))  # (t, t-gap), (t+1, t+1-gap)
         first = tensordict.exclude("frame")[:, 0].contiguous()
         return TensorDict(
             {
-                "observation": f[:, :2].flatten(1, 2),
+                "observation": obs,
                 "action": first.get("action"),
                 "index": first.get("pos"),
                 "next": {
-                    "observation": f[:, 2:].flatten(1, 2),
+                    "observation": nxt,
                     "reward": first.get("reward"),
                     "done": first.get("done"),
                     "terminated": first.get("terminated"),
@@ -171,6 +191,7 @@ class FrameReplay:
         channels: channels of one frame (the observation's first half).
         reuse_sample_buffer: :class:`RebuildFramePairs`'s ``reuse_buffer``: each sample's
             observations live until the next :meth:`sample` (4x faster sampling).
+        channels_last: :class:`RebuildFramePairs`'s: samples NHWC, for NHWC convolutions.
 
     Examples:
         >>> import torch
@@ -196,13 +217,14 @@ class FrameReplay:
         gap: int = 5,
         channels: int = 3,
         reuse_sample_buffer: bool = False,
+        channels_last: bool = False,
     ) -> None:
         self.capacity, self.gap, self.channels = int(capacity), int(gap), int(channels)
         self.sampler = FramePairSampler(gap)
         self.buffer = ReplayBuffer(
             storage=LazyTensorStorage(self.capacity),
             sampler=self.sampler,
-            transform=RebuildFramePairs(reuse_buffer=reuse_sample_buffer),
+            transform=RebuildFramePairs(reuse_sample_buffer, channels_last),
         )
         self.written = 0  # screens written since the start (absolute position of the next)
         self._episode_start = 0
@@ -335,9 +357,10 @@ class StreamReplay:
         gap: int = 5,
         workers: int = 1,
         reuse_sample_buffer: bool = False,
+        channels_last: bool = False,
     ) -> None:
         self.streams = [
-            FrameReplay(capacity // workers, gap, reuse_sample_buffer=reuse_sample_buffer)
+            FrameReplay(capacity // workers, gap, 3, reuse_sample_buffer, channels_last)
             for _ in range(workers)
         ]
 
