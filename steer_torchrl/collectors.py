@@ -108,8 +108,11 @@ class CollectorConfig:
             ``async`` (first ready worker first) or ``ray`` (Ray actors).
         num_collectors: workers (envs); ``sync`` has exactly one.
         worker_threads: torch intra-op threads in each worker (1; 0 leaves torch's default).
-        learner_threads: torch threads left to the learner while local workers run;
-            ``None``: TorchRL's rule, the current count minus the workers (at least 1).
+        learner_threads: torch threads of the learner's updates (batch-32 convolutions,
+            which threads do speed up: 2 threads ~1.9x one on 2 idle cores). With local
+            workers, also the learner process's count; ``None``: in-process, the updates
+            keep ``RLConfig.threads``; with workers, TorchRL's rule, the current count minus
+            the workers (at least 1).
         ray_address: ``None``: Ray's own lookup (``RAY_ADDRESS``, else the cluster last
             started on this machine, else a new local instance); ``"local"``: always a new
             local instance; ``"auto"``: the running cluster, or fail; ``"HOST:6379"``: a

@@ -194,3 +194,32 @@ def test_ray_local_instance(setup):
         collector.shutdown()
     assert values == [[{OLD}, {OLD}]] * 2 + [[{NEW}, {NEW}]] * 2
     assert not ray.is_initialized()  # the collector started Ray, so it stopped it
+
+
+@pytest.mark.slow
+def test_worker_acts_with_pushed_channels_last_weights(setup):
+    """The RL stage keeps Q NHWC with worker processes: the worker acts with the learner's NHWC
+    conv weights, before and after an in-place update (worker processes share the weights'
+    memory, so this holds even before the push the stage makes after each batch)."""
+    env_fn, _, _ = setup
+    torch.manual_seed(1)
+    q = PaperCNN(head="q", dropout=0.0)  # as the stage's Q (RLConfig.q_dropout)
+    q.to_channels_last()
+    assert q.features.conv1.weight.is_contiguous(memory_format=torch.channels_last)
+    policy = make_qvalue_module(q)
+    collector = make_collector(CollectorConfig("async", 1), env_fn, policy, 4, 80, seed=SEED)
+
+    def acted_with_q(batch) -> bool:
+        with torch.no_grad():
+            return torch.allclose(q(batch["observation"]), batch["action_value"], atol=1e-5)
+
+    try:
+        batches = iter(collector)
+        assert acted_with_q(next(batches))
+        with torch.no_grad():
+            q.features.conv1.weight.mul_(-2.0)  # the learner's update, in place (as Adam's)
+        push_policy_weights(collector)
+        # async: a batch already in flight predates the update; a later one must not
+        assert any(acted_with_q(b) for b in batches)
+    finally:
+        collector.shutdown()

@@ -120,7 +120,8 @@ class RLConfig:
             (1: the loop is many small ops, which extra threads slow down; 0 = torch's default).
         channels_last: Q's convolutions in NHWC (same values to ~1e-6; oneDNN's kernels for
             so few channels prefer it: ~1.5x faster updates, ``tools/bench_train.py``). Off
-            with the Ray collector, whose weight transfer needs contiguous tensors.
+            for the networks sent to Ray actors, whose weight transfer needs contiguous
+            tensors.
     """
 
     arm: str = "il_safety"
@@ -493,25 +494,28 @@ def _train_q(
     # Q: P's architecture without the softmax; IL initialisation copies P but the last layer.
     # NHWC convolutions (cfg.channels_last): R scores whole batches, S, P and Q act at batch
     # 1 and Q learns at batch 32, all faster so. Not for the networks a Ray collector
-    # receives: its weight transfer (gloo) takes contiguous tensors only.
+    # receives: its weight transfer (gloo) takes contiguous tensors only. Worker processes
+    # (multiprocess, async) share the weights' memory, any layout.
     nhwc = cfg.channels_last
+    ray = cfg.collector.backend == "ray"
     for net, sent in ((r, False), (p, True), (s, True)):
-        if isinstance(net, PaperCNN) and nhwc and not (sent and cfg.collector.remote):
+        if isinstance(net, PaperCNN) and nhwc and not (sent and ray):
             net.to_channels_last()
     q = PaperCNN(
         dataclasses.replace(
             (p or r).cfg,
             head="q",
             dropout=cfg.q_dropout,
-            channels_last=nhwc and not cfg.collector.remote,
+            channels_last=nhwc and not ray,
         )
     )
     if cfg.il_init:
         init_q_from_policy(q, p, bound=cfg.init_bound)
     q_actor, loss_fn, target, optim = make_learner(cfg, q)
     # Each sample is consumed by one update before the next is drawn: reuse its float buffer.
+    # Samples come in Q's memory layout, so that the loss's three passes convert nothing.
     memory = StreamReplay(cfg.memory_frames, cfg.env.frame_gap, cfg.collector.num_collectors,
-                          reuse_sample_buffer=True)  # fmt: skip
+                          reuse_sample_buffer=True, channels_last=q.cfg.channels_last)  # fmt: skip
     driver = Driver(q, cfg.epsilon, p, s if cfg.uses_safety else None, threshold or 0.0,
                     cfg.safety_hold)  # fmt: skip
     # R(s_t) of each collected batch at once, on the learner side (LearnedReward.forward):
@@ -585,20 +589,24 @@ def _train_q(
                 epoch[key] = epoch.get(key, 0) + value
             frames += batch.numel()
             credit += cfg.utd * batch.numel()
-            while credit >= 1 and frames >= cfg.learning_starts and len(memory) >= cfg.batch_size:
-                credit -= 1
-                sample = memory.sample(cfg.batch_size)  # (s, a, r = R(s), s') ~ B, uniformly
-                loss = td_loss = loss_fn(sample)["loss"]
-                if evaluating and cfg.pe_margin > 0:  # every stored key is P's (P drove)
-                    loss = loss + margin_loss(q(sample["observation"]), sample["action"],
-                                              cfg.pe_margin)  # fmt: skip
-                optim.zero_grad(set_to_none=True)
-                loss.backward()
-                optim.step()
-                target.step()  # theta~ <- theta once per iteration
-                updates += 1
-                epoch["loss"] = epoch.get("loss", 0.0) + td_loss.item()
-                epoch["updates"] = epoch.get("updates", 0) + 1
+            # the updates at the learner's thread count; acting (in-process) keeps its own
+            with torch_threads(cfg.collector.learner_threads or 0):
+                while (
+                    credit >= 1 and frames >= cfg.learning_starts and len(memory) >= cfg.batch_size
+                ):
+                    credit -= 1
+                    sample = memory.sample(cfg.batch_size)  # (s, a, r = R(s), s') ~ B, uniformly
+                    loss = td_loss = loss_fn(sample)["loss"]
+                    if evaluating and cfg.pe_margin > 0:  # every stored key is P's (P drove)
+                        loss = loss + margin_loss(q(sample["observation"]), sample["action"],
+                                                  cfg.pe_margin)  # fmt: skip
+                    optim.zero_grad(set_to_none=True)
+                    loss.backward()
+                    optim.step()
+                    target.step()  # theta~ <- theta once per iteration
+                    updates += 1
+                    epoch["loss"] = epoch.get("loss", 0.0) + td_loss.item()
+                    epoch["updates"] = epoch.get("updates", 0) + 1
             push_policy_weights(collector)  # workers act with the new Q (no-op in-process)
             epoch["seconds"] = epoch.get("seconds", 0.0) + time.perf_counter() - t0
             t0 = time.perf_counter()  # the seconds include collecting the batch
