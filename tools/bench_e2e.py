@@ -55,17 +55,23 @@ import sb3_baseline  # noqa: E402
 import torch  # noqa: E402
 from sb3_baseline import FrameClock  # noqa: E402
 
+from steer_torchrl.collectors import CollectorConfig  # noqa: E402
 from steer_torchrl.envs import EnvConfig  # noqa: E402
 from steer_torchrl.game import SteerGameEnv  # noqa: E402
 from steer_torchrl.models import PaperCNN  # noqa: E402
 from steer_torchrl.stages.rl import RLConfig, make_rl_env, rl  # noqa: E402
 from steer_torchrl.threads import torch_threads  # noqa: E402
 
-CLOCK = {"_target_": "sb3_baseline.FrameClock"}
 
-
-def rl_config(args: argparse.Namespace, learn: bool = True, frames: int | None = None) -> RLConfig:
-    env = EnvConfig(extra_transforms=[CLOCK])
+def rl_config(
+    args: argparse.Namespace,
+    learn: bool = True,
+    frames: int | None = None,
+    clock: str | None = None,
+    collector: str = "sync",
+) -> RLConfig:
+    """The run's config; ``clock``: the file the env's FrameClock appends its stamps to."""
+    env = EnvConfig(extra_transforms=[{"_target_": "sb3_baseline.FrameClock", "path": clock}])
     env.game.track = args.track
     frames = frames or args.learning_starts + args.window + args.frames_per_batch
     return RLConfig(
@@ -80,6 +86,7 @@ def rl_config(args: argparse.Namespace, learn: bool = True, frames: int | None =
         threads=args.threads,
         seed=args.seed,
         env=env,
+        collector=CollectorConfig(collector, learner_threads=args.learner_threads),
     )
 
 
@@ -97,13 +104,13 @@ def window_fps(args: argparse.Namespace, stamps: list[float]) -> float:
 
 
 def run_ours(args: argparse.Namespace, learn: bool = True, frames: int | None = None) -> dict:
-    cfg = rl_config(args, learn, frames)
-    FrameClock.clear()
     with tempfile.TemporaryDirectory(prefix="bench_e2e_") as out_dir:
+        clock = os.path.join(out_dir, "clock.f64")  # stamped where the env steps
+        cfg = rl_config(args, learn, frames, clock, args.collector)
         t0 = time.perf_counter()
         out = rl(cfg, out_dir, reward=reward_net(args.seed), progress=False)
         wall = time.perf_counter() - t0
-    stamps = list(FrameClock.stamps)
+        stamps = FrameClock.read(clock)
     res = {
         "wall_s": wall,
         "frames": cfg.frames,
@@ -121,9 +128,9 @@ def run_ours(args: argparse.Namespace, learn: bool = True, frames: int | None = 
 
 
 def run_sb3(args: argparse.Namespace, learn: bool = True, frames: int | None = None) -> dict:
-    cfg = rl_config(args, learn, frames)
+    cfg = rl_config(args, learn, frames)  # in this process: the class-level stamps
     FrameClock.clear()
-    with torch_threads(cfg.threads):
+    with torch_threads(args.sb3_threads or cfg.threads):
         t0 = time.perf_counter()
         env = sb3_baseline.TorchRLGymEnv(make_rl_env(cfg, reward_net(args.seed)))
         model = sb3_baseline.make_dqn(
@@ -223,7 +230,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--utd", type=float, default=0.25, help="updates per frame")
     parser.add_argument("--batch", type=int, default=32, help="minibatch")
     parser.add_argument("--threads", type=int, default=RLConfig.threads, help="torch threads")
+    parser.add_argument(
+        "--learner-threads",
+        type=int,
+        default=None,
+        help="ours' update threads (collector.learner_threads; default: --threads in-process, "
+        "TorchRL's rule with a worker)",
+    )
+    parser.add_argument(
+        "--sb3-threads", type=int, default=0, help="SB3's torch threads (0: --threads)"
+    )
     parser.add_argument("--track", default=EnvConfig().game.track, help="game track")
+    parser.add_argument(
+        "--collector",
+        choices=("sync", "async"),
+        default="async",
+        help="ours' collector: sync (collect, then learn, in this process) or async (one "
+        "worker process collects the next batch while this one learns)",
+    )
     parser.add_argument("--env-steps", type=int, default=300, help="steps of the env-only rates")
     parser.add_argument(
         "--no-learning-runs",
@@ -246,7 +270,9 @@ def main(argv: list[str] | None = None) -> int:
     load0 = os.getloadavg()
     print(
         f"torch {torch.__version__}, {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} cores, torch threads {args.threads} (both sides), "
+        f"{os.cpu_count()} cores, torch threads {args.threads} (ours' acting), "
+        f"{args.learner_threads or args.threads} (ours' updates), "
+        f"{args.sb3_threads or args.threads} (SB3); ours' collector {args.collector}, "
         f"load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}"
     )
     frames = args.learning_starts + args.window + args.frames_per_batch
