@@ -251,6 +251,33 @@ def test_driver_safety_module_decides_as_the_arbiter_and_presses_p_s_key():
     assert got == want and 0 < sum(got) < 12
 
 
+@pytest.mark.slow
+def test_compiled_driver_decides_as_the_eager_one_and_still_pickles():
+    # rl.compile=true: the networks' pass through torch.compile must press the same keys and
+    # write the same values; a collector must still be able to send the policy to a worker.
+    import pickle
+
+    torch.manual_seed(2)
+    q, s, p = (PaperCNN(head=h, dropout=0.0).to_channels_last() for h in ("q", "safety", "policy"))
+    obs = torch.rand(6, 6, 144, 192)
+    with torch.no_grad():
+        threshold = float(s.eval()(obs).median())
+    eager, compiled = (Driver(q, 0.0, p, s, threshold, compile=c) for c in (False, True))
+    for t in range(len(obs)):
+        a, b = (d(TensorDict(observation=obs[t], is_init=torch.zeros(1, dtype=torch.bool)))
+                for d in (eager, compiled))  # fmt: skip
+        assert torch.equal(a["action"], b["action"])
+        assert torch.equal(a["safety", "takeover"], b["safety", "takeover"])
+        torch.testing.assert_close(a["action_value"], b["action_value"], atol=1e-5, rtol=1e-5)
+    assert "_compiled" in compiled.__dict__  # it did compile
+    clone = pickle.loads(pickle.dumps(compiled))  # compiled code stays behind
+    assert "_compiled" not in clone.__dict__ and clone.compile_networks
+    td = clone(TensorDict(observation=obs[0], is_init=torch.zeros(1, dtype=torch.bool)))
+    assert td["action"].shape == (3,)
+    batch = TensorDict(observation=obs, is_init=torch.zeros(6, 1, dtype=torch.bool), batch_size=[6])
+    assert compiled(batch)["action"].shape == (6, 3)  # another shape: eager, no recompile
+
+
 def _spawned_children(pid: int) -> list[int]:
     """Live processes whose parent is ``pid`` and that multiprocessing spawned (Linux /proc)."""
     found = []

@@ -14,7 +14,9 @@ Variants, interleaved in rounds so the machine's noise hits them alike:
   conv2..conv4 as block-diagonal convolutions);
 * ``ours, conv2-4 per network``: the same Driver with only conv1 fused (the step before);
 * ``ours, takeover``: every state unsafe, so P also runs;
-* ``ours, no safety``: the IL / random arms (Q alone).
+* ``ours, no safety``: the IL / random arms (Q alone);
+* ``ours, compiled``: the Driver with ``compile=True`` (``rl.compile=true``): the networks'
+  pass through ``torch.compile``, compiled during the warm-up (not timed; printed).
 
 Usage:
     python tools/bench_decision.py [--decisions 300] [--repeats 7] [--threads 1] [--json F]
@@ -107,7 +109,14 @@ def main() -> None:
         "ours, conv2-4 per network": per_network,
         "ours, takeover (S+Q fused, then P)": Driver(q, 0.05, p, s, threshold=2.0),
         "ours, no safety (Q)": Driver(q, 0.05, p),
+        "ours, compiled (rl.compile=true)": Driver(q, 0.05, p, s, threshold=-2.0, compile=True),
+        "ours, compiled, no safety (Q)": Driver(q, 0.05, p, compile=True),
     }
+    t = time.perf_counter()
+    for name, decide in variants.items():  # compile outside the timed rounds
+        if "compiled" in name:
+            Path(decide)(frames[0])
+    print(f"torch.compile of the two compiled variants: {time.perf_counter() - t:.0f} s")
     times: dict[str, list[float]] = {k: [] for k in variants}
     cpu: dict[str, list[float]] = {k: [] for k in variants}
     for _ in range(args.repeats):

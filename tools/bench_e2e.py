@@ -11,7 +11,14 @@ measured. Same network (the
 paper's CNN, SB3 via a features extractor with the same parameters), same ratio of one
 update (batch 32) per 4 frames, replay of 5000, learning from frame ``--learning-starts``
 on, epsilon 0.05 constant, gamma 0.9, Adam 1e-4, target copied every 1000 updates (SB3 counts
-env steps: 4000), the same torch thread count (``RLConfig.threads``, 1 by default).
+env steps: 4000).
+
+Each side uses the machine as it can. Ours overlaps collection with learning, as the stage
+does with ``collector=async`` (``--collector``): a worker process steps the env and acts with
+Q at batch 1 while this process learns, its updates on ``--learner-threads`` threads
+(``collector.learner_threads``; all cores by default). SB3's loop is serial; its only way to use more cores is
+torch's intra-op threads, so it runs at each of ``--sb3-threads`` (1 and 2 by default) every
+round, and the headline ratio is against the fastest of them in that round.
 
 Ours is ``rl(RLConfig(arm="random", ...), reward=PaperCNN(head="reward"), progress=False)``,
 the stage's own loop, so speed-ups made there show up here.
@@ -26,9 +33,10 @@ of the env alone (``SteerGameEnv`` step + render; ``make_rl_env`` with random ke
 loops with learning off, to split a frame's cost into env, acting/collection and learning.
 
 Examples:
-    python tools/bench_e2e.py                           # ~5-10 minutes on 2 busy cores
+    python tools/bench_e2e.py                           # ~8 minutes on 2 cores
     python tools/bench_e2e.py --repeats 1               # a rough look
-    python tools/bench_e2e.py --learning-starts 200 --window 400 --repeats 5  # fuller
+    python tools/bench_e2e.py --learning-starts 200 --window 800 --repeats 5  # fuller
+    python tools/bench_e2e.py --collector sync --learner-threads 1  # the serial loop
     python tools/bench_e2e.py --profile 25              # + cProfile of one run of each side
 """
 
@@ -37,6 +45,7 @@ from __future__ import annotations
 import argparse
 import cProfile
 import dataclasses
+import functools
 import io
 import json
 import os
@@ -86,7 +95,7 @@ def rl_config(
         threads=args.threads,
         seed=args.seed,
         env=env,
-        collector=CollectorConfig(collector, learner_threads=args.learner_threads),
+        collector=CollectorConfig(collector, learner_threads=args.learner_threads or None),
     )
 
 
@@ -127,10 +136,12 @@ def run_ours(args: argparse.Namespace, learn: bool = True, frames: int | None = 
     return res
 
 
-def run_sb3(args: argparse.Namespace, learn: bool = True, frames: int | None = None) -> dict:
+def run_sb3(
+    args: argparse.Namespace, learn: bool = True, frames: int | None = None, threads: int = 0
+) -> dict:
     cfg = rl_config(args, learn, frames)  # in this process: the class-level stamps
     FrameClock.clear()
-    with torch_threads(args.sb3_threads or cfg.threads):
+    with torch_threads(threads or cfg.threads):
         t0 = time.perf_counter()
         env = sb3_baseline.TorchRLGymEnv(make_rl_env(cfg, reward_net(args.seed)))
         model = sb3_baseline.make_dqn(
@@ -224,21 +235,27 @@ def main(argv: list[str] | None = None) -> int:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("--repeats", type=int, default=3, help="paired rounds (median)")
-    parser.add_argument("--window", type=int, default=200, help="steady-state frames timed")
+    parser.add_argument("--window", type=int, default=400, help="steady-state frames timed")
     parser.add_argument("--learning-starts", type=int, default=100, help="warm-up frames")
     parser.add_argument("--frames-per-batch", type=int, default=50, help="ours' collector batch")
     parser.add_argument("--utd", type=float, default=0.25, help="updates per frame")
     parser.add_argument("--batch", type=int, default=32, help="minibatch")
     parser.add_argument("--threads", type=int, default=RLConfig.threads, help="torch threads")
+    cores = os.cpu_count() or 1
     parser.add_argument(
         "--learner-threads",
         type=int,
-        default=None,
-        help="ours' update threads (collector.learner_threads; default: --threads in-process, "
-        "TorchRL's rule with a worker)",
+        default=cores,
+        help="ours' update threads (collector.learner_threads; 0: rl()'s default, --threads "
+        "in-process, TorchRL's rule with a worker)",
     )
     parser.add_argument(
-        "--sb3-threads", type=int, default=0, help="SB3's torch threads (0: --threads)"
+        "--sb3-threads",
+        type=int,
+        nargs="+",
+        default=sorted({1, cores}),
+        help="SB3's torch thread counts, each run every round; the ratio is against the "
+        "fastest of them in that round (SB3 at its best on this machine)",
     )
     parser.add_argument("--track", default=EnvConfig().game.track, help="game track")
     parser.add_argument(
@@ -272,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
         f"torch {torch.__version__}, {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} cores, torch threads {args.threads} (ours' acting), "
         f"{args.learner_threads or args.threads} (ours' updates), "
-        f"{args.sb3_threads or args.threads} (SB3); ours' collector {args.collector}, "
+        f"{'/'.join(map(str, args.sb3_threads))} (SB3); ours' collector {args.collector}, "
         f"load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}"
     )
     frames = args.learning_starts + args.window + args.frames_per_batch
@@ -287,8 +304,10 @@ def main(argv: list[str] | None = None) -> int:
     rng = random.Random(args.seed)
     keys = ("game", "rl_env", "rl_env_reward", "ours_nolearn", "sb3_nolearn")
     samples: dict[str, list] = {k: [] for k in keys}
-    runs: dict[str, list] = {"ours": [], "sb3": []}
-    ratios: list[float] = []
+    sb3_keys = [f"sb3_t{t}" for t in args.sb3_threads]
+    runs: dict[str, list] = {k: [] for k in ["ours", *sb3_keys]}
+    ratios: list[float] = []  # ours / the fastest SB3 of the round
+    per_threads: dict[str, list[float]] = {k: [] for k in sb3_keys}  # ours / SB3 at t threads
     for r in range(args.repeats):
         print(f"  round {r + 1}/{args.repeats}", file=sys.stderr, flush=True)
         samples["game"].append(game_fps(args, args.env_steps))
@@ -299,14 +318,18 @@ def main(argv: list[str] | None = None) -> int:
             rng.shuffle(pair)
             for key, fn in pair:
                 samples[key].append(fn(args, learn=False, frames=args.no_learning_runs)["fps"])
-        order = [("ours", run_ours), ("sb3", run_sb3)]
+        order = [("ours", run_ours)] + [
+            (k, functools.partial(run_sb3, threads=t)) for k, t in zip(sb3_keys, args.sb3_threads)
+        ]
         rng.shuffle(order)
         got = {}
         for key, fn in order:
             print(f"    {key} ...", file=sys.stderr, flush=True)
             got[key] = fn(args)
             runs[key].append(got[key])
-        ratios.append(got["ours"]["fps"] / got["sb3"]["fps"])
+        ratios.append(got["ours"]["fps"] / max(got[k]["fps"] for k in sb3_keys))
+        for k in sb3_keys:
+            per_threads[k].append(got["ours"]["fps"] / got[k]["fps"])
 
     def med(xs):
         return statistics.median(xs) if xs else float("nan")
@@ -328,15 +351,21 @@ def main(argv: list[str] | None = None) -> int:
         row("SB3 DQN.learn, learning off (+ Q acting, its buffer)", samples["sb3_nolearn"])
     row(f"ours rl(), 1 update / {1 / args.utd:.0f} frames, steady state",
         [x["fps"] for x in runs["ours"]])  # fmt: skip
-    row(f"SB3 DQN.learn, 1 update / {1 / args.utd:.0f} frames, steady state",
-        [x["fps"] for x in runs["sb3"]])  # fmt: skip
+    for k, t in zip(sb3_keys, args.sb3_threads):
+        row(f"SB3 DQN.learn at {t} thread(s), steady state", [x["fps"] for x in runs[k]])
+    for k, t in zip(sb3_keys, args.sb3_threads):
+        print(
+            f"{f'ours / SB3 at {t} thread(s)':58} {med(per_threads[k]):9.2f}x   rounds: "
+            + ", ".join(f"{x:.2f}" for x in per_threads[k])
+        )
     speedup = med(ratios)
     print(
-        f"{'ours / SB3 (median of per-round ratios)':58} {speedup:9.2f}x   rounds: "
+        f"{'ours / SB3 at its best (median of per-round ratios)':58} {speedup:9.2f}x   rounds: "
         + ", ".join(f"{x:.2f}" for x in ratios)
     )
     print()
-    for key, label in (("ours", "ours rl()"), ("sb3", "SB3 learn")):
+    labels = [("ours", "ours rl()")] + [(k, f"SB3 {k[4:]}") for k in sb3_keys]
+    for key, label in labels:
         xs = runs[key]
         print(
             f"{label:10} whole run {med([x['fps_run'] for x in xs]):6.1f} fps "
@@ -370,6 +399,7 @@ def main(argv: list[str] | None = None) -> int:
             "env_rates_fps": samples,
             "runs": runs,
             "ratios": ratios,
+            "ratios_per_sb3_threads": per_threads,
             "speedup": speedup,
             "config": dataclasses.asdict(rl_config(args)),
         }

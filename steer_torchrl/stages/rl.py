@@ -24,6 +24,7 @@ import functools
 import json
 import random
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -122,6 +123,9 @@ class RLConfig:
             so few channels prefer it: ~1.5x faster updates, ``tools/bench_train.py``). Off
             for the networks sent to Ray actors, whose weight transfer needs contiguous
             tensors.
+        compile: ``torch.compile`` the decision's network pass (:class:`Driver`): S + Q at
+            batch 1 in ~1.8 ms instead of 2.1-2.6, the same keys; ~25 s of compiling in each
+            process that acts (off by default: the quickstart's arms are shorter than that).
     """
 
     arm: str = "il_safety"
@@ -148,6 +152,7 @@ class RLConfig:
     seed: int = 0
     threads: int = 1
     channels_last: bool = True
+    compile: bool = False
 
     def __post_init__(self) -> None:
         if self.arm not in ARMS:
@@ -182,6 +187,13 @@ class Driver(TensorDictModuleBase):
     (:class:`~steer_torchrl.models.FusedCNNs`: conv1 once) and the key pressed is simply the
     policy's ``action``. It writes ``("safety", "score")`` and ``("safety", "takeover")`` as
     the arbiter does; the hold counters restart where ``is_init`` is set.
+
+    With ``compile=True`` the networks' pass (S and Q fused, or Q alone) runs through
+    ``torch.compile`` (Inductor fuses the pools, ReLUs and weight concatenations around
+    oneDNN's convolutions): S + Q at batch 1 in 1.76 ms against 2.1-2.6 eager, the same
+    outputs to ~1e-7 (``tools/bench_decision.py``). It compiles at the first decision of each
+    process that acts (~25 s; Inductor's disk cache shortens later ones) and for the
+    observation shape it first sees; other shapes run eagerly.
     """
 
     def __init__(
@@ -192,8 +204,10 @@ class Driver(TensorDictModuleBase):
         safety_net: PaperCNN | None = None,
         threshold: float = 0.0,
         hold: int = 0,
+        compile: bool = False,
     ):
         super().__init__()
+        self.compile_networks = bool(compile)  # (nn.Module.compile is a method)
         self.in_keys = ["observation", "is_init"]
         self.out_keys = ["action", "action_value"]
         if safety_net is not None:
@@ -238,14 +252,34 @@ class Driver(TensorDictModuleBase):
             return greedy_keys(self.p_net, obs, torch.long)
         return nn.functional.one_hot(logits.argmax(-1), logits.shape[-1])
 
+    def __getstate__(self) -> dict[str, Any]:
+        # Compiled code does not pickle (collectors send the policy to their workers); each
+        # process compiles its own at its first decision.
+        state = self.__dict__.copy()
+        state.pop("_compiled", None)
+        return state
+
+    def _networks(self, fused: bool) -> Callable[[torch.Tensor], Any]:
+        """The networks' pass: ``self.fused`` or ``self.q``, compiled once if asked."""
+        net = self.fused if fused else self.q
+        if not self.compile_networks:
+            return net
+        compiled = self.__dict__.setdefault("_compiled", {})  # not a submodule: no state
+        if fused not in compiled:
+            compiled[fused] = torch.compile(net, dynamic=False)
+        return compiled[fused]
+
     @torch.no_grad()
     def forward(self, td):
         obs = td["observation"]
         partner = None  # the fused partner's output: S's score, or P's logits (IL arms)
-        if self.fused is not None and (self.safety_net is not None or self.p_drives):
-            values, partner = self.fused(obs)  # Q and its partner in one pass
+        fused = self.fused is not None and (self.safety_net is not None or self.p_drives)
+        shape = self.__dict__.setdefault("_compiled_shape", obs.shape)
+        net = self._networks(fused) if obs.shape == shape else (self.fused if fused else self.q)
+        if fused:
+            values, partner = net(obs)  # Q and its partner in one pass
         else:
-            values = self.q(obs)
+            values = net(obs)
         td.set("action_value", values)
         if self.p_drives:
             logits = partner if self.safety_net is None else None
@@ -517,7 +551,7 @@ def _train_q(
     memory = StreamReplay(cfg.memory_frames, cfg.env.frame_gap, cfg.collector.num_collectors,
                           reuse_sample_buffer=True, channels_last=q.cfg.channels_last)  # fmt: skip
     driver = Driver(q, cfg.epsilon, p, s if cfg.uses_safety else None, threshold or 0.0,
-                    cfg.safety_hold)  # fmt: skip
+                    cfg.safety_hold, compile=cfg.compile)  # fmt: skip
     # R(s_t) of each collected batch at once, on the learner side (LearnedReward.forward):
     # batched it costs ~1/4 of a forward pass per decision, and it is off the decision path.
     learned_reward = LearnedReward(r)
