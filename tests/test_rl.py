@@ -384,3 +384,63 @@ def test_pe_margin_makes_q_rank_ps_key_first_after_policy_evaluation(nets, tmp_p
         with torch.no_grad():
             ranked[margin] = float((q.eval()(obs).argmax(-1) == p_key).float().mean())
     assert ranked[1.0] > 0.9 and ranked[1.0] > ranked[0.0], ranked
+
+
+def test_cached_target_loss_is_torchrls_double_dqn_loss_across_target_updates():
+    # CachedTargetDQNLoss must give DQNLoss's loss and gradients on every update, with
+    # transitions sampled again (cache hits), across a HardUpdate (theta~ changes: the cache
+    # must not serve stale values), and equal to it while dropout is active (no caching).
+    from torchrl.objectives import DQNLoss, HardUpdate
+
+    from steer_torchrl.models import make_qvalue_module
+    from steer_torchrl.stages.dqn_loss import CachedTargetDQNLoss
+
+    def learner(cls, dropout):
+        torch.manual_seed(5)
+        q = PaperCNN(head="q", dropout=dropout, height=72, width=96)
+        loss = cls(make_qvalue_module(q), loss_function="l2", delay_value=True, double_dqn=True)
+        loss.make_value_estimator(gamma=0.9)
+        return (
+            loss,
+            HardUpdate(loss, value_network_update_interval=2),
+            torch.optim.Adam(loss.parameters(), lr=1e-2),
+        )
+
+    g = torch.Generator().manual_seed(0)
+    obs = torch.rand(10, 6, 72, 96, generator=g)
+    for dropout in (0.0, 0.5):
+        ref, cached = learner(DQNLoss, dropout), learner(CachedTargetDQNLoss, dropout)
+        for step in range(7):
+            idx = torch.randint(0, 9, (6,), generator=g)
+            sample = TensorDict(
+                {
+                    "observation": obs[idx],
+                    "action": torch.nn.functional.one_hot(idx % 3, 3),
+                    "index": idx,
+                    "next": {
+                        "observation": obs[idx + 1],
+                        "reward": (idx.float() / 9)[:, None],
+                        "done": torch.zeros(6, 1, dtype=torch.bool),
+                        "terminated": torch.zeros(6, 1, dtype=torch.bool),
+                    },
+                },
+                batch_size=[6],
+            )
+            losses = []
+            for loss_fn, target, optim in (ref, cached):
+                torch.manual_seed(step)  # the same dropout masks on both sides
+                out = loss_fn(sample.clone())["loss"]
+                optim.zero_grad()
+                out.backward()
+                losses.append((out.detach(), [p.grad.clone() for p in loss_fn.parameters()]))
+                optim.step()
+                target.step()
+            (a, ga), (b, gb) = losses
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+            for x, y in zip(ga, gb, strict=True):
+                torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-6)
+        loss = cached[0]
+        if dropout == 0.0:  # 7 updates of 6 draws from 9 transitions: most came from the cache
+            assert loss.target_lookups == 42 and loss.target_hits > 0
+        else:
+            assert loss.target_lookups == 0  # dropout on: TorchRL's own forward throughout

@@ -127,6 +127,7 @@ def run_ours(args: argparse.Namespace, learn: bool = True, frames: int | None = 
         "updates": out.get("updates"),
         "episode_ends": out.get("restarts"),
         "rl_seconds_per_frame": out.get("seconds_per_frame"),
+        "target_cache_hit_rate": out.get("target_cache_hit_rate"),
     }
     if learn:
         res["fps"] = window_fps(args, stamps)
@@ -374,6 +375,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{[x['updates'] for x in xs]}"
             + (
                 f"; rl() seconds_per_frame {med([x['rl_seconds_per_frame'] for x in xs]):.4f}"
+                f", target-value cache hits {med([x['target_cache_hit_rate'] for x in xs]):.0%}"
                 if key == "ours"
                 else ""
             )

@@ -1,7 +1,7 @@
 """Benchmark the RL learner: double-DQN updates per second against SB3's DQN train step.
 
 Ours, one update as stage 5 runs it (``steer_torchrl.stages.rl``): ``FrameReplay.sample(32)``
--> ``DQNLoss(double_dqn=True)`` forward -> backward -> Adam step -> ``HardUpdate.step()``,
+-> ``CachedTargetDQNLoss`` (TorchRL's ``DQNLoss(double_dqn=True)``) forward -> backward -> Adam step -> ``HardUpdate.step()``,
 built by ``make_learner(RLConfig(), PaperCNN(head="q"))``, so speed-ups made there show up
 here. SB3: ``DQN.train(gradient_steps=1, batch_size=32)`` with the same network (an SB3
 features extractor reproducing ``PaperCNN``: parameter counts checked, weights copied,
@@ -189,7 +189,7 @@ def build(args: argparse.Namespace):
         "ours_len": len(memory),
         "sb3_len": model.replay_buffer.size(),
     }
-    return {"ours": ours, "sb3": sb3}, samplers, info
+    return {"ours": ours, "sb3": sb3}, samplers, info, loss_fn
 
 
 class CountFlops(TorchDispatchMode):
@@ -282,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{os.cpu_count()} cores, torch default threads {default_threads}, "
         f"load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}"
     )
-    fns, samplers, info = build(args)
+    fns, samplers, info, loss_fn = build(args)
     print(
         f"network: ours {info['params_ours']} parameters, SB3 {info['params_sb3']}; "
         f"same weights, max |output diff| {info['max_abs_output_diff']:.1e}"
@@ -344,6 +344,12 @@ def main(argv: list[str] | None = None) -> int:
             f"{'':>7} ratio per round (sorted): {spread}; per FLOP executed (ours does "
             f"{flops['ours'] / flops['sb3']:.2f}x SB3's FLOPs): {r['speedup_per_flop']:.2f}x"
         )
+    hit_rate = loss_fn.target_hits / max(1, loss_fn.target_lookups)
+    print(
+        f"{'':>7} ours' target-value cache (CachedTargetDQNLoss) served {hit_rate:.0%} of its "
+        f"{loss_fn.target_lookups} lookups: this bench's memory is fixed and its few updates "
+        "sample most transitions once; stage 5 samples each ~8 times in its life"
+    )
     load1 = os.getloadavg()
     goal = all(r["speedup"] >= 1.5 for r in results.values())
     print(
@@ -371,6 +377,7 @@ def main(argv: list[str] | None = None) -> int:
             "flops_per_update": flops,
             "forward_flops_analytic": fwd,
             "results": {str(k): v for k, v in results.items()},
+            "target_cache_hit_rate": hit_rate,
         }
         with open(args.json, "w") as f:
             json.dump(out, f, indent=2)

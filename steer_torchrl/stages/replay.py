@@ -372,14 +372,24 @@ class StreamReplay:
         return self.streams[worker].extend(batch)
 
     def sample(self, batch_size: int) -> TensorDictBase:
-        """``batch_size`` transitions drawn uniformly over every stream (with replacement)."""
+        """``batch_size`` transitions drawn uniformly over every stream (with replacement).
+
+        Each carries ``stream`` (int64): with ``index``, it names the transition uniquely.
+        """
         if len(self.streams) == 1:
-            return self.streams[0].sample(batch_size)
+            sample = self.streams[0].sample(batch_size)
+            sample.set("stream", torch.zeros(sample.shape, dtype=torch.long))
+            return sample
         sizes = torch.tensor([len(m) for m in self.streams], dtype=torch.float)
         counts = torch.bincount(
             torch.multinomial(sizes, batch_size, replacement=True), minlength=len(sizes)
         )
-        parts = [m.sample(int(n)) for m, n in zip(self.streams, counts) if n > 0]
+        parts = []
+        for w, (m, n) in enumerate(zip(self.streams, counts)):
+            if n > 0:
+                part = m.sample(int(n))
+                part.set("stream", torch.full(part.shape, w, dtype=torch.long))
+                parts.append(part)
         return torch.cat(parts) if len(parts) > 1 else parts[0]
 
     def state_dict(self) -> dict[str, Any]:

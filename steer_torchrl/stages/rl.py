@@ -2,7 +2,8 @@
 
 Read top to bottom, CleanRL-style: the config with the paper's values, who drives, the env,
 then one loop. TorchRL does the heavy lifting: ``Collector`` steps the env, ``EGreedyModule``
-explores, ``DQNLoss(double_dqn=True)`` is the paper's loss, ``HardUpdate`` the target.
+explores, ``DQNLoss(double_dqn=True)`` is the paper's loss (as ``CachedTargetDQNLoss``, which
+keeps the target network's values between target updates), ``HardUpdate`` the target.
 
 Arms (the paper's curves): ``random`` (Q random), ``il`` (IL initialisation), ``il_safety``
 (IL initialisation + safety module), ``random_safety`` (Q random + safety module).
@@ -55,6 +56,7 @@ from steer_torchrl.models import (
     make_qvalue_module,
 )
 from steer_torchrl.stages.artifacts import load_network, save_network
+from steer_torchrl.stages.dqn_loss import CachedTargetDQNLoss
 from steer_torchrl.stages.replay import StreamReplay
 from steer_torchrl.stages.training import _write_csv, seed_everything
 from steer_torchrl.threads import torch_threads
@@ -316,8 +318,9 @@ def make_learner(cfg: RLConfig, q: PaperCNN) -> tuple[nn.Module, DQNLoss, HardUp
     grad when it is made, and the conv layers must follow theta after policy evaluation too.
     """
     q_actor = make_qvalue_module(q)
-    # L(theta) = E[(r + gamma Q_theta~(s', argmax_a' Q_theta(s', a')) - Q_theta(s, a))^2]
-    loss_fn = DQNLoss(q_actor, loss_function="l2", delay_value=True, double_dqn=True)
+    # L(theta) = E[(r + gamma Q_theta~(s', argmax_a' Q_theta(s', a')) - Q_theta(s, a))^2];
+    # TorchRL's DQNLoss, Q_theta~(s') kept per transition while theta~ stays (dqn_loss.py).
+    loss_fn = CachedTargetDQNLoss(q_actor, loss_function="l2", delay_value=True, double_dqn=True)
     loss_fn.make_value_estimator(gamma=cfg.gamma)
     # theta~ <- theta every target_update_interval updates; TorchRL's HardUpdate copies on
     # the (interval + 1)-th step, so ask it for one less.
@@ -667,7 +670,9 @@ def _train_q(
     path = save_network(
         q, out_dir / "q.pt", "rl", metrics, extra={"arm": cfg.arm, "frames": frames}
     )
-    return {**metrics, "rows": rows, "artifact": str(path), "resumed_from": resumed_from}
+    hits = loss_fn.target_hits / max(1, loss_fn.target_lookups)  # this process's updates
+    return {**metrics, "rows": rows, "artifact": str(path), "resumed_from": resumed_from,
+            "target_cache_hit_rate": round(hits, 4)}  # fmt: skip
 
 
 def _parse_bool(text: str) -> bool:

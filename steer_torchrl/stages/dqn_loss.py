@@ -1,0 +1,166 @@
+"""Stage 5's loss: TorchRL's double-DQN loss, the target network's values kept per transition.
+
+The paper's target is ``r + gamma Q_theta~(s', argmax_a' Q_theta(s', a'))``. TorchRL's
+``DQNLoss(double_dqn=True)`` runs three passes of the CNN per update: online on s (with grad),
+online on s' (the argmax) and the target network on s'. Only the last is constant between two
+copies of theta into theta~ (``HardUpdate``, every ``target_update_interval`` updates: 1000):
+a transition sampled 6 times in its life in the memory (5000 frames, batch 32, one update per 4
+frames) needs ``Q_theta~(s')`` computed about twice. :class:`CachedTargetDQNLoss` keeps it per
+transition (the sample's ``("index", "stream")``) and runs the target network on the sampled
+transitions it has not seen since theta~ last changed, as one smaller batch.
+
+Whether theta~ changed is checked exactly, against a copy of its parameters (~94 K floats,
+~0.05 ms), whatever changed them: ``HardUpdate``, a ``load_state_dict`` on resume, a
+``SoftUpdate`` (which defeats the cache, correctly). The loss, its gradients and the priority
+it writes are the same as ``DQNLoss``'s (``tests/test_rl.py``); only where the target values
+come from differs. ``forward`` mirrors ``DQNLoss.forward`` of torchrl 0.14 for the double-DQN
+case and falls back to it for a sample without ``index`` and while dropout is active in Q
+(``rl.q_dropout > 0``: each target pass is then a new draw).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import dispatch
+from torchrl.envs.utils import step_mdp
+from torchrl.objectives import DQNLoss
+from torchrl.objectives.utils import distance_loss
+
+__all__ = ["CachedTargetDQNLoss"]
+
+
+class CachedTargetDQNLoss(DQNLoss):
+    """``DQNLoss(double_dqn=True)`` with ``Q_theta~(s')`` cached per sampled transition.
+
+    Takes ``DQNLoss``'s arguments (``double_dqn`` must be True). The sample must carry
+    ``index`` (the transition's position, as :class:`~steer_torchrl.stages.replay.FrameReplay`
+    writes it) and may carry ``stream`` (which of several replay streams it came from). Counts
+    ``target_lookups`` / ``target_hits`` for the record.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from steer_torchrl.models import PaperCNN, make_qvalue_module
+        >>> loss = CachedTargetDQNLoss(make_qvalue_module(PaperCNN(head="q", dropout=0.0)),
+        ...                            loss_function="l2", delay_value=True, double_dqn=True)
+        >>> obs = torch.rand(4, 6, 144, 192)
+        >>> sample = TensorDict({"observation": obs, "action": torch.eye(3)[[0, 1, 2, 0]].long(),
+        ...     "index": torch.tensor([7, 8, 7, 9]),
+        ...     "next": {"observation": obs.flip(0), "reward": torch.zeros(4, 1),
+        ...              "done": torch.zeros(4, 1, dtype=torch.bool),
+        ...              "terminated": torch.zeros(4, 1, dtype=torch.bool)}}, batch_size=[4])
+        >>> _ = loss(sample)
+        >>> loss.target_hits, loss.target_lookups  # 7 twice: computed once; 8 and 9 new
+        (1, 4)
+        >>> _ = loss(sample)  # theta~ unchanged: all four from the cache
+        >>> loss.target_hits, loss.target_lookups
+        (5, 8)
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        if not self.double_dqn:
+            raise ValueError("CachedTargetDQNLoss caches the double-DQN target: double_dqn=True")
+        self._cache: dict[tuple[int, int], torch.Tensor] = {}
+        self._cached_for: list[torch.Tensor] | None = None  # theta~ the cache was filled with
+        self.target_lookups = 0
+        self.target_hits = 0
+
+    def _target_params(self) -> list[torch.Tensor]:
+        params = self.target_value_network_params
+        return [t.data for t in params.values(include_nested=True, leaves_only=True)]
+
+    def _check_target(self) -> None:
+        """Empty the cache if theta~ is not what it was filled with."""
+        now = self._target_params()
+        if self._cached_for is None or not all(
+            torch.equal(a, b) for a, b in zip(now, self._cached_for, strict=True)
+        ):
+            self._cache.clear()
+            self._cached_for = [t.clone() for t in now]
+
+    def _target_values(self, next_td: TensorDictBase, ids: list[tuple[int, int]]) -> torch.Tensor:
+        """``Q_theta~(s')`` of each row of ``next_td``, from the cache or computed at once."""
+        self.target_lookups += len(ids)
+        first: dict[tuple[int, int], int] = {}
+        for row, key in enumerate(ids):
+            if key not in self._cache:
+                first.setdefault(key, row)
+        self.target_hits += len(ids) - len(first)
+        if first:
+            rows = torch.tensor(list(first.values()))
+            sub = next_td[rows].clone(False)
+            with self.target_value_network_params.to_module(
+                self.value_network, preserve_module_state=False
+            ):
+                self.value_network(sub)
+            for key, value in zip(first, sub.get(self.tensor_keys.action_value).unbind(0)):
+                self._cache[key] = value
+        return torch.stack([self._cache[key] for key in ids])
+
+    def _stochastic(self) -> bool:
+        """Active dropout makes every target pass a new draw: nothing to cache then."""
+        return any(
+            isinstance(m, torch.nn.Dropout) and m.p > 0 and m.training
+            for m in self.value_network.modules()
+        )
+
+    @staticmethod
+    def _ids(tensordict: TensorDictBase) -> list[tuple[int, int]] | None:
+        index = tensordict.get("index", None)
+        if index is None:
+            return None
+        stream = tensordict.get("stream", None)
+        streams = [0] * index.numel() if stream is None else stream.reshape(-1).tolist()
+        return list(zip(index.reshape(-1).tolist(), streams, strict=True))
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """The double-DQN loss of a replay sample (``DQNLoss.forward``, target values cached)."""
+        ids = self._ids(tensordict)
+        if ids is None or tensordict.batch_dims != 1 or self._stochastic():
+            return super().forward(tensordict)
+        self._check_target()
+        td_copy = tensordict.clone(False)
+        with self.value_network_params.to_module(self.value_network, preserve_module_state=False):
+            self.value_network(td_copy)
+        action = tensordict.get(self.tensor_keys.action)
+        pred_val = td_copy.get(self.tensor_keys.action_value)
+        step_td = step_mdp(td_copy, keep_other=False)
+        next_pred_val = self._target_values(step_td, ids)  # before the online pass writes to it
+        with self.value_network_params.data.to_module(
+            self.value_network, preserve_module_state=False
+        ):  # the online network picks a' (double DQN)
+            self.value_network(step_td)
+            next_action = step_td.get(self.tensor_keys.action)
+        if self.action_space == "categorical":
+            if action.ndim != pred_val.ndim:
+                action = action.unsqueeze(-1)
+            pred_val_index = torch.gather(pred_val, -1, index=action).squeeze(-1)
+            if next_action.ndim != next_pred_val.ndim:
+                next_action = next_action.unsqueeze(-1)
+            next_value = torch.gather(next_pred_val, -1, index=next_action)
+        else:
+            pred_val_index = (pred_val * action.to(torch.float)).sum(-1)
+            next_value = (next_pred_val * next_action).sum(-1, keepdim=True)
+        target_value = self.value_estimator.value_estimate(
+            td_copy, target_params=self.target_value_network_params, next_value=next_value
+        ).squeeze(-1)
+        with torch.no_grad():
+            priority = (pred_val_index - target_value).pow(2).unsqueeze(-1)
+        if tensordict.device is not None:
+            priority = priority.to(tensordict.device)
+        tensordict.set(self.tensor_keys.priority, priority, inplace=True)
+        loss = distance_loss(pred_val_index, target_value, self.loss_function)
+        weights = None
+        if (
+            self.use_prioritized_weights in (True, "auto")
+            and self.tensor_keys.priority_weight in tensordict.keys()
+        ):
+            weights = tensordict.get(self.tensor_keys.priority_weight)
+        td_out = TensorDict(loss=self._reduce_loss(loss, tensordict=tensordict, weights=weights))
+        self._clear_weakrefs(
+            tensordict, td_out, "value_network_params", "target_value_network_params"
+        )
+        return td_out
