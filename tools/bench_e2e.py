@@ -140,8 +140,9 @@ def run_ours(args: argparse.Namespace, learn: bool = True, frames: int | None = 
 def run_sb3(
     args: argparse.Namespace, learn: bool = True, frames: int | None = None, threads: int = 0
 ) -> dict:
-    cfg = rl_config(args, learn, frames)  # in this process: the class-level stamps
-    FrameClock.clear()
+    clock_dir = tempfile.TemporaryDirectory(prefix="bench_e2e_")
+    clock = os.path.join(clock_dir.name, "clock.f64")
+    cfg = rl_config(args, learn, frames, clock)
     with torch_threads(threads or cfg.threads):
         t0 = time.perf_counter()
         env = sb3_baseline.TorchRLGymEnv(make_rl_env(cfg, reward_net(args.seed)))
@@ -164,7 +165,8 @@ def run_sb3(
         )
         model.learn(total_timesteps=cfg.frames, log_interval=10**9)
         wall = time.perf_counter() - t0
-    stamps = list(FrameClock.stamps)
+    stamps = FrameClock.read(clock)
+    clock_dir.cleanup()
     res = {
         "wall_s": wall,
         "frames": cfg.frames,

@@ -225,24 +225,16 @@ class FrameClock(Transform):
     """Pass-through transform recording ``time.perf_counter()`` at every env step.
 
     Append it through ``EnvConfig.extra_transforms`` (``{"_target_":
-    "sb3_baseline.FrameClock"}``) so both benchmarked stacks carry it. Stamps go to the
-    class-level ``stamps`` list (a benchmark runs one env at a time): call :meth:`clear`
-    before a run. With ``path`` (``{"_target_": ..., "path": "..."}``) each stamp is also
-    appended to that file as a float64, so an env stepped in a collector's worker process
-    is timed too (``perf_counter`` is CLOCK_MONOTONIC, one clock for every process on Linux);
-    :meth:`read` returns them.
+    "sb3_baseline.FrameClock", "path": "..."}``) so both benchmarked stacks carry it. Each stamp
+    is appended to ``path`` as a float64, so an env stepped in a collector's worker process is
+    timed like one stepped here (``perf_counter`` is CLOCK_MONOTONIC, one clock for every
+    process on Linux); :meth:`read` returns them. Without ``path`` it records nothing.
     """
-
-    stamps: ClassVar[list[float]] = []
 
     def __init__(self, path: str | None = None) -> None:
         super().__init__(in_keys=[], out_keys=[])
         self.path = path
         self._fd: int | None = None
-
-    @classmethod
-    def clear(cls) -> None:
-        cls.stamps.clear()
 
     @staticmethod
     def read(path: str) -> list[float]:
@@ -252,12 +244,10 @@ class FrameClock(Transform):
         return list(struct.unpack(f"{len(data) // 8}d", data[: len(data) // 8 * 8]))
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        now = time.perf_counter()
-        FrameClock.stamps.append(now)
         if self.path is not None:
             if self._fd is None:
                 self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-            os.write(self._fd, struct.pack("d", now))
+            os.write(self._fd, struct.pack("d", time.perf_counter()))
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):

@@ -261,10 +261,11 @@ class Driver(TensorDictModuleBase):
         state.pop("_compiled", None)
         return state
 
-    def _networks(self, fused: bool) -> Callable[[torch.Tensor], Any]:
-        """The networks' pass: ``self.fused`` or ``self.q``, compiled once if asked."""
+    def _networks(self, fused: bool, obs: torch.Tensor) -> Callable[[torch.Tensor], Any]:
+        """The networks' pass: ``self.fused`` or ``self.q``, compiled once if asked (for the
+        first observation shape seen; others run eagerly)."""
         net = self.fused if fused else self.q
-        if not self.compile_networks:
+        if not self.compile_networks or obs.shape != self.__dict__.setdefault("_shape", obs.shape):
             return net
         compiled = self.__dict__.setdefault("_compiled", {})  # not a submodule: no state
         if fused not in compiled:
@@ -276,8 +277,7 @@ class Driver(TensorDictModuleBase):
         obs = td["observation"]
         partner = None  # the fused partner's output: S's score, or P's logits (IL arms)
         fused = self.fused is not None and (self.safety_net is not None or self.p_drives)
-        shape = self.__dict__.setdefault("_compiled_shape", obs.shape)
-        net = self._networks(fused) if obs.shape == shape else (self.fused if fused else self.q)
+        net = self._networks(fused, obs)
         if fused:
             values, partner = net(obs)  # Q and its partner in one pass
         else:
