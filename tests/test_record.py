@@ -126,16 +126,22 @@ def test_record_cli_killed_mid_recording_leaves_a_readable_file(tmp_path):
         stdout=subprocess.DEVNULL,
         stderr=log,
     )
+
+    def shown() -> int:
+        # The progress bar's last figure is a lower bound of the samples added so far.
+        counts = re.findall(r"(\d+)/100000", (tmp_path / "progress.log").read_text())
+        return int(counts[-1]) if counts else 0
+
+    # Kill on what the bar says, not on the file's size: on a loaded machine the bar can lag
+    # the writer, and the claim under test is "what the bar counted is readable".
     deadline = time.time() + 120
-    while time.time() < deadline and (not out.exists() or out.stat().st_size < 1_000_000):
+    while time.time() < deadline and shown() < 50:
         time.sleep(0.2)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     log.close()
-    # The progress bar's last figure is a lower bound of the samples added before the kill.
-    counts = re.findall(r"(\d+)/100000", (tmp_path / "progress.log").read_text())
-    added = int(counts[-1]) if counts else 0
-    assert added >= 50
+    added = shown()
+    assert added >= 50, f"the recorder showed only {added} samples in 120 s"
     with pytest.warns(UserWarning, match="truncated"):
         td = read_recordings(out)
     assert td.shape[0] >= added - 10  # at most the last second (10 samples) lost
