@@ -272,6 +272,12 @@ def load_recipe(name: str, overrides: Sequence[str] = ()) -> DictConfig:
         raise RecipeError(
             f"bad value for 'env.game.track': {cfg.env.game.track!r}; choose one of {sorted(TRACK_SPECS)}"
         )
+    from steer_torchrl.models.cnn import CONV_DTYPES
+
+    if cfg.rl.conv_dtype not in CONV_DTYPES:  # checked before any stage runs, not at stage 5
+        raise RecipeError(
+            f"bad value for 'rl.conv_dtype': {cfg.rl.conv_dtype!r}; choose one of {sorted(CONV_DTYPES)}"
+        )
     return cfg
 
 

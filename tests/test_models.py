@@ -440,3 +440,44 @@ def test_fused_networks_equal_each_network_alone(channels_last):
             outs = FusedCNNs(pair)(x)
         for net, out in zip(pair, outs):
             assert torch.allclose(out, net(x), atol=1e-6)
+
+
+def test_bfloat16_convolutions_mixed_precision():
+    import copy
+
+    from steer_torchrl.models import FusedCNNs
+
+    torch.manual_seed(0)
+    fp32 = PaperCNN(head="q", dropout=0.0, channels_last=True)
+    bf16 = copy.deepcopy(fp32).set_conv_dtype("bfloat16")
+    seen = {}
+    bf16.features.conv1.register_forward_hook(lambda m, i, o: seen.update(conv1=o.dtype))
+    bf16.fc.register_forward_hook(lambda m, i, o: seen.update(fc_in=i[0].dtype, fc=o.dtype))
+    x = torch.rand(8, 6, 144, 192)
+    a, b = fp32(x), bf16(x)
+    # The convolutions ran in bf16, FC100 and the head in float32, the weights stay float32.
+    assert seen == {"conv1": torch.bfloat16, "fc_in": torch.float32, "fc": torch.float32}
+    assert b.dtype == torch.float32 and bf16.features.conv1.weight.dtype == torch.float32
+    assert not torch.equal(a, b) and torch.allclose(a, b, atol=2e-2)
+    a.sum().backward()
+    b.sum().backward()
+    for (name, p32), p16 in zip(fp32.named_parameters(), bf16.parameters()):
+        assert p16.grad.dtype == torch.float32, name
+        cos = torch.nn.functional.cosine_similarity(p32.grad.flatten(), p16.grad.flatten(), 0)
+        assert cos > 0.99, (name, float(cos))
+    # The fused decision pass runs in the networks' precision, as each would alone.
+    s = PaperCNN(head="safety", channels_last=True, conv_dtype="bfloat16").eval()
+    with torch.no_grad():
+        values, score = FusedCNNs([bf16, s])(x[:1])
+        assert torch.allclose(values, bf16(x[:1]), atol=1e-3)
+        assert torch.allclose(score, s(x[:1]), atol=1e-3)
+        assert not torch.equal(values, fp32(x[:1]))
+    with pytest.raises(ValueError, match="first layer"):
+        FusedCNNs([fp32, s])
+    with pytest.raises(ValueError, match="conv_dtype must be one of"):
+        CNNConfig(conv_dtype="half")
+    # float32 does not switch off a caller's own autocast region.
+    fp32.features.conv1.register_forward_hook(lambda m, i, o: seen.update(conv1=o.dtype))
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        fp32(x[:1])
+    assert seen["conv1"] == torch.bfloat16

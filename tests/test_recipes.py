@@ -45,6 +45,7 @@ def test_list_names_every_recipe(capsys):
             "choose one of ['county', 'imola', 'nurburgring']",
         ),
         (["run", "quickstart", "stage.imitation.epochs=many"], "stage.imitation.epochs"),
+        (["show", "quickstart", "rl.conv_dtype=fp16"], "choose one of ['bfloat16', 'float32']"),
         (["run", "quickstart", "stages=[record_demos,fly]"], "unknown stage"),
         (["show", "nope"], "unknown recipe"),
         (["show", "rounds", "rl.arms=[random,il]"], "choose one of rl.arms"),

@@ -444,3 +444,18 @@ def test_cached_target_loss_is_torchrls_double_dqn_loss_across_target_updates():
             assert loss.target_lookups == 42 and loss.target_hits > 0
         else:
             assert loss.target_lookups == 0  # dropout on: TorchRL's own forward throughout
+
+
+def test_bfloat16_convolutions_in_the_stage(nets, tmp_path):
+    # rl.conv_dtype=bfloat16: Q learns and R, S, P, Q act with bf16 convolutions; the saved Q
+    # says so (and keeps float32 weights), so whoever loads it runs it as it was trained.
+    cfg = RLConfig(arm="random_safety", conv_dtype="bfloat16", **TINY)
+    res = rl(cfg, tmp_path, **nets, progress=False)
+    assert res["updates"] > 0 and math.isfinite(res["td_loss"]) and res["td_loss"] >= 0
+    q, _ = load_network(tmp_path / "q.pt", head="q")
+    assert q.cfg.conv_dtype == "bfloat16"
+    assert all(p.dtype == torch.float32 for p in q.parameters())
+    rows = _rows(tmp_path / "metrics.csv")
+    assert all(math.isfinite(float(r["avg_action_value"])) for r in rows)
+    with pytest.raises(ValueError, match="conv_dtype must be one of"):
+        RLConfig(conv_dtype="float16")

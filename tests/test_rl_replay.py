@@ -137,3 +137,24 @@ def test_channels_last_samples_are_the_same_transitions_laid_out_nhwc(rollout, r
             assert b[key].is_contiguous(memory_format=torch.channels_last)
             assert not a[key].is_contiguous(memory_format=torch.channels_last)
             assert torch.equal(a[key], b[key])
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_bfloat16_samples_are_the_float32_ones_cast(rollout, channels_last):
+    plain, _ = _fill(rollout)
+    bf16 = FrameReplay(capacity=CAPACITY, reuse_sample_buffer=True, channels_last=channels_last,
+                       dtype=torch.bfloat16)  # fmt: skip
+    for i in range(0, len(rollout), CHUNK):
+        bf16.extend(rollout[i : i + CHUNK])
+    seed = torch.seed()
+    torch.manual_seed(seed)
+    a = plain.sample(8)
+    torch.manual_seed(seed)
+    b = bf16.sample(8)
+    for key in ("observation", ("next", "observation")):
+        assert b[key].dtype == torch.bfloat16
+        assert b[key].is_contiguous(memory_format=torch.channels_last) == channels_last
+        assert torch.equal(a[key].to(torch.bfloat16), b[key])  # u8 / 255 rounded once
+    assert b["next", "reward"].dtype == torch.float32  # only the observations change
+    with pytest.raises(ValueError, match="floating dtype"):
+        FrameReplay(dtype=torch.uint8)

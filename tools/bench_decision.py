@@ -16,7 +16,9 @@ Variants, interleaved in rounds so the machine's noise hits them alike:
 * ``ours, takeover``: every state unsafe, so P also runs;
 * ``ours, no safety``: the IL / random arms (Q alone);
 * ``ours, compiled``: the Driver with ``compile=True`` (``rl.compile=true``): the networks'
-  pass through ``torch.compile``, compiled during the warm-up (not timed; printed).
+  pass through ``torch.compile``, compiled during the warm-up (not timed; printed);
+* ``ours, bf16``: copies of the networks with ``conv_dtype="bfloat16"``
+  (``rl.conv_dtype=bfloat16``: the convolutions in mixed precision), eager and compiled.
 
 Usage:
     python tools/bench_decision.py [--decisions 300] [--repeats 7] [--threads 1] [--json F]
@@ -25,6 +27,7 @@ Usage:
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import statistics
@@ -103,6 +106,7 @@ def main() -> None:
     fused.forward = lambda x: (lambda z, b: (fused.tail(0, z, b), fused.tail(1, z, b)))(
         *fused.first(x)
     )
+    bf16 = [copy.deepcopy(n).set_conv_dtype("bfloat16") for n in (q, s, p)]
     variants = {
         "naive (S then Q, nn.MaxPool2d)": naive,
         "ours (S+Q fused)": Driver(q, 0.05, p, s, threshold=-2.0),
@@ -111,12 +115,14 @@ def main() -> None:
         "ours, no safety (Q)": Driver(q, 0.05, p),
         "ours, compiled (rl.compile=true)": Driver(q, 0.05, p, s, threshold=-2.0, compile=True),
         "ours, compiled, no safety (Q)": Driver(q, 0.05, p, compile=True),
+        "ours, bf16 (rl.conv_dtype=bfloat16)": Driver(bf16[0], 0.05, bf16[2], bf16[1], -2.0),
+        "ours, bf16, compiled": Driver(bf16[0], 0.05, bf16[2], bf16[1], -2.0, compile=True),
     }
     t = time.perf_counter()
     for name, decide in variants.items():  # compile outside the timed rounds
         if "compiled" in name:
             Path(decide)(frames[0])
-    print(f"torch.compile of the two compiled variants: {time.perf_counter() - t:.0f} s")
+    print(f"torch.compile of the compiled variants: {time.perf_counter() - t:.0f} s")
     times: dict[str, list[float]] = {k: [] for k in variants}
     cpu: dict[str, list[float]] = {k: [] for k in variants}
     for _ in range(args.repeats):

@@ -38,6 +38,7 @@ Examples:
     python tools/bench_e2e.py --learning-starts 200 --window 800 --repeats 5  # fuller
     python tools/bench_e2e.py --collector sync --learner-threads 1  # the serial loop
     python tools/bench_e2e.py --profile 25              # + cProfile of one run of each side
+    python tools/bench_e2e.py --conv-dtype bfloat16     # ours with rl.conv_dtype=bfloat16
 """
 
 from __future__ import annotations
@@ -96,6 +97,7 @@ def rl_config(
         seed=args.seed,
         env=env,
         collector=CollectorConfig(collector, learner_threads=args.learner_threads or None),
+        conv_dtype=args.conv_dtype,
     )
 
 
@@ -268,6 +270,13 @@ def main(argv: list[str] | None = None) -> int:
         help="ours' collector: sync (collect, then learn, in this process) or async (one "
         "worker process collects the next batch while this one learns)",
     )
+    parser.add_argument(
+        "--conv-dtype",
+        choices=("float32", "bfloat16"),
+        default="float32",
+        help="ours' rl.conv_dtype: bfloat16 runs Q's, R's convolutions in mixed precision "
+        "(SB3 has no such option and stays float32)",
+    )
     parser.add_argument("--env-steps", type=int, default=300, help="steps of the env-only rates")
     parser.add_argument(
         "--no-learning-runs",
@@ -293,6 +302,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{os.cpu_count()} cores, torch threads {args.threads} (ours' acting), "
         f"{args.learner_threads or args.threads} (ours' updates), "
         f"{'/'.join(map(str, args.sb3_threads))} (SB3); ours' collector {args.collector}, "
+        f"ours' convolutions in {args.conv_dtype}, "
         f"load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}"
     )
     frames = args.learning_starts + args.window + args.frames_per_batch

@@ -23,6 +23,7 @@ Examples:
     python tools/bench_learner.py                        # ~2-3 minutes on 2 cores
     python tools/bench_learner.py --threads 1 --repeats 3 --steps 3   # a rough look
     python tools/bench_learner.py --fill env --json learner.json      # real county frames
+    python tools/bench_learner.py --conv-dtype bfloat16               # ours in mixed precision
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ from torch.utils._python_dispatch import TorchDispatchMode  # noqa: E402
 from torch.utils.flop_counter import flop_registry  # noqa: E402
 
 from steer_torchrl.models import CNNConfig, PaperCNN  # noqa: E402
+from steer_torchrl.models.cnn import CONV_DTYPES  # noqa: E402
 from steer_torchrl.stages.replay import FrameReplay, to_uint8  # noqa: E402
 from steer_torchrl.stages.rl import RLConfig, make_learner, make_rl_env  # noqa: E402
 from steer_torchrl.threads import torch_threads  # noqa: E402
@@ -147,6 +149,7 @@ def build(args: argparse.Namespace):
         gap=cfg.env.frame_gap,
         reuse_sample_buffer=True,
         channels_last=cfg.channels_last,
+        dtype=CONV_DTYPES[args.conv_dtype],
     )  # as stage 5 builds it
     model = sb3_baseline.make_dqn(
         sb3_baseline.BoxEnv(),
@@ -157,6 +160,7 @@ def build(args: argparse.Namespace):
         seed=args.seed,
     )
     same = sb3_baseline.check_same_network(model, q)  # also copies q's weights into SB3's
+    q.set_conv_dtype(args.conv_dtype)  # after the check: bf16 moves the outputs by ~1e-3
     t0 = time.perf_counter()
     # One thread, as stage 5 runs: on a busy 2-core machine a 2-thread uint8 torch.stack of
     # 50 screens took 0.66 s instead of 4 ms.
@@ -269,6 +273,12 @@ def main(argv: list[str] | None = None) -> int:
         default="synthetic",
         help="random uint8 screens, or real frames from make_rl_env (slower to fill)",
     )
+    parser.add_argument(
+        "--conv-dtype",
+        choices=("float32", "bfloat16"),
+        default="float32",
+        help="ours' Q convolutions (rl.conv_dtype; SB3 stays float32, it has no such option)",
+    )
     parser.add_argument("--matmul-size", type=int, default=1024, help="n of the n x n matmul")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", metavar="PATH", help="write every figure to this JSON file")
@@ -279,7 +289,8 @@ def main(argv: list[str] | None = None) -> int:
     load0 = os.getloadavg()
     print(
         f"torch {torch.__version__}, {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} cores, torch default threads {default_threads}, "
+        f"{os.cpu_count()} cores, torch default threads {default_threads}, ours' convolutions "
+        f"in {args.conv_dtype}, "
         f"load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}"
     )
     fns, samplers, info, loss_fn = build(args)

@@ -13,6 +13,7 @@ Parameter names are part of the public API, because initialisation copies by nam
 
 from __future__ import annotations
 
+import contextlib
 import enum
 from collections import OrderedDict
 from dataclasses import dataclass, field, replace
@@ -22,7 +23,9 @@ from torch import nn
 
 from steer_torchrl.models.pool import MaxPool2x2
 
-__all__ = ["CNNConfig", "Head", "PaperCNN", "conv_output_shape"]
+__all__ = ["CNNConfig", "Head", "PaperCNN", "conv_autocast", "conv_output_shape"]
+
+CONV_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
 
 class Head(str, enum.Enum):
@@ -66,6 +69,12 @@ class CNNConfig:
             and, on the 2-core CPU of ``tools/bench_train.py``, a training step about 1.4x
             faster, because oneDNN's convolutions with so few channels prefer NHWC; inputs
             may stay NCHW (the first convolution converts them).
+        conv_dtype: ``"float32"`` (the default) or ``"bfloat16"``: the convolutions, ReLUs
+            and pools run under ``torch.autocast`` in bfloat16 (mixed precision: the weights
+            stay float32, FC100, the head and whatever loss follows run in float32 on the
+            features cast back). On CPUs with AMX / AVX512-BF16 oneDNN's bf16 convolutions
+            make a batch-32 update ~1.4x faster (``tools/bench_learner.py``); the outputs
+            move by ~1e-3 (bf16 keeps 8 bits of mantissa). Without such a CPU it is slower.
 
     Examples:
         >>> from steer_torchrl.models import CNNConfig, PaperCNN
@@ -86,10 +95,15 @@ class CNNConfig:
     out_features: int | None = None
     weight_init: str = "glorot"
     channels_last: bool = False
+    conv_dtype: str = "float32"
 
     def __post_init__(self) -> None:
         self.head = Head(self.head)
         self.conv_channels = tuple(self.conv_channels)
+        if self.conv_dtype not in CONV_DTYPES:
+            raise ValueError(
+                f"conv_dtype must be one of {sorted(CONV_DTYPES)}, got {self.conv_dtype!r}"
+            )
         if self.weight_init not in ("glorot", "torch"):
             raise ValueError(f"weight_init must be 'glorot' or 'torch', got {self.weight_init!r}")
         if not 0.0 <= self.dropout < 1.0:
@@ -135,6 +149,18 @@ def channels_last_like(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     if x.dim() == 4 and weight.is_contiguous(memory_format=torch.channels_last):
         return x.contiguous(memory_format=torch.channels_last)
     return x
+
+
+def conv_autocast(cfg: CNNConfig, x: torch.Tensor) -> contextlib.AbstractContextManager:
+    """The context the convolution stack of a ``cfg`` network runs in, for input ``x``.
+
+    ``torch.autocast`` to ``cfg.conv_dtype`` on ``x``'s device where that is not float32;
+    otherwise nothing (not ``autocast(enabled=False)``, which would switch off a caller's own
+    autocast region). Leave the context before FC100: see ``CNNConfig.conv_dtype``.
+    """
+    if cfg.conv_dtype == "float32":
+        return contextlib.nullcontext()
+    return torch.autocast(x.device.type, dtype=CONV_DTYPES[cfg.conv_dtype])
 
 
 def run_layers(layers: list[nn.Module], x: torch.Tensor, conv=None) -> torch.Tensor:
@@ -231,6 +257,14 @@ class PaperCNN(nn.Module):
         self.features.to(memory_format=torch.channels_last)
         return self
 
+    def set_conv_dtype(self, conv_dtype: str) -> PaperCNN:
+        """Run the convolutions in ``conv_dtype`` from now on (see ``CNNConfig.conv_dtype``).
+
+        The weights are untouched (float32). Returns ``self``.
+        """
+        self.cfg = replace(self.cfg, conv_dtype=conv_dtype)
+        return self
+
     @property
     def head_type(self) -> Head:
         """Which network this is."""
@@ -244,8 +278,9 @@ class PaperCNN(nn.Module):
         return x.reshape(-1, *x.shape[-3:]), batch
 
     def _trunk_flat(self, x: torch.Tensor) -> torch.Tensor:
-        z = run_layers(list(self.features), channels_last_like(x, self.features.conv1.weight))
-        return torch.relu(self.fc(z.flatten(1)))
+        with conv_autocast(self.cfg, x):
+            z = run_layers(list(self.features), channels_last_like(x, self.features.conv1.weight))
+        return torch.relu(self.fc(z.flatten(1).to(self.fc.weight.dtype)))
 
     def trunk(self, x: torch.Tensor) -> torch.Tensor:
         """The 100-d feature: convolutions + FC100 + ReLU (no dropout, no head).

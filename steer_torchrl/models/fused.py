@@ -27,7 +27,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from steer_torchrl.models.cnn import Head, PaperCNN, channels_last_like, run_layers
+from steer_torchrl.models.cnn import Head, PaperCNN, channels_last_like, conv_autocast, run_layers
 
 __all__ = ["FusedCNNs"]
 
@@ -39,7 +39,8 @@ class FusedCNNs(nn.Module):
     the network's mode says); the networks are held by reference, not copied.
 
     Args:
-        nets: networks with equal ``in_channels``, ``kernel_size`` and ``pool_size``.
+        nets: networks with equal ``in_channels``, ``kernel_size``, ``pool_size`` and
+            ``conv_dtype`` (the stack runs in that precision, as each network's would).
 
     Examples:
         >>> import torch
@@ -58,10 +59,11 @@ class FusedCNNs(nn.Module):
         first = nets[0].cfg
         for net in nets:
             c = net.cfg
-            if (c.in_channels, c.kernel_size, c.pool_size) != (
+            if (c.in_channels, c.kernel_size, c.pool_size, c.conv_dtype) != (
                 first.in_channels,
                 first.kernel_size,
                 first.pool_size,
+                first.conv_dtype,
             ):
                 raise ValueError(f"networks differ in their first layer: {c} vs {first}")
         self.nets = nn.ModuleList(nets)
@@ -77,16 +79,20 @@ class FusedCNNs(nn.Module):
         weight = channels_last_like(torch.cat([c.weight for c in convs]), first)
         bias = torch.cat([c.bias for c in convs])
         flat = channels_last_like(flat, first)
-        return run_layers(
-            list(self.nets[0].features)[:3], flat, lambda j, c, h: F.conv2d(h, weight, bias)
-        ), batch
+        with conv_autocast(self.nets[0].cfg, flat):
+            z = run_layers(
+                list(self.nets[0].features)[:3], flat, lambda j, c, h: F.conv2d(h, weight, bias)
+            )
+        return z, batch
 
     def tail(self, i: int, z: torch.Tensor, batch: torch.Size | None = None) -> torch.Tensor:
         """Network ``i``'s output from :meth:`first`'s features (any subset of its rows)."""
         net = self.nets[i]
         start = sum(n.features.conv1.out_channels for n in self.nets[:i])
         h = z[:, start : start + net.features.conv1.out_channels]
-        return _head(net, run_layers(list(net.features.children())[3:], h), batch)  # conv2 on
+        with conv_autocast(net.cfg, h):
+            h = run_layers(list(net.features.children())[3:], h)  # conv2 on
+        return _head(net, h, batch)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
         z, batch = self.first(x)
@@ -100,7 +106,8 @@ class FusedCNNs(nn.Module):
             return F.conv2d(h, weight, torch.cat([c.bias for c in convs]))
 
         # ReLU and pools have no parameters: the first network's serve all
-        h = run_layers(layers[0], z, block_conv)
+        with conv_autocast(self.nets[0].cfg, z):
+            h = run_layers(layers[0], z, block_conv)
         outs, start = [], 0
         for net in self.nets:
             width = [m for m in net.features if isinstance(m, nn.Conv2d)][-1].out_channels
@@ -111,7 +118,7 @@ class FusedCNNs(nn.Module):
 
 def _head(net: PaperCNN, h: torch.Tensor, batch: torch.Size | None) -> torch.Tensor:
     """``net``'s FC100, dropout, head (tanh for reward / safety) on its last conv features."""
-    out = net.head(net.dropout(torch.relu(net.fc(h.flatten(1)))))
+    out = net.head(net.dropout(torch.relu(net.fc(h.flatten(1).to(net.fc.weight.dtype)))))
     if net.head_type in (Head.REWARD, Head.SAFETY):
         out = torch.tanh(out)
     return out if batch is None else out.reshape(*batch, out.shape[-1])

@@ -118,7 +118,7 @@ class FramePairSampler(Sampler):
 class RebuildFramePairs(Transform):
     """Sample transform: slots ``[B, 4]`` (t, t-gap, t+1, t+1-gap) to transitions ``[B]``.
 
-    Writes ``observation`` and ``("next", "observation")`` (float32 ``[B, 6, 144, 192]``),
+    Writes ``observation`` and ``("next", "observation")`` (``[B, 6, 144, 192]`` floats),
     ``action``, ``("next", "reward" | "done" | "terminated")`` and ``index`` (the
     transition's absolute position in the stream).
 
@@ -132,12 +132,24 @@ class RebuildFramePairs(Transform):
             strides) for a network whose convolutions are NHWC. Otherwise each of the DQN
             loss's three passes (online on s and s', target on s') converts its input itself:
             at batch 32 that is 3 x 21 MB copies, against two 2 ms uint8 transposes here.
+        dtype: the observations' dtype, ``torch.float32`` or, for a network whose
+            convolutions run in bfloat16 (``CNNConfig.conv_dtype``), ``torch.bfloat16``:
+            the same values as float32's cast (``u8 / 255`` rounds once either way), half
+            the bytes, and no cast in each of the loss's passes.
     """
 
-    def __init__(self, reuse_buffer: bool = False, channels_last: bool = False) -> None:
+    def __init__(
+        self,
+        reuse_buffer: bool = False,
+        channels_last: bool = False,
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
         super().__init__(in_keys=["frame"], out_keys=["observation"])
+        if not dtype.is_floating_point:
+            raise ValueError(f"RebuildFramePairs needs a floating dtype, got {dtype}")
         self.reuse_buffer = reuse_buffer
         self.channels_last = channels_last
+        self.dtype = dtype
         self._buffers: dict[str, torch.Tensor] = {}
 
     def _empty(self, name: str, like: torch.Tensor, dtype: torch.dtype, nhwc: bool) -> torch.Tensor:
@@ -154,13 +166,13 @@ class RebuildFramePairs(Transform):
     def _pairs(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``[B, 4, 3, h, w]`` uint8 frames to the float pairs (t, t-gap) and (t+1, t+1-gap)."""
         if not self.channels_last:  # two [B, 6, h, w] views of one buffer, no copy
-            f = self._empty("floats", frames, torch.float32, False).copy_(frames).div_(255.0)
+            f = self._empty("floats", frames, self.dtype, False).copy_(frames).div_(255.0)
             return f[:, :2].flatten(1, 2), f[:, 2:].flatten(1, 2)
         pairs = []
         for name, half in (("observation", frames[:, :2]), ("next", frames[:, 2:])):
             u8 = half.flatten(1, 2)  # [B, 6, h, w]: transposed to NHWC as bytes, the cheap way
             nhwc = self._empty(name + "_u8", u8, torch.uint8, True).copy_(u8)
-            pairs.append(self._empty(name, u8, torch.float32, True).copy_(nhwc).div_(255.0))
+            pairs.append(self._empty(name, u8, self.dtype, True).copy_(nhwc).div_(255.0))
         return pairs[0], pairs[1]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -192,6 +204,7 @@ class FrameReplay:
         reuse_sample_buffer: :class:`RebuildFramePairs`'s ``reuse_buffer``: each sample's
             observations live until the next :meth:`sample` (4x faster sampling).
         channels_last: :class:`RebuildFramePairs`'s: samples NHWC, for NHWC convolutions.
+        dtype: :class:`RebuildFramePairs`'s: the sampled observations' dtype.
 
     Examples:
         >>> import torch
@@ -218,13 +231,14 @@ class FrameReplay:
         channels: int = 3,
         reuse_sample_buffer: bool = False,
         channels_last: bool = False,
+        dtype: torch.dtype = torch.float32,
     ) -> None:
         self.capacity, self.gap, self.channels = int(capacity), int(gap), int(channels)
         self.sampler = FramePairSampler(gap)
         self.buffer = ReplayBuffer(
             storage=LazyTensorStorage(self.capacity),
             sampler=self.sampler,
-            transform=RebuildFramePairs(reuse_sample_buffer, channels_last),
+            transform=RebuildFramePairs(reuse_sample_buffer, channels_last, dtype),
         )
         self.written = 0  # screens written since the start (absolute position of the next)
         self._episode_start = 0
@@ -358,9 +372,10 @@ class StreamReplay:
         workers: int = 1,
         reuse_sample_buffer: bool = False,
         channels_last: bool = False,
+        dtype: torch.dtype = torch.float32,
     ) -> None:
         self.streams = [
-            FrameReplay(capacity // workers, gap, 3, reuse_sample_buffer, channels_last)
+            FrameReplay(capacity // workers, gap, 3, reuse_sample_buffer, channels_last, dtype)
             for _ in range(workers)
         ]
 

@@ -48,6 +48,7 @@ from steer_torchrl.collectors import (
 from steer_torchrl.envs import EnvConfig, make_env
 from steer_torchrl.models import (
     POLICY_EVALUATION_LAYERS,
+    CNNConfig,
     FusedCNNs,
     PaperCNN,
     action_spec,
@@ -55,6 +56,7 @@ from steer_torchrl.models import (
     init_q_from_policy,
     make_qvalue_module,
 )
+from steer_torchrl.models.cnn import CONV_DTYPES
 from steer_torchrl.stages.artifacts import load_network, save_network
 from steer_torchrl.stages.dqn_loss import CachedTargetDQNLoss
 from steer_torchrl.stages.replay import StreamReplay
@@ -128,6 +130,12 @@ class RLConfig:
         compile: ``torch.compile`` the decision's network pass (:class:`Driver`): S + Q at
             batch 1 in ~1.8 ms instead of 2.1-2.6, the same keys; ~25 s of compiling in each
             process that acts (off by default: the quickstart's arms are shorter than that).
+        conv_dtype: ``"float32"`` or ``"bfloat16"`` (mixed precision, like AMP): the
+            convolutions of Q, R, S and P run in bfloat16 (``CNNConfig.conv_dtype``; weights,
+            FC layers, Q's values and the loss stay float32). On a CPU with AMX or AVX512-BF16
+            (``amx_bf16`` or ``avx512_bf16`` in ``lscpu``) updates are ~1.4x faster and R's
+            batched scoring ~1.7x; elsewhere it is slower. Values move by ~1e-3, so keys
+            pressed at near-ties may differ from float32's (off by default).
     """
 
     arm: str = "il_safety"
@@ -155,10 +163,12 @@ class RLConfig:
     threads: int = 1
     channels_last: bool = True
     compile: bool = False
+    conv_dtype: str = "float32"
 
     def __post_init__(self) -> None:
         if self.arm not in ARMS:
             raise ValueError(f"arm must be one of {ARMS}, got {self.arm!r}")
+        CNNConfig(conv_dtype=self.conv_dtype)  # the same check, the same message
         for name in ("frames", "epoch_frames", "checkpoint_frames", "policy_eval_frames"):
             if getattr(self, name) % self.frames_per_batch:
                 raise ValueError(
@@ -538,12 +548,15 @@ def _train_q(
     for net, sent in ((r, False), (p, True), (s, True)):
         if isinstance(net, PaperCNN) and nhwc and not (sent and ray):
             net.to_channels_last()
+        if isinstance(net, PaperCNN):
+            net.set_conv_dtype(cfg.conv_dtype)
     q = PaperCNN(
         dataclasses.replace(
             (p or r).cfg,
             head="q",
             dropout=cfg.q_dropout,
             channels_last=nhwc and not ray,
+            conv_dtype=cfg.conv_dtype,
         )
     )
     if cfg.il_init:
@@ -551,8 +564,10 @@ def _train_q(
     q_actor, loss_fn, target, optim = make_learner(cfg, q)
     # Each sample is consumed by one update before the next is drawn: reuse its float buffer.
     # Samples come in Q's memory layout, so that the loss's three passes convert nothing.
+    # And in the dtype its convolutions take (bf16 with conv_dtype=bfloat16: no cast per pass).
     memory = StreamReplay(cfg.memory_frames, cfg.env.frame_gap, cfg.collector.num_collectors,
-                          reuse_sample_buffer=True, channels_last=q.cfg.channels_last)  # fmt: skip
+                          reuse_sample_buffer=True, channels_last=q.cfg.channels_last,
+                          dtype=CONV_DTYPES[cfg.conv_dtype])  # fmt: skip
     driver = Driver(q, cfg.epsilon, p, s if cfg.uses_safety else None, threshold or 0.0,
                     cfg.safety_hold, compile=cfg.compile)  # fmt: skip
     # R(s_t) of each collected batch at once, on the learner side (LearnedReward.forward):
