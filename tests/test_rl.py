@@ -197,6 +197,12 @@ def test_cli_help_and_config_errors(capsys, tmp_path):
     with pytest.raises(SystemExit) as exit_:
         main(["--help"])
     assert exit_.value.code == 0 and "--policy-eval-frames" in capsys.readouterr().out
+    for bad, say in ((["--frames", "33"], "multiple of frames_per_batch"),
+                     (["--conv-dtype", "half"], "invalid choice")):  # fmt: skip
+        with pytest.raises(SystemExit) as exit_:
+            main(["--out", str(tmp_path), *bad])
+        err = capsys.readouterr().err
+        assert exit_.value.code == 2 and say in err and "Traceback" not in err
     with pytest.raises(ValueError, match="multiple of frames_per_batch"):
         RLConfig(frames=25, frames_per_batch=10)
     with pytest.raises(ValueError, match="arm must be one of"):

@@ -117,6 +117,7 @@ def main() -> None:
         "ours, compiled, no safety (Q)": Driver(q, 0.05, p, compile=True),
         "ours, bf16 (rl.conv_dtype=bfloat16)": Driver(bf16[0], 0.05, bf16[2], bf16[1], -2.0),
         "ours, bf16, compiled": Driver(bf16[0], 0.05, bf16[2], bf16[1], -2.0, compile=True),
+        "ours, bf16, takeover (then P)": Driver(bf16[0], 0.05, bf16[2], bf16[1], 2.0),
     }
     t = time.perf_counter()
     for name, decide in variants.items():  # compile outside the timed rounds
@@ -136,13 +137,17 @@ def main() -> None:
             times[name].append((time.perf_counter() - t) / len(frames) * 1e3)
             cpu[name].append((time.process_time() - c) / len(frames) * 1e3)
     # R on the learner side: one batch of 50 collected observations at once.
-    reward = LearnedReward(PaperCNN(head="reward").to_channels_last())
+    r_net = PaperCNN(head="reward").to_channels_last()
+    rewards = {"float32": LearnedReward(r_net),
+               "bfloat16": LearnedReward(copy.deepcopy(r_net).set_conv_dtype("bfloat16"))}  # fmt: skip
     batch = TensorDict(observation=torch.rand(50, 6, 144, 192), batch_size=[50])
-    r_ms = []
+    r_runs: dict[str, list[float]] = {k: [] for k in rewards}
     for _ in range(args.repeats):
-        t = time.perf_counter()
-        reward(batch)
-        r_ms.append((time.perf_counter() - t) / 50 * 1e3)
+        for k, reward in rewards.items():
+            t = time.perf_counter()
+            reward(batch)
+            r_runs[k].append((time.perf_counter() - t) / 50 * 1e3)
+    r_ms = {k: statistics.median(v) for k, v in r_runs.items()}
     med = {k: statistics.median(v) for k, v in times.items()}
     med_cpu = {k: statistics.median(v) for k, v in cpu.items()}
     base = med["naive (S then Q, nn.MaxPool2d)"]
@@ -154,10 +159,11 @@ def main() -> None:
     for k, v in med.items():
         c = med_cpu[k]
         print(f"{k:40s} {v:8.3f} {base / v:8.2f}x {c:8.3f} {base_cpu / c:8.2f}x")
-    print(f"{'R per frame, batched 50 (learner side)':40s} {statistics.median(r_ms):10.3f}")
+    for k, v in r_ms.items():
+        print(f"{f'R per frame, batched 50 (learner), {k}':40s} {v:8.3f}")
     print("goal: ours (with takeover) median <= 3 ms")
     if args.json:
-        out = {"ms": med, "cpu_ms": med_cpu, "r_batched_ms": statistics.median(r_ms), "load": load,
+        out = {"ms": med, "cpu_ms": med_cpu, "r_batched_ms": r_ms, "load": load,
                "threads": args.threads, "runs": times}  # fmt: skip
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)

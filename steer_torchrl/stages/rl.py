@@ -132,10 +132,11 @@ class RLConfig:
             process that acts (off by default: the quickstart's arms are shorter than that).
         conv_dtype: ``"float32"`` or ``"bfloat16"`` (mixed precision, like AMP): the
             convolutions of Q, R, S and P run in bfloat16 (``CNNConfig.conv_dtype``; weights,
-            FC layers, Q's values and the loss stay float32). On a CPU with AMX or AVX512-BF16
-            (``amx_bf16`` or ``avx512_bf16`` in ``lscpu``) updates are ~1.4x faster and R's
-            batched scoring ~1.7x; elsewhere it is slower. Values move by ~1e-3, so keys
-            pressed at near-ties may differ from float32's (off by default).
+            FC layers, Q's values and the loss stay float32; the replay samples bf16). On a
+            CPU with AMX or AVX512-BF16 (``amx_bf16`` or ``avx512_bf16`` in ``lscpu``) updates
+            are ~1.6x faster, R's batched scoring ~1.6x, a decision ~1.3x; elsewhere it is
+            slower. Values move by ~1e-3, so keys pressed at near-ties may differ from
+            float32's (off by default).
     """
 
     arm: str = "il_safety"
@@ -723,7 +724,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 f"--{f.name.replace('_', '-')}",
                 type=kind,
                 default=f.default,
-                choices=ARMS if f.name == "arm" else None,
+                choices={"arm": ARMS, "conv_dtype": sorted(CONV_DTYPES)}.get(f.name),
                 help="RLConfig." + f.name,
             )
     args = vars(parser.parse_args(argv))
@@ -731,7 +732,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     env.game.track = args.pop("track")
     collector = CollectorConfig(args.pop("collector"), args.pop("num_collectors"))
     fields = {f.name for f in dataclasses.fields(RLConfig)}
-    cfg = RLConfig(env=env, collector=collector, **{k: v for k, v in args.items() if k in fields})
+    try:
+        cfg = RLConfig(
+            env=env, collector=collector, **{k: v for k, v in args.items() if k in fields}
+        )
+    except ValueError as err:  # one line, exit 2, as argparse's own errors
+        parser.error(str(err))
     result = rl(
         cfg, args["out"], args["policy"], args["reward"], args["safety"], not args["no_progress"]
     )
