@@ -375,6 +375,7 @@ class Node:
 
 
 def _agent_driver_class():
+    from steer_torchrl.models import PaperCNN
     from steer_torchrl.stages.rl import Driver
 
     class AgentDriver(Driver):
@@ -387,6 +388,11 @@ def _agent_driver_class():
         """
 
         def __init__(self, q_net, safety_net=None, safe_policy=None, threshold=0.0, hold=0):
+            # S and P act in Q's precision (q.pt records rl.conv_dtype), as they did beside it
+            # in stage 5; their own artifacts say float32, and the fused pass needs one.
+            for net in (safety_net, safe_policy):
+                if isinstance(net, PaperCNN) and isinstance(q_net, PaperCNN):
+                    net.set_conv_dtype(q_net.cfg.conv_dtype)
             super().__init__(q_net, 0.0, safe_policy, safety_net, threshold, hold)
             self.eval()
             self.decisions = self.takeovers = 0

@@ -465,3 +465,16 @@ def test_bfloat16_convolutions_in_the_stage(nets, tmp_path):
     assert all(math.isfinite(float(r["avg_action_value"])) for r in rows)
     with pytest.raises(ValueError, match="conv_dtype must be one of"):
         RLConfig(conv_dtype="float16")
+
+
+def test_rounds_agent_acts_in_the_precision_q_was_trained_in():
+    # Rounds 2..: Q comes from q.pt (rl.conv_dtype=bfloat16 recorded in it), S and P from
+    # their float32 artifacts; the agent runs them in Q's precision, fused, as stage 5 did.
+    from steer_torchrl.stage_graph import AgentDriver
+
+    q = PaperCNN(head="q", conv_dtype="bfloat16")
+    s, p = PaperCNN(head="safety"), PaperCNN(head="policy")
+    agent = AgentDriver(q, s, p, 2.0)
+    td = agent(TensorDict({"observation": torch.rand(6, 144, 192)}, []))
+    assert td["action"].shape == (3,) and agent.takeovers == 1
+    assert s.cfg.conv_dtype == p.cfg.conv_dtype == "bfloat16" and agent.fused is not None

@@ -73,7 +73,7 @@ class CNNConfig:
             and pools run under ``torch.autocast`` in bfloat16 (mixed precision: the weights
             stay float32, FC100, the head and whatever loss follows run in float32 on the
             features cast back). On CPUs with AMX / AVX512-BF16 oneDNN's bf16 convolutions
-            make a batch-32 update ~1.4x faster (``tools/bench_learner.py``); the outputs
+            make a batch-32 update ~1.5x faster (``tools/bench_learner.py``); the outputs
             move by ~1e-3 (bf16 keeps 8 bits of mantissa). Without such a CPU it is slower.
 
     Examples:

@@ -65,7 +65,9 @@ class FusedCNNs(nn.Module):
                 first.pool_size,
                 first.conv_dtype,
             ):
-                raise ValueError(f"networks differ in their first layer: {c} vs {first}")
+                raise ValueError(
+                    f"networks differ in their first layer or conv_dtype: {c} vs {first}"
+                )
         self.nets = nn.ModuleList(nets)
 
     def first(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Size]:
