@@ -69,6 +69,7 @@ from steer_torchrl.collectors import CollectorConfig  # noqa: E402
 from steer_torchrl.envs import EnvConfig  # noqa: E402
 from steer_torchrl.game import SteerGameEnv  # noqa: E402
 from steer_torchrl.models import PaperCNN  # noqa: E402
+from steer_torchrl.models.cnn import CONV_DTYPES  # noqa: E402
 from steer_torchrl.stages.rl import RLConfig, make_rl_env, rl  # noqa: E402
 from steer_torchrl.threads import torch_threads  # noqa: E402
 
@@ -272,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--conv-dtype",
-        choices=("float32", "bfloat16"),
+        choices=sorted(CONV_DTYPES),
         default="float32",
         help="ours' rl.conv_dtype: bfloat16 runs Q's, R's convolutions in mixed precision "
         "(SB3 has no such option and stays float32)",

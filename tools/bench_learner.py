@@ -275,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--conv-dtype",
-        choices=("float32", "bfloat16"),
+        choices=sorted(CONV_DTYPES),
         default="float32",
         help="ours' Q convolutions (rl.conv_dtype; SB3 stays float32, it has no such option)",
     )
