@@ -272,13 +272,83 @@ def load_recipe(name: str, overrides: Sequence[str] = ()) -> DictConfig:
         raise RecipeError(
             f"bad value for 'env.game.track': {cfg.env.game.track!r}; choose one of {sorted(TRACK_SPECS)}"
         )
-    from steer_torchrl.models.cnn import CONV_DTYPES
-
-    if cfg.rl.conv_dtype not in CONV_DTYPES:  # checked before any stage runs, not at stage 5
-        raise RecipeError(
-            f"bad value for 'rl.conv_dtype': {cfg.rl.conv_dtype!r}; choose one of {sorted(CONV_DTYPES)}"
-        )
+    for section, build in stage_configs(cfg).items():
+        try:
+            build()
+        except (ValueError, KeyError, TypeError) as err:
+            msg = err.args[0] if isinstance(err, KeyError) and err.args else str(err)
+            raise RecipeError(f"recipe {name!r}: bad setting in {section}: {msg}") from None
     return cfg
+
+
+#: Settings of ``rl`` that the recipe's stage reads itself; the rest are RLConfig's fields.
+RL_RECIPE_ONLY = ("arms", "ablation_arm", "p_reward_seconds", "parallel_arms")
+
+
+def rl_configs(cfg: DictConfig) -> dict[str, Any]:
+    """Stage 5's :class:`~steer_torchrl.stages.rl.RLConfig` for each arm a recipe trains
+    (``rl.arms``, then ``rl.ablation_arm``), built as the stage builds them."""
+    from steer_torchrl.collectors import CollectorConfig
+    from steer_torchrl.stage_graph import _env
+    from steer_torchrl.stages.rl import RLConfig
+
+    settings = OmegaConf.to_container(cfg.rl, resolve=True)
+    arms = list(settings["arms"]) + ([settings["ablation_arm"]] if settings["ablation_arm"] else [])
+    for key in RL_RECIPE_ONLY:
+        settings.pop(key)
+    env, collector = _env(cfg), CollectorConfig.from_mapping(cfg.collector)
+    return {
+        arm: RLConfig(**settings, arm=arm, env=env, collector=collector, seed=cfg.seed)
+        for arm in arms
+    }
+
+
+def stage_configs(cfg: DictConfig) -> dict[str, Any]:
+    """Config section -> a call building the configs the stages build from it.
+
+    They are the stages' own dataclasses, built with the stage graph's helpers (``_env``,
+    ``_train``, ``_cnn``, ``_record_config``): their ``__post_init__`` checks the values, and fixed choices come from one table each (the
+    collector's ``BACKENDS``, the RL stage's ``ARMS``, the CNN's ``CONV_DTYPES``), so nothing
+    here repeats a check. :func:`load_recipe` calls every one, so a bad setting fails when
+    the recipe loads rather than days later when its stage starts. Every section is built
+    whether or not the recipe runs its stage: a bad value is a mistake either way.
+    """
+    from steer_torchrl.collectors import CollectorConfig
+    from steer_torchrl.stage_graph import _cnn, _env, _record_config, _train
+    from steer_torchrl.stages import ImitationConfig, RewardConfig, SafetyConfig
+    from steer_torchrl.stages import UnsupervisedConfig as Unsupervised
+    from steer_torchrl.stages.dagger import DAggerConfig
+
+    def train(key: str):
+        return _train(cfg.stage[key], cfg.seed)
+
+    def dagger():
+        d = cfg.dagger
+        imitation = ImitationConfig(train=train("imitation"), cnn=_cnn(cfg, "policy"))
+        return DAggerConfig(
+            rounds=d.rounds, frames=d.frames, beta=d.beta, warm_start=d.warm_start,
+            imitation=imitation, record=_record_config(cfg), seed=cfg.seed,
+        )  # fmt: skip
+
+    return {
+        "'env'": lambda: _env(cfg),
+        "'record'": lambda: _record_config(cfg),
+        "'model'": lambda: [_cnn(cfg, head) for head in ("policy", "reward", "safety")],
+        "'stage.unsupervised'": lambda: Unsupervised(train("unsupervised"), _cnn(cfg, "policy")),
+        "'stage.imitation'": lambda: ImitationConfig(train("imitation"), _cnn(cfg, "policy")),
+        "'stage.reward'": lambda: RewardConfig(
+            train("reward"), _cnn(cfg, "reward"), data_fraction=cfg.stage.reward_ablation_fraction
+        ),
+        "'stage.safety'": lambda: SafetyConfig(
+            train("safety"),
+            _cnn(cfg, "safety"),
+            unsafe_recall=cfg.stage.unsafe_recall,
+            required_accuracy=cfg.stage.required_accuracy,
+        ),
+        "'dagger'": dagger,
+        "'collector'": lambda: CollectorConfig.from_mapping(cfg.collector),
+        "'rl'": lambda: rl_configs(cfg),
+    }
 
 
 def _check_rounds(name: str, cfg: DictConfig) -> None:

@@ -7,7 +7,9 @@ import sys
 import pytest
 
 from steer_torchrl.cli import main
+from steer_torchrl.collectors import BACKENDS
 from steer_torchrl.recipes import RecipeError, list_recipes, load_recipe, run_recipe
+from steer_torchrl.stages.rl import ARMS
 
 TINY = [
     "report=false",  # the report has its own test (test_report.py)
@@ -45,7 +47,7 @@ def test_list_names_every_recipe(capsys):
             "choose one of ['county', 'imola', 'nurburgring']",
         ),
         (["run", "quickstart", "stage.imitation.epochs=many"], "stage.imitation.epochs"),
-        (["show", "quickstart", "rl.conv_dtype=fp16"], "choose one of ['bfloat16', 'float32']"),
+        (["show", "quickstart", "rl.conv_dtype=fp16"], "one of ['bfloat16', 'float32']"),
         (["run", "quickstart", "stages=[record_demos,fly]"], "unknown stage"),
         (["show", "nope"], "unknown recipe"),
         (["show", "rounds", "rl.arms=[random,il]"], "choose one of rl.arms"),
@@ -62,6 +64,39 @@ def test_bad_recipe_or_override_is_one_line_and_exit_2(args, expect):
     assert res.returncode == 2, res.stderr
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and expect in lines[0], res.stderr
+
+
+# Issue 14 section 5: settings only stage 5 reads, caught when the recipe loads. Each message
+# names the choices from the table the stage itself reads.
+BAD_STAGE_SETTINGS = [
+    ("collector.backend=rya", f"collector backend must be one of {BACKENDS}, got 'rya'"),
+    ("collector.num_collectors=0", "num_collectors must be at least 1, got 0"),
+    ("rl.arms=[bogus]", f"arm must be one of {ARMS}, got 'bogus'"),
+    ("rl.frames=401", "frames=401 is not a multiple of frames_per_batch=50"),
+]
+
+
+@pytest.mark.parametrize("override, expect", BAD_STAGE_SETTINGS)
+def test_a_bad_stage_setting_fails_show_in_one_line_with_exit_2(override, expect):
+    res = subprocess.run(
+        [sys.executable, "-m", "steer_torchrl.cli", "show", "quickstart", override],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert res.returncode == 2, res.stderr
+    assert res.stdout == ""  # no config printed before the error
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and expect in lines[0], res.stderr
+
+
+@pytest.mark.parametrize("override, expect", BAD_STAGE_SETTINGS)
+def test_a_bad_stage_setting_fails_run_before_any_stage(override, expect, tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    assert main(["run", "quickstart", f"run_dir={run_dir}", override, "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and expect in err[0]
+    assert not run_dir.exists()  # not even record_demos started
 
 
 def test_rerun_is_cached_and_from_reruns_downstream(tmp_path):
