@@ -28,11 +28,13 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, Optional
 
@@ -230,19 +232,53 @@ def _explain(err: Exception, overrides: Sequence[str]) -> str:
     return msg
 
 
+_STORE_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def _recipe_config_store() -> Iterator[None]:
+    """Hydra's ConfigStore as a recipe is composed: Hydra's own entries and ``run_schema`` only.
+
+    Why: Hydra validates every config file against the ConfigStore entry of the same group and
+    name ("automatic schema matching", deprecated since Hydra 1.1, still on in 1.3), and the
+    store is one per process. Importing ``torchrl.trainers.algorithms.configs`` registers
+    ``collector/sync``, ``collector/async``, ``logger/csv``, ``model/...``, ``env/...``, so
+    ``conf/collector/sync.yaml`` was checked against TorchRL's collector schema ("unknown key
+    'worker_threads'"). Namespacing our groups (``steer_torchrl/collector@collector``) would
+    change every override users type (``collector=async``) and only dodge today's names: the
+    next package to register a ``logger/tensorboard`` or an ``env/county`` would break a recipe
+    again. Composing from our own files alone, against a store that holds Hydra's configs (the
+    ``hydra`` group: job, launcher, sweeper) and our schema, makes a recipe depend on nothing
+    else the process imported. The process's store is put back afterwards: TorchRL's entries
+    stay as they were, and ours never enters it.
+    """
+    from hydra.conf import HydraConf  # noqa: F401 -- registers Hydra's own entries first
+    from hydra.core.config_store import ConfigStore
+
+    store = ConfigStore.instance()
+    with _STORE_LOCK:
+        saved = store.repo
+        # The ``hydra`` group is shared, not copied: a plugin that registers while Hydra
+        # composes lands in the process's store.
+        store.repo = {k: v for k, v in saved.items() if k == "hydra" or k.startswith("_dummy")}
+        store.store(name="run_schema", node=RunSchema)
+        try:
+            yield
+        finally:
+            store.repo = saved
+
+
 def load_recipe(name: str, overrides: Sequence[str] = ()) -> DictConfig:
     """Compose recipe ``name`` with Hydra overrides and validate it against :class:`RunSchema`."""
     from hydra import compose, initialize_config_dir
-    from hydra.core.config_store import ConfigStore
     from hydra.core.global_hydra import GlobalHydra
 
     recipes = list_recipes()
     if name not in recipes:
         raise RecipeError(f"unknown recipe {name!r}; choose one of {sorted(recipes)}")
-    ConfigStore.instance().store(name="run_schema", node=RunSchema)
     GlobalHydra.instance().clear()
     try:
-        with initialize_config_dir(config_dir=str(RECIPES_DIR), version_base=None):
+        with _recipe_config_store(), initialize_config_dir(str(RECIPES_DIR), version_base=None):
             cfg = compose(name, overrides=[*overrides, f"hydra.searchpath=[file://{CONF_DIR}]"])
     except Exception as err:  # Hydra wraps OmegaConf's validation errors
         raise RecipeError(f"recipe {name!r}: {_explain(err, overrides)}") from None

@@ -99,6 +99,44 @@ def test_a_bad_stage_setting_fails_run_before_any_stage(override, expect, tmp_pa
     assert not run_dir.exists()  # not even record_demos started
 
 
+TORCHRL_CONFIGS_TOO = """
+import json
+from hydra import compose, initialize
+from hydra.core.config_store import ConfigStore
+from omegaconf import OmegaConf
+from steer_torchrl.recipes import list_recipes, load_recipe
+
+def every_recipe():
+    out = {n: OmegaConf.to_container(load_recipe(n), resolve=True) for n in list_recipes()}
+    over = load_recipe("quickstart", ["collector=async", "logger=csv"])
+    return out | {"quickstart+groups": OmegaConf.to_container(over, resolve=True)}
+
+alone = every_recipe()
+import torchrl.trainers.algorithms.configs  # registers collector/sync, collector/async, logger/csv
+store = ConfigStore.instance().repo
+clash = {"sync.yaml", "async.yaml"} <= set(store["collector"]) and "csv.yaml" in store["logger"]
+together = every_recipe()
+with initialize(version_base=None):  # TorchRL's own configs still compose after ours
+    theirs = compose(overrides=["+collector=sync"]).collector._target_
+print(json.dumps({"clash": clash, "same": alone == together, "theirs": theirs,
+                  "async": together["quickstart+groups"]["collector"],
+                  "leaked": "run_schema.yaml" in store}))
+"""
+
+
+def test_recipes_load_beside_torchrls_config_store():
+    """Issue 16: TorchRL's configs register groups of our names; recipes must not see them."""
+    res = subprocess.run(
+        [sys.executable, "-c", TORCHRL_CONFIGS_TOO], capture_output=True, text=True, timeout=300
+    )
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out["clash"]  # the names really collide, or this test proves nothing
+    assert out["same"]  # every recipe resolves as it did before TorchRL's configs were imported
+    assert out["async"]["backend"] == "async" and out["async"]["worker_threads"] == 1
+    assert out["theirs"] == "torchrl.collectors.Collector" and not out["leaked"]
+
+
 def test_rerun_is_cached_and_from_reruns_downstream(tmp_path):
     over = [*TINY, f"run_dir={tmp_path}"]
     first = run_recipe("quickstart", over, progress=False, log=lambda *_: None)
