@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import os
+import pickle
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from steer_torchrl.errors import UserError
+
 __all__ = ["ArtifactError", "load_artifact", "save_atomic"]
 
 
-class ArtifactError(FileNotFoundError):
+class ArtifactError(UserError, FileNotFoundError):
     """A stage's input artifact is missing or unreadable; the message says which and what to do."""
 
 
@@ -34,6 +37,12 @@ def load_artifact(path: str | Path, what: str = "artifact", hint: str = "") -> d
         )
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:  # weights_only met a class it will not build: never run it
+        raise ArtifactError(
+            f"{path}: refused to load {what}: it holds Python objects, not only tensors and "
+            "numbers, and loading them could run code (torch.load weights_only=True); "
+            "delete it and re-run its stage"
+        ) from None
     except Exception as err:  # a truncated or foreign file
         raise ArtifactError(
             f"{path}: cannot read {what} ({type(err).__name__}); re-run its stage"

@@ -42,6 +42,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from steer_torchrl.collectors import CollectorConfig
 from steer_torchrl.envs.make_env import EnvConfig
+from steer_torchrl.errors import UserError
 from steer_torchrl.stage_graph import (
     ARTIFACTS,
     ROUND_STAGES,
@@ -69,7 +70,7 @@ __all__ = [
 ]
 
 
-class RecipeError(ValueError):
+class RecipeError(UserError, ValueError):
     """A recipe or override the user can fix; one line naming the problem and the valid names."""
 
 

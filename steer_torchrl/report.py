@@ -20,6 +20,8 @@ import cv2
 import numpy as np
 import torch
 
+from steer_torchrl.checkpoint import ArtifactError
+
 __all__ = ["PAPER_PERIODS", "periods", "rounds_section", "write_report"]
 
 #: The paper's Table 1 periods, in epochs of its 120.
@@ -129,9 +131,7 @@ def write_report(run_dir: str | Path, video_steps: int = 300) -> Path:
     """Write ``run_dir/report/report.md`` and its figures; returns the report's path."""
     run_dir = Path(run_dir)
     if not (run_dir / "config.yaml").exists():
-        raise FileNotFoundError(
-            f"{run_dir}: not a run directory (no config.yaml); run a recipe first"
-        )
+        raise ArtifactError(f"{run_dir}: not a run directory (no config.yaml); run a recipe first")
     out = run_dir / "report"
     out.mkdir(exist_ok=True)
     lines = [f"# Report: {run_dir.name}", ""]

@@ -59,6 +59,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import UserError
 from .mcap_writer import raw_image_head, varint
 
 FORMAT_NAME = "steer-torchrl-recording"
@@ -128,7 +129,7 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
 }
 
 
-class RecordingError(ValueError):
+class RecordingError(UserError, ValueError):
     """A file that cannot be read as a recording; the message is one line: file, problem, fix."""
 
     def __init__(self, path: Any, problem: str, fix: str) -> None:
