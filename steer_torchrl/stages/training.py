@@ -26,7 +26,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from steer_torchrl.checkpoint import save_atomic
+from steer_torchrl.checkpoint import load_artifact, save_atomic
 from steer_torchrl.data.frames import FrameDataset
 
 __all__ = ["TrainConfig", "fit", "plot_curves", "seed_everything", "split"]
@@ -162,7 +162,7 @@ def fit(
     best_state, best_score, best_epoch, start_epoch = None, -float("inf"), -1, 0
     ckpt_path = out_dir / "checkpoint.pt"
     if ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        ckpt = load_artifact(ckpt_path, f"{name}'s resume checkpoint")
         model.load_state_dict(ckpt["model"])
         optim.load_state_dict(ckpt["optim"])
         gen.set_state(ckpt["generator"])
@@ -186,11 +186,12 @@ def fit(
             optim.zero_grad(set_to_none=True)
             loss.backward()
             optim.step()
-            for k, v in {"loss": float(loss.detach()), **stats}.items():
+            loss_value = float(loss.detach())  # float(loss) would warn: it requires grad
+            for k, v in {"loss": loss_value, **stats}.items():
                 sums[k] = sums.get(k, 0.0) + v * len(part)
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(epoch=epoch, loss=f"{float(loss):.3f}", refresh=False)
+                bar.set_postfix(epoch=epoch, loss=f"{loss_value:.3f}", refresh=False)
         train = {k: v / len(train_idx) for k, v in sums.items()}
         val = _evaluate(model, data, val_idx, loss_fn, cfg.batch_size)
         row = {"epoch": epoch}
