@@ -62,8 +62,9 @@ from steer_torchrl.stages.dqn_loss import CachedTargetDQNLoss
 from steer_torchrl.stages.replay import StreamReplay
 from steer_torchrl.stages.training import _write_csv, seed_everything
 from steer_torchrl.threads import torch_threads
-from steer_torchrl.transforms import LearnedReward, SafetyArbiter
+from steer_torchrl.transforms import LearnedReward, RestartDetector, SafetyArbiter
 from steer_torchrl.transforms.learned_reward import run_frozen
+from steer_torchrl.transforms.restart_detector import RESTART_STUCK, RESTART_WRONG_WAY
 from steer_torchrl.transforms.safety_arbiter import (
     SCORE_KEY,
     TAKEOVER_KEY,
@@ -82,10 +83,15 @@ __all__ = [
     "make_learner",
     "make_rl_env",
     "rl",
+    "restart_penalty",
+    "RESTART_MODES",
     "set_policy_evaluation",
 ]
 
 ARMS = ("random", "il", "il_safety", "random_safety")
+
+#: How a restart (stuck, wrong way) enters the TD target (:func:`restart_penalty`).
+RESTART_MODES = ("truncate", "terminal", "penalty")
 
 
 @dataclasses.dataclass
@@ -118,6 +124,13 @@ class RLConfig:
         safety_threshold: overrides ``safety.pt``'s threshold. safety_hold: decisions P keeps
             driving after S recovers (0: the paper's equation).
         q_dropout: Q's dropout (see the module docstring). init_bound: IL head U[-b, b] (1e-3).
+        restart: how a restart (RestartDetector: stuck, wrong way) enters the TD target (the
+            paper does not say): ``truncate`` (default) ends the episode without terminating
+            it, the target bootstraps from s'; ``terminal`` terminates it, the target is r
+            alone; ``penalty`` terminates it with the target r + gamma * (-1 / (1 - gamma)), as
+            if the car then stood in the worst state (R = -1) for ever. Under a learned reward
+            that is mostly negative, ``terminal`` pays the agent to end episodes (ending one
+            is worth ~+4 at gamma 0.9 against driving on at R ~ -0.4).
         env: the game and transforms (paper: Black Cat County, our ``county``).
         collector: who steps the env (:mod:`steer_torchrl.collectors`: in-process, worker
             processes or Ray actors); the learner here is the only writer of checkpoints.
@@ -165,10 +178,13 @@ class RLConfig:
     channels_last: bool = True
     compile: bool = False
     conv_dtype: str = "float32"
+    restart: str = "truncate"
 
     def __post_init__(self) -> None:
         if self.arm not in ARMS:
             raise ValueError(f"arm must be one of {ARMS}, got {self.arm!r}")
+        if self.restart not in RESTART_MODES:
+            raise ValueError(f"rl.restart must be one of {RESTART_MODES}, got {self.restart!r}")
         CNNConfig(conv_dtype=self.conv_dtype)  # the same check, the same message
         for name in ("frames", "epoch_frames", "checkpoint_frames", "policy_eval_frames"):
             if getattr(self, name) % self.frames_per_batch:
@@ -339,6 +355,26 @@ def make_learner(cfg: RLConfig, q: PaperCNN) -> tuple[nn.Module, DQNLoss, HardUp
     return q_actor, loss_fn, target, Adam(loss_fn.parameters(), lr=cfg.lr)
 
 
+def restart_penalty(sample, gamma: float):
+    """``rl.restart=penalty``: at a restart (``("next", "terminated")``: the env terminates
+    episodes at restarts in this mode, and nowhere else) the reward becomes
+    ``r + gamma * (-1 / (1 - gamma))``, so the TD target there is the return of standing in the
+    worst state (R = -1) for ever after. Changes ``sample`` in place and returns it.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> s = TensorDict({"next": {"reward": torch.tensor([[-0.5], [0.2]]),
+        ...                          "terminated": torch.tensor([[True], [False]])}}, [2])
+        >>> restart_penalty(s, 0.9)["next", "reward"].squeeze(-1)
+        tensor([-9.5000,  0.2000])
+    """
+    reward = sample.get(("next", "reward"))
+    ended = sample.get(("next", "terminated")).to(reward.dtype)
+    sample.set(("next", "reward"), reward - ended * (gamma / (1.0 - gamma)))
+    return sample
+
+
 def set_policy_evaluation(q: PaperCNN, driver: Driver, on: bool) -> None:
     """Policy evaluation (IL arms first): P drives and only Q's FC100 + head learn.
 
@@ -393,8 +429,12 @@ def batch_sums(b, evaluating: bool, p_net: nn.Module | None = None) -> dict[str,
         "crashes": int(truth["crash_event"].sum()),
         "takeovers": int(b.get(("safety", "takeover"), torch.zeros(1)).sum()),
         "restarts": int((b["next", "restart_reason"] > 0).sum()),
+        "restarts_stuck": int((b["next", "restart_reason"] == RESTART_STUCK).sum()),
+        "restarts_wrong_way": int((b["next", "restart_reason"] == RESTART_WRONG_WAY).sum()),
         "in_lane": int(lane.sum()),
         "agree": int(((r > 0) == lane).sum()),  # R's sign vs the truth's lane label
+        "agree_in_lane": int(((r > 0) & lane).sum()),  # R says good where the truth does
+        "agree_out_of_lane": int(((r <= 0) & ~lane).sum()),  # R says bad where the truth does
     }
 
 
@@ -405,6 +445,12 @@ def epoch_row(sums: dict[str, float], epoch: int, frames: int, updates: int) -> 
     def per(key: str, d: float = n) -> float:
         return round(sums.get(key, 0) / d, 6) if d else float("nan")
 
+    # R's sign recall on each truth class (nan where the epoch has none of it) and their mean:
+    # unlike the agreement, an R that says "bad" everywhere scores 0.5, whatever the lane share.
+    in_lane = sums.get("in_lane", 0)
+    in_recall = per("agree_in_lane", in_lane)
+    out_recall = per("agree_out_of_lane", sums.get("frames", 0) - in_lane)
+    balanced = round((in_recall + out_recall) / 2, 6)
     return {
         "epoch": epoch,
         "frames": frames,
@@ -415,8 +461,13 @@ def epoch_row(sums: dict[str, float], epoch: int, frames: int, updates: int) -> 
         "crash_events": int(sums.get("crashes", 0)),
         "takeover_fraction": per("takeovers"),
         "restarts": int(sums.get("restarts", 0)),
+        "restarts_stuck": int(sums.get("restarts_stuck", 0)),
+        "restarts_wrong_way": int(sums.get("restarts_wrong_way", 0)),
         "lane_fraction": per("in_lane"),
         "reward_lane_agreement": per("agree"),
+        "reward_recall_in_lane": in_recall,
+        "reward_recall_out_of_lane": out_recall,
+        "reward_lane_balanced": balanced,
         "q_p_agreement": per("q_p_agree") if "q_p_agree" in sums else float("nan"),
         "td_loss": per("loss", sums.get("updates", 0)),
         "updates": updates,
@@ -427,7 +478,7 @@ def epoch_row(sums: dict[str, float], epoch: int, frames: int, updates: int) -> 
 
 LIVE = ("epoch", "avg_reward", "avg_action_value", "accidents", "takeover_fraction")
 CURVES = ("avg_reward", "avg_action_value", "accidents", "takeover_fraction", "restarts",
-          "lane_fraction", "reward_lane_agreement", "q_p_agreement", "td_loss")  # fmt: skip
+          "lane_fraction", "reward_lane_balanced", "q_p_agreement", "td_loss")  # fmt: skip
 
 
 def plot_rl_curves(rows: list[dict[str, Any]], path: Path, title: str) -> None:
@@ -467,6 +518,9 @@ def make_rl_env(
     self-contained one of the paper (reward and safety module inside), for other pipelines.
     """
     env = make_env(dataclasses.replace(cfg.env, network_input=True))
+    for t in env.transform:  # rl.restart: a restart truncates, or terminates, the episode
+        if isinstance(t, RestartDetector):
+            t.terminal = cfg.restart != "truncate"
     if reward_net is not None:
         env.append_transform(LearnedReward(reward_net))
     if safety_net is not None:  # after CruiseControl: its inverse must run first
@@ -649,6 +703,8 @@ def _train_q(
                 ):
                     credit -= 1
                     sample = memory.sample(cfg.batch_size)  # (s, a, r = R(s), s') ~ B, uniformly
+                    if cfg.restart == "penalty":
+                        restart_penalty(sample, cfg.gamma)
                     loss = td_loss = loss_fn(sample)["loss"]
                     if evaluating and cfg.pe_margin > 0:  # every stored key is P's (P drove)
                         loss = loss + margin_loss(q(sample["observation"]), sample["action"],
@@ -724,7 +780,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 f"--{f.name.replace('_', '-')}",
                 type=kind,
                 default=f.default,
-                choices={"arm": ARMS, "conv_dtype": sorted(CONV_DTYPES)}.get(f.name),
+                choices={
+                    "arm": ARMS,
+                    "conv_dtype": sorted(CONV_DTYPES),
+                    "restart": RESTART_MODES,
+                }.get(f.name),
                 help="RLConfig." + f.name,
             )
     args = vars(parser.parse_args(argv))

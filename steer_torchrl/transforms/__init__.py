@@ -4,7 +4,7 @@
 transform              reads                        writes
 =====================  ===========================  ===========================================
 CruiseControl          ``pixels``; inv ``action``   ``("hud", "speed")``; inv game ``action``
-RestartDetector        ``pixels``                   ``terminated``, ``done``, ``restart_reason``
+RestartDetector        ``pixels``                   ``truncated``, ``done``, ``restart_reason``
 Preprocess             ``pixels``                   ``observation`` (3x144x192, [0, 1])
 SpeedIndicatorMask     ``observation``              ``observation``
 FramePair              ``observation``              ``observation`` (6x144x192)

@@ -17,15 +17,22 @@ RESTART_NONE, RESTART_STUCK, RESTART_WRONG_WAY = 0, 1, 2
 
 
 class RestartDetector(Transform):
-    """Terminate the episode when the speedometer reads 0 for a while or WRONG WAY shows.
+    """End the episode when the speedometer reads 0 for a while or WRONG WAY shows.
 
     The paper restarted the game "when the agent had zero speed (e.g. stuck against some
     obstacle) or when it drove in the wrong direction (both ... detected through simple image
     processing)". Both tests read the screen only: the HUD digits and the banner's colour.
 
+    A restart is the game being restarted from outside, not a state of the MDP with no future:
+    by default it is a truncation (``truncated`` and ``done``), so a value target bootstraps from
+    the last state. With ``terminal=True`` it is a termination (``terminated`` and ``done``):
+    the return ends there, which under a mostly negative learned reward pays an agent to end
+    episodes (stall, leave the road, turn around).
+
     Keys: reads ``pixels`` (and ``("hud", "speed")`` when a CruiseControl before it has
-    already read the speedometer, to read it once); sets ``terminated`` and ``done`` when it fires and writes
-    ``restart_reason`` (int64 ``[..., 1]``: 0 none, 1 stuck, 2 wrong way).
+    already read the speedometer, to read it once); sets ``truncated`` (or ``terminated``) and
+    ``done`` when it fires and writes ``restart_reason`` (int64 ``[..., 1]``: 0 none, 1 stuck,
+    2 wrong way).
 
     Args:
         stuck_seconds: how long the speedometer must read 0.
@@ -33,6 +40,7 @@ class RestartDetector(Transform):
         decision_hz: decisions per second of the env (to turn seconds into steps).
         in_key: the screen key.
         speed_key: where an earlier transform may have put the speed read off the screen.
+        terminal: a restart terminates the episode instead of truncating it.
 
     Examples:
         >>> from steer_torchrl.envs import make_env
@@ -48,9 +56,11 @@ class RestartDetector(Transform):
         decision_hz: float = 10.0,
         in_key="pixels",
         speed_key=HUD_SPEED_KEY,
+        terminal: bool = False,
     ) -> None:
         super().__init__(in_keys=[in_key], out_keys=["restart_reason"])
         self.speed_key = speed_key
+        self.terminal = bool(terminal)
         self.stuck_steps = max(1, round(stuck_seconds * decision_hz))
         self.wrong_way_steps = max(1, round(wrong_way_seconds * decision_hz))
         self.register_buffer("_stuck", torch.zeros((), dtype=torch.long))
@@ -90,7 +100,7 @@ class RestartDetector(Transform):
         reason[self._stuck >= self.stuck_steps] = RESTART_STUCK
         reason[self._wrong >= self.wrong_way_steps] = RESTART_WRONG_WAY
         fire = (reason > 0).unsqueeze(-1)
-        for key in ("terminated", "done"):
+        for key in ("terminated" if self.terminal else "truncated", "done"):
             next_tensordict.set(key, next_tensordict.get(key) | fire)
         next_tensordict.set("restart_reason", reason.unsqueeze(-1))
         return next_tensordict
