@@ -76,8 +76,14 @@ class RecipeError(UserError, ValueError):
 
 @dataclasses.dataclass
 class RecordSchema:
-    """What the scripted instructors record (paper: ~70 000 demos, ~30 000 reward labels)."""
+    """What the scripted instructors record (paper: ~70 000 demos, ~30 000 reward labels).
 
+    ``tracks``: where demonstrations and safety data are recorded, the frames split evenly
+    (paper: Black Cat County, Imola and Nurburgring); empty = ``env.game.track`` alone. Reward
+    labels are taken on ``env.game.track``, the track of stage 5.
+    """
+
+    tracks: list[str] = dataclasses.field(default_factory=list)
     demos_frames: int = 3000
     reward_frames: int = 2000
     safety_frames: int = 2000

@@ -117,6 +117,7 @@ def record(
     policy=None,
     config: RecordConfig | None = None,
     game: dict | None = None,
+    env: EnvConfig | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Record ``frames`` samples of a session of ``kind`` on ``track`` into ``out`` (MCAP).
@@ -135,6 +136,10 @@ def record(
             reads ``observation``, so the env then builds the network input.
         config: recording settings.
         game: extra :class:`~steer_torchrl.game.GameConfig` fields.
+        env: the run's whole env config (frame gap, input size, restart settings, extra
+            transforms, the game's latency and physics rate): the session sees what the agent
+            will. ``track``, the cruise speed and whether the network input is built still
+            come from the arguments above. Default: ``EnvConfig()`` with ``game``.
         progress: show a progress bar.
 
     Returns:
@@ -146,8 +151,13 @@ def record(
         raise ValueError(f"unknown recording kind {kind!r}; choose one of {list(KINDS)}")
     config = config or RecordConfig()
     kmh = config.demo_kmh if kind == "demos" else config.label_kmh
-    env_cfg = EnvConfig(
-        game=GameConfig(track=track, **(game or {})),
+    if env is None:
+        env = EnvConfig(game=GameConfig(track=track, **(game or {})))
+    elif game:
+        env = dataclasses.replace(env, game=dataclasses.replace(env.game, **game))
+    env_cfg = dataclasses.replace(
+        env,
+        game=dataclasses.replace(env.game, track=track),
         cruise_kmh=kmh,
         network_input=policy is not None or getattr(instructor, "needs_observation", False),
     )

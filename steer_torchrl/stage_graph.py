@@ -68,16 +68,26 @@ def _record_config(cfg: DictConfig):
     )  # fmt: skip
 
 
-def _game_kwargs(cfg: DictConfig) -> dict[str, Any]:
-    game = OmegaConf.to_container(cfg.env.game, resolve=True)
-    game.pop("track")
-    from steer_torchrl.game import KeyDynamics
+def recordings(artifact: Path | list[Path]) -> list[Path]:
+    """The MCAP files of a recording stage's artifact (its directory: one file per track), or of
+    a list of such artifacts (rounds), in a fixed order."""
+    if isinstance(artifact, list | tuple):
+        return [f for a in artifact for f in recordings(a)]
+    artifact = Path(artifact)
+    return sorted(artifact.glob("*.mcap")) if artifact.is_dir() else [artifact]
 
-    game["keys"] = KeyDynamics(**game["keys"])
-    return game
 
+def _record(kind: str, frames_key: str, name: str, multi_track: bool):
+    """A recording stage: ``record.<frames_key>`` samples of ``kind``, into ``name``.
 
-def _record(kind: str, frames_key: str, name: str):
+    With ``multi_track`` (demonstrations, safety data) the tracks are ``record.tracks`` (empty:
+    the env's track), the samples split evenly between them, one file per track
+    (``demos-imola.mcap``; ``demos.mcap`` for a single track). The rest of the env config
+    travels whole: only the track differs between the files. Reward labels are always taken on
+    the env's track, where R is used by stage 5 (paper: County for R and RL, all three tracks
+    for P and S).
+    """
+
     def run(cfg: DictConfig, out: Path, inputs: dict[str, Path], progress: bool) -> dict[str, Any]:
         from steer_torchrl.record import record
 
@@ -87,19 +97,42 @@ def _record(kind: str, frames_key: str, name: str):
             from steer_torchrl.stages.artifacts import load_network
 
             policy = make_policy_module(load_network(inputs["policy"], head="policy")[0])
-        info = record(
-            kind, out / name, track=cfg.env.game.track, frames=cfg.record[frames_key], seed=cfg.seed,
-            policy=policy, config=_record_config(cfg), game=_game_kwargs(cfg), progress=progress,
-        )  # fmt: skip
-        return {"samples": info["samples"], "episodes": info["episodes"], "labels": info["labels"]}
+        env = _env(cfg)
+        tracks = (list(cfg.record.tracks) if multi_track else []) or [env.game.track]
+        total = cfg.record[frames_key]
+        stem = name.removesuffix(".mcap")
+        files = [name] if len(tracks) == 1 else [f"{stem}-{t}.mcap" for t in tracks]
+        for stale in out.glob("*.mcap"):  # another track list's files must not be read along
+            if stale.name not in files:
+                stale.unlink()
+        sums = {"samples": 0, "episodes": 0, "pos": 0, "neg": 0}
+        per_track = {}
+        for i, (track, file) in enumerate(zip(tracks, files)):
+            frames = total // len(tracks) + (i < total % len(tracks))
+            info = record(
+                kind, out / file, track=track, frames=frames, seed=cfg.seed, policy=policy,
+                config=_record_config(cfg), env=env, progress=progress,
+            )  # fmt: skip
+            per_track[track] = {k: info[k] for k in ("samples", "episodes", "labels")}
+            counts = {"samples": info["samples"], "episodes": info["episodes"]} | {
+                k: info["labels"][k] for k in ("pos", "neg")
+            }
+            sums = {k: sums[k] + counts[k] for k in sums}
+        if len(tracks) == 1:
+            return per_track[tracks[0]]
+        return {"samples": sums["samples"], "episodes": sums["episodes"],
+                "labels": {"pos": sums["pos"], "neg": sums["neg"]}, "tracks": per_track}  # fmt: skip
 
     return run
 
 
-def _frames(cfg: DictConfig, path: Path, progress: bool):
+def _frames(cfg: DictConfig, artifact: Path | list[Path], progress: bool):
     from steer_torchrl.data.frames import FrameDataset
 
-    return FrameDataset.from_recordings(path, _env(cfg), progress=progress, scratch_dir=path.parent)
+    files = recordings(artifact)
+    return FrameDataset.from_recordings(
+        files, _env(cfg), progress=progress, scratch_dir=files[0].parent
+    )
 
 
 def _cnn(cfg: DictConfig, head: str):
@@ -276,7 +309,7 @@ def _rl(cfg, out, inputs, progress):
 
 
 STAGES: dict[str, StageDef] = {
-    "record_demos": StageDef(_record("demos", "demos_frames", "demos.mcap"), (), ("demos",), ("env", "record", "seed"),
+    "record_demos": StageDef(_record("demos", "demos_frames", "demos.mcap", True), (), ("demos",), ("env", "record", "seed"),
                              "the demonstrator drives; its keys are recorded"),
     "unsupervised": StageDef(_unsupervised, ("demos",), ("encoder",), ("env", "model", "stage.unsupervised", "seed"),
                              "stage 1: a convolutional autoencoder on the recorded frames (F0)"),
@@ -287,14 +320,14 @@ STAGES: dict[str, StageDef] = {
                        "DAgger: P drives, the instructor's keys correct it, P retrains (replaces P downstream)"),
     "evaluate_policy": StageDef(_evaluate, ("policy",), (), ("env", "stage.eval_seconds", "stage.eval_runs", "seed"),
                                 "P drives the track; accidents counted from truth"),
-    "record_reward": StageDef(_record("reward-labels", "reward_frames", "reward-labels.mcap"), ("policy",), ("reward_labels",),
+    "record_reward": StageDef(_record("reward-labels", "reward_frames", "reward-labels.mcap", False), ("policy",), ("reward_labels",),
                               ("env", "record", "seed"), "the instructor labels states P visits: +1 designated lane, -1 elsewhere"),
     "reward_induction": StageDef(_reward(None, "reward.pt"), ("reward_labels", "policy"), ("reward",),
                                  ("env", "model", "stage.reward", "seed"), "stage 3: R(s) from the labels (MSE)"),
     "reward_ablation": StageDef(_reward("reward_ablation_fraction", "reward_ablation.pt"), ("reward_labels", "policy"), ("reward_ablation",),
                                 ("env", "model", "stage.reward", "stage.reward_ablation_fraction", "seed"),
                                 "stage 3 on a fraction of the labels (paper: 20%)"),
-    "record_safety": StageDef(_record("safety", "safety_frames", "safety.mcap"), (), ("safety_labels",), ("env", "record", "seed"),
+    "record_safety": StageDef(_record("safety", "safety_frames", "safety.mcap", True), (), ("safety_labels",), ("env", "record", "seed"),
                               "the safety driver alternates edge conditions and safe driving, labelling them"),
     "safety": StageDef(_safety, ("safety_labels", "policy"), ("safety",),
                        ("env", "model", "stage.safety", "stage.unsafe_recall", "stage.required_accuracy", "seed"),
@@ -304,14 +337,14 @@ STAGES: dict[str, StageDef] = {
 }  # fmt: skip
 
 ARTIFACTS = {
-    "demos": "record_demos/demos.mcap",
+    "demos": "record_demos",  # a recording stage's artifact: its directory of MCAP files
     "encoder": "unsupervised/encoder.pt",
     "policy": "imitation/policy.pt",
     "corrected_policy": "dagger/policy.pt",
-    "reward_labels": "record_reward/reward-labels.mcap",
+    "reward_labels": "record_reward",
     "reward": "reward_induction/reward.pt",
     "reward_ablation": "reward_ablation/reward_ablation.pt",
-    "safety_labels": "record_safety/safety.mcap",
+    "safety_labels": "record_safety",
     "safety": "safety/safety.pt",
     "q": "rl",
 }
@@ -458,7 +491,7 @@ def _record_agent(k: int):
             "reward-labels", out / "reward-labels.mcap", track=cfg.env.game.track,
             frames=cfg.record.reward_frames, seed=seed, policy=driver,
             instructor=_agent_labeller(driver, who, cfg.record.explore, seed),
-            config=_record_config(cfg), game=_game_kwargs(cfg), progress=progress,
+            config=_record_config(cfg), env=_env(cfg), progress=progress,
         )  # fmt: skip
         return {
             "samples": info["samples"], "episodes": info["episodes"], "labels": info["labels"],
@@ -474,7 +507,7 @@ def _reward_union(k: int):
         from steer_torchrl.data.frames import FrameDataset
         from steer_torchrl.stages import RewardConfig, reward_induction
 
-        paths = list(inputs["reward_labels"])  # rounds 1..k
+        paths = recordings(list(inputs["reward_labels"]))  # rounds 1..k
         data = FrameDataset.from_recordings(paths, _env(cfg), progress=progress, scratch_dir=out)
         rcfg = RewardConfig(train=_train(cfg.stage.reward, cfg.seed), cnn=_cnn(cfg, "reward"))
         res = reward_induction(rcfg, data, out, inputs["policy"], progress)

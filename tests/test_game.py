@@ -76,14 +76,23 @@ def test_keys_ramp_steering_and_release_recentres():
 
 def test_latency_keeps_the_previous_key_pressed():
     fast = SteerGameEnv(GameConfig(random_start=False, start_lane=1))
-    slow = SteerGameEnv(GameConfig(random_start=False, start_lane=1, latency_ms=70))
+    slow = SteerGameEnv(GameConfig(random_start=False, start_lane=1, latency_ms=70, sim_hz=100))
     fast.reset(seed=0)
     slow.reset(seed=0)
     a = fast.step((STEER_RIGHT, PEDAL_NONE))[0]["truth"]["steering"]
     b = slow.step((STEER_RIGHT, PEDAL_NONE))[0]["truth"]["steering"]
     # 70 ms of the 100 ms step still hold the previous key (none): less steering.
-    assert slow.latency_substeps == 4  # 70 ms at 50 Hz physics, rounded to a physics step
+    assert slow.latency_substeps == 7  # exactly 70 ms: seven 10 ms physics steps
     assert 0 < b < a
+
+
+def test_a_latency_that_is_not_whole_physics_steps_is_refused():
+    # 70 ms at 50 Hz physics would round to 80 ms: say so instead of running another latency.
+    with pytest.raises(ValueError, match="latency_ms=70.*sim_hz=100"):
+        GameConfig(latency_ms=70)
+    with pytest.raises(ValueError, match="sim_hz=55"):
+        GameConfig(sim_hz=55)
+    assert GameConfig(latency_ms=60).latency_ms == 60  # three 20 ms steps
 
 
 def test_throttle_brake_and_off_road_ground_stops_the_car():

@@ -172,7 +172,6 @@ def test_missing_artifact_is_a_clear_error(recordings, tmp_path):
 
 
 def test_corrections_join_the_demonstrations_without_moving_their_split(recordings, tmp_path):
-    from steer_torchrl.stages.imitation import split_by_recording
     from steer_torchrl.stages.training import split
 
     demos, extra = recordings["demos"], recordings["safety"]
@@ -184,7 +183,7 @@ def test_corrections_join_the_demonstrations_without_moving_their_split(recordin
     assert torch.equal(both.batch(head)["observation"], demos.batch(head)["observation"])
     assert torch.equal(both.prev[n:] - n, extra.prev)
     cfg = TrainConfig(**TINY)
-    train, val = split_by_recording(both, cfg)
+    train, val = split(both, cfg)
     d_train, d_val = split(demos, cfg)
     assert torch.equal(train[train < n], d_train) and torch.equal(val[val < n], d_val)
     assert (val >= n).any() and (train >= n).any()  # the new recording is split too

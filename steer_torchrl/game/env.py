@@ -67,9 +67,11 @@ class GameConfig:
         track: ``county``, ``imola`` or ``nurburgring``.
         height, width: native screen size (the network input 144x192 is a downscale of it).
         decision_hz: decisions per second (paper: a screen every 0.1 s).
-        sim_hz: physics steps per second (latency resolution is ``1 / sim_hz``).
+        sim_hz: physics steps per second (latency resolution is ``1 / sim_hz``; it must be a
+            multiple of ``decision_hz``).
         latency_ms: the previous key stays pressed for the first ``latency_ms`` of each step
-            (paper: 70 ms; 0 disables it).
+            (paper: 70 ms; 0 disables it). It must be a whole number of physics steps, so that
+            the latency is exactly what is asked: 70 ms needs ``sim_hz`` 100 (10 ms steps).
         duration: episode truncation in seconds of game time (0: never).
         traffic: number of other vehicles (paper: none).
         start_speed_kmh: speed at reset.
@@ -94,6 +96,21 @@ class GameConfig:
     start_heading_deg: float = 0.0
     view_width_m: float = 96.0
     keys: KeyDynamics = field(default_factory=KeyDynamics)
+
+    def __post_init__(self) -> None:
+        substeps = self.sim_hz / self.decision_hz
+        if abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
+            raise ValueError(
+                f"env.game.sim_hz={self.sim_hz} is not a multiple of decision_hz="
+                f"{self.decision_hz}; pick a physics rate the decisions divide"
+            )
+        steps = self.latency_ms * self.sim_hz / 1000
+        if abs(steps - round(steps)) > 1e-6 or not 0 <= self.latency_ms <= 1000 / self.decision_hz:
+            raise ValueError(
+                f"env.game.latency_ms={self.latency_ms} is not a whole number of physics steps "
+                f"of {1000 / self.sim_hz:g} ms within one decision; set env.game.sim_hz so that "
+                f"it is (70 ms: sim_hz=100)"
+            )
 
 
 class SteerGameEnv(gym.Env):

@@ -8,7 +8,7 @@ Bagnell 2011). Each round:
    probability ``beta`` a decision is the instructor's) and the scripted instructor's key for
    each visited state is recorded as the demonstration;
 2. the imitation stage retrains P on the demonstrations plus all corrections so far, each
-   recording split 80/20 on its own (:func:`~steer_torchrl.stages.imitation.split_by_recording`),
+   recording split 80/20 on its own (:func:`~steer_torchrl.stages.training.split`),
    starting from the previous P (``warm_start``) or from scratch;
 3. optionally, P drives ``eval_runs`` evaluation runs (:func:`drive_policy`).
 
@@ -39,8 +39,8 @@ from steer_torchrl.models import CNNConfig, make_policy_module
 from steer_torchrl.record import RecordConfig, record
 from steer_torchrl.stages.artifacts import load_network
 from steer_torchrl.stages.evaluate import drive_policy
-from steer_torchrl.stages.imitation import ImitationConfig, imitation, split_by_recording
-from steer_torchrl.stages.training import TrainConfig
+from steer_torchrl.stages.imitation import ImitationConfig, imitation
+from steer_torchrl.stages.training import TrainConfig, split
 
 __all__ = ["DAggerConfig", "dagger", "policy_accuracy"]
 
@@ -91,12 +91,6 @@ def policy_accuracy(policy: str | Path, data: FrameDataset, idx: torch.Tensor) -
             keys = p(batch["observation"]).argmax(-1)
             hits += int((keys == batch["action"].float().argmax(-1)).sum())
     return hits / len(idx)
-
-
-def _game_kwargs(env: EnvConfig) -> dict[str, Any]:
-    game = {f.name: getattr(env.game, f.name) for f in dataclasses.fields(env.game)}
-    game.pop("track")
-    return game
 
 
 def _runs_summary(runs: list[dict], hz: float) -> dict[str, Any]:
@@ -158,7 +152,7 @@ def dagger(
             info = record(
                 "corrections", rdir / "corrections.mcap", track=env.game.track,
                 frames=cfg.frames, seed=cfg.seed + 500 + r, policy=make_policy_module(p),
-                config=rcfg, game=_game_kwargs(env), progress=progress,
+                config=rcfg, env=env, progress=progress,
             )  # fmt: skip
             rec = {
                 "corrections": info["samples"],
@@ -180,7 +174,7 @@ def dagger(
             init=current if cfg.warm_start else None,
         )
         current = Path(res["artifact"])
-        _, val_idx = split_by_recording(data, cfg.imitation.train)
+        _, val_idx = split(data, cfg.imitation.train)
         n = len(demos)
         row |= {
             "samples": len(data),

@@ -21,7 +21,7 @@ from steer_torchrl.models import CNNConfig, PaperCNN, init_from
 from steer_torchrl.stages.artifacts import load_network, save_network
 from steer_torchrl.stages.training import TrainConfig, fit, seed_everything, split
 
-__all__ = ["ImitationConfig", "imitation", "policy_loss", "split_by_recording", "subsample_blocks"]
+__all__ = ["ImitationConfig", "imitation", "policy_loss", "subsample_blocks"]
 
 
 @dataclasses.dataclass
@@ -48,30 +48,6 @@ def policy_loss(model: torch.nn.Module, batch: TensorDict) -> tuple[torch.Tensor
     loss = F.cross_entropy(logits, target)
     acc = (logits.argmax(-1) == target).float().mean()
     return loss, {"accuracy": float(acc)}
-
-
-def split_by_recording(data: FrameDataset, cfg: TrainConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """The stage's split (:func:`~steer_torchrl.stages.training.split`), made per recording.
-
-    With several recordings (demonstrations plus DAgger's corrections, say), each is split on
-    its own with the same seed, so adding a recording never moves another one's samples
-    between train and validation: a P trained on the demonstrations alone has never seen the
-    demonstrations' validation blocks of the aggregate.
-    """
-    rec = data.meta.get("recording", None)
-    if rec is None or int(rec.min()) == int(rec.max()):
-        return split(data, cfg)
-    from steer_torchrl.data.splits import block_split
-
-    train, val = [], []
-    for r in torch.unique(rec).tolist():
-        idx = torch.nonzero(rec == r).flatten()
-        tr, va = block_split(
-            data.meta["episode"][idx], cfg.val_fraction, cfg.block_len, gap=5, seed=cfg.seed
-        )
-        train.append(idx[tr])
-        val.append(idx[va])
-    return torch.cat(train).sort().values, torch.cat(val).sort().values
 
 
 def subsample_blocks(idx: torch.Tensor, fraction: float, block_len: int, seed: int) -> torch.Tensor:
@@ -117,7 +93,7 @@ def imitation(
     if init is not None:
         start, _ = load_network(init, head="policy", what="policy")
         model.load_state_dict(start.state_dict())
-    train_idx, val_idx = split_by_recording(data, cfg.train)
+    train_idx, val_idx = split(data, cfg.train)
     train_idx = subsample_blocks(train_idx, cfg.data_fraction, cfg.train.block_len, cfg.train.seed)
     result = fit(
         "imitation", model, data, train_idx, val_idx, policy_loss, cfg.train, out_dir, progress

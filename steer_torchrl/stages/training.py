@@ -62,10 +62,27 @@ class TrainConfig:
 
 
 def split(data: FrameDataset, cfg: TrainConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """The stage's train / validation indices: whole blocks, 5-sample gaps (FramePair's reach)."""
+    """The stage's train / validation indices: whole blocks, 5-sample gaps (FramePair's reach),
+    made per recording.
+
+    Each recording (one per track of a multi-track stage, DAgger's corrections, a round's
+    labels) is split on its own with the same seed: every track gets its share of validation
+    blocks, and adding a recording never moves another one's samples between train and
+    validation (a P trained on the demonstrations alone has never seen the demonstrations'
+    validation blocks of the aggregate).
+    """
     from steer_torchrl.data.splits import block_split
 
-    return block_split(data.meta["episode"], cfg.val_fraction, cfg.block_len, gap=5, seed=cfg.seed)
+    episode, rec = data.meta["episode"], data.meta.get("recording", None)
+    if rec is None or int(rec.min()) == int(rec.max()):
+        return block_split(episode, cfg.val_fraction, cfg.block_len, gap=5, seed=cfg.seed)
+    train, val = [], []
+    for r in torch.unique(rec).tolist():
+        idx = torch.nonzero(rec == r).flatten()
+        tr, va = block_split(episode[idx], cfg.val_fraction, cfg.block_len, gap=5, seed=cfg.seed)
+        train.append(idx[tr])
+        val.append(idx[va])
+    return torch.cat(train).sort().values, torch.cat(val).sort().values
 
 
 def seed_everything(seed: int) -> None:
