@@ -90,29 +90,44 @@ def _overlay(frame: np.ndarray, r: float, s: float | None) -> np.ndarray:
 
 
 def _drive_agent(run_dir: Path, arm: str, steps: int, out_dir: Path) -> dict[str, Any]:
-    """Drive the trained Q of ``arm`` (greedy, with its safety module); frames with R and S."""
-    from steer_torchrl.data.video import Mp4Writer
-    from steer_torchrl.envs import EnvConfig, make_env
-    from steer_torchrl.models import make_qvalue_module
-    from steer_torchrl.stages.artifacts import load_network
-    from steer_torchrl.threads import torch_threads
-    from steer_torchrl.transforms import LearnedReward, SafetyArbiter
+    """Drive the trained agent of ``arm`` as stage 5 built it; frames with R and S.
 
+    The run's own networks (P: DAgger's where the run replaced imitation's with it, as every
+    stage after it did) and its own env config (track, latency, physics rate, transforms),
+    read from ``config.yaml``. The agent is stage 5's (greedy Q, P taking over where S is
+    below its threshold in a safety arm: :func:`~steer_torchrl.stage_graph.AgentDriver`).
+    """
+    from omegaconf import OmegaConf
+
+    from steer_torchrl.data.video import Mp4Writer
+    from steer_torchrl.stage_graph import ARTIFACTS, AgentDriver, rl_config
+    from steer_torchrl.stages.artifacts import load_network
+    from steer_torchrl.stages.rl import make_rl_env
+    from steer_torchrl.threads import torch_threads
+
+    cfg = OmegaConf.load(run_dir / "config.yaml")
+    policy = run_dir / ARTIFACTS["corrected_policy"]
+    if not policy.exists():
+        policy = run_dir / ARTIFACTS["policy"]
     q, _ = load_network(run_dir / "rl" / arm / "q.pt", head="q")
-    r, _ = load_network(run_dir / "reward_induction" / "reward.pt", head="reward")
-    s, art = load_network(run_dir / "safety" / "safety.pt", head="safety")
-    p, _ = load_network(run_dir / "imitation" / "policy.pt", head="policy")
-    env = make_env(EnvConfig(network_input=True))
-    env.append_transform(LearnedReward(r))
-    if arm.endswith("safety"):
-        env.append_transform(SafetyArbiter(s, p, art["extra"]["threshold"]))
-    actor = make_qvalue_module(q)
+    r, _ = load_network(run_dir / ARTIFACTS["reward"], head="reward")
+    s, art = load_network(run_dir / ARTIFACTS["safety"], head="safety")
+    p, _ = load_network(policy, head="policy")
+    rl_cfg = rl_config(cfg, arm)
+    threshold = rl_cfg.safety_threshold
+    threshold = art["extra"]["threshold"] if threshold is None else threshold
+    agent = (
+        AgentDriver(q, s, p, threshold, rl_cfg.safety_hold)
+        if rl_cfg.uses_safety
+        else AgentDriver(q)
+    )
+    env = make_rl_env(rl_cfg, reward_net=r, keep_pixels=True)
     env.set_seed(4242)
     td = env.reset()
     samples = []
     with torch.no_grad(), torch_threads(1), Mp4Writer(out_dir / f"agent_{arm}.mp4") as video:
         for t in range(steps):
-            td = actor(td)
+            td = agent(td)
             score = float(s(td["observation"].unsqueeze(0)).squeeze())
             td, nxt = env.step_and_maybe_reset(td)
             frame = _overlay(td["pixels"].numpy(), float(td["next", "reward"]), score)
@@ -124,7 +139,11 @@ def _drive_agent(run_dir: Path, arm: str, steps: int, out_dir: Path) -> dict[str
         [np.concatenate(samples[i : i + 3], axis=1) for i in range(0, len(samples) - 2, 3)]
     )
     cv2.imwrite(str(out_dir / "sample_frames.png"), grid[..., ::-1])
-    return {"video": f"agent_{arm}.mp4", "frames": "sample_frames.png", "steps": steps}
+    return {
+        "video": f"agent_{arm}.mp4", "frames": "sample_frames.png", "steps": steps,
+        "policy": str(policy), "track": rl_cfg.env.game.track,
+        "latency_ms": rl_cfg.env.game.latency_ms, "takeovers": agent.takeovers,
+    }  # fmt: skip
 
 
 def write_report(run_dir: str | Path, video_steps: int = 300) -> Path:
@@ -197,13 +216,21 @@ def write_report(run_dir: str | Path, video_steps: int = 300) -> Path:
                 k.removesuffix("_reward_ablation"): arms[k.removesuffix("_reward_ablation")]
                 for k in ablations
             }
-            _plot(
-                {**base, **ablations},
-                "avg_reward",
-                out / "reward_ablation.png",
-                "Reward quality: full vs 20% labels",
-            )
-            lines += ["", "![reward ablation](reward_ablation.png)"]
+            both = {**base, **ablations}
+            if all("avg_judge_reward" in rows[0] for rows in both.values()):
+                # The paper's Fig. 8 scores both arms by R_lane (the full-label R), not the
+                # ablation arm by the R it was trained on; the truth's lane fraction beside it.
+                _plot(both, "avg_judge_reward", out / "reward_ablation.png",
+                      "Reward quality: full vs 20% labels, scored by R (full labels)")  # fmt: skip
+                _plot(both, "lane_fraction", out / "reward_ablation_lane.png",
+                      "Reward quality: full vs 20% labels, lane fraction (truth)")  # fmt: skip
+                lines += ["", "Reward-quality ablation (Fig. 8): both arms scored by the "
+                          "full-label R, and by the truth's lane fraction.", "",
+                          "![reward ablation](reward_ablation.png) "
+                          "![reward ablation, lane fraction](reward_ablation_lane.png)"]  # fmt: skip
+            else:
+                lines += ["", "Reward-quality ablation: this run's metrics predate "
+                          "`avg_judge_reward`; rerun stage `rl` to score both arms by one R."]  # fmt: skip
         else:
             lines += [
                 "",
@@ -211,7 +238,11 @@ def write_report(run_dir: str | Path, video_steps: int = 300) -> Path:
             ]
         arm = "il_safety" if "il_safety" in arms else next(iter(arms))
         drive = _drive_agent(run_dir, arm, video_steps, out)
+        policy_rel = Path(drive["policy"]).relative_to(run_dir)
         lines += ["", f"## The trained agent ({ARM_NAMES.get(arm, arm)})", "",
+                  f"Stage 5's agent on the run's env: track {drive['track']}, latency "
+                  f"{drive['latency_ms']:g} ms, P from `{policy_rel}`; P took over "
+                  f"{drive['takeovers']} of {drive['steps']} decisions.", "",
                   "R's and S's values are in the lower-right corner of each frame, as in the paper's figures.", "",
                   f"![sample frames]({drive['frames']})", "", f"Video: [{drive['video']}]({drive['video']})"]  # fmt: skip
     else:

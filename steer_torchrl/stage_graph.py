@@ -250,55 +250,76 @@ def _die_with_parent() -> None:
             os._exit(1)
 
 
+#: Settings of ``rl`` that the recipe's stage reads itself; the rest are RLConfig's fields.
+RL_STAGE_ONLY = ("arms", "ablation_arm", "p_reward_seconds", "parallel_arms")
+
+
+def rl_config(cfg: DictConfig, arm: str, seed: int | None = None, **overrides: Any):
+    """Stage 5's :class:`~steer_torchrl.stages.rl.RLConfig` of ``arm`` in a resolved recipe
+    (``rl``, ``env`` and ``collector``; ``seed`` defaults to the run's), with ``overrides``."""
+    from steer_torchrl.collectors import CollectorConfig
+    from steer_torchrl.stages.rl import RLConfig
+
+    settings = OmegaConf.to_container(cfg.rl, resolve=True)
+    for extra in RL_STAGE_ONLY:
+        settings.pop(extra, None)
+    return RLConfig(
+        **(settings | overrides), arm=arm, env=_env(cfg),
+        collector=CollectorConfig.from_mapping(cfg.collector),
+        seed=cfg.seed if seed is None else seed,
+    )  # fmt: skip
+
+
+def run_arms(jobs: list[tuple], parallel: int = 1, progress: bool = True) -> list[dict[str, Any]]:
+    """Run :func:`~steer_torchrl.stages.rl.rl` on each ``(cfg, out_dir, policy, reward,
+    safety[, judge])``, ``parallel`` at a time, one process each (spawned: no forked torch state), each
+    progress bar on its own line. Every job resumes from its own checkpoint."""
+    from steer_torchrl.stages.rl import rl
+
+    def kwargs(job: tuple) -> dict[str, Any]:  # a sixth element: the judge reward network
+        return {"judge": job[5]} if len(job) > 5 else {}
+
+    if parallel <= 1 or len(jobs) <= 1:
+        return [rl(*job[:5], progress, **kwargs(job)) for job in jobs]
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(
+        min(parallel, len(jobs)), mp_context=mp.get_context("spawn"), initializer=_die_with_parent
+    ) as ex:
+        futures = [
+            ex.submit(rl, *job[:5], progress, i % parallel, **kwargs(job))
+            for i, job in enumerate(jobs)
+        ]
+        return [f.result() for f in futures]
+
+
 def _rl(cfg, out, inputs, progress):
     """Stage 5 once per arm (``rl.arms``), each in ``rl/<arm>/``; plus P's own average reward."""
     from steer_torchrl.models import make_policy_module, make_reward_module
     from steer_torchrl.stages.artifacts import load_network
     from steer_torchrl.stages.evaluate import drive_policy
-    from steer_torchrl.stages.rl import RLConfig, rl
 
-    settings = OmegaConf.to_container(cfg.rl, resolve=True)
-    arms = settings.pop("arms", ["random", "il", "il_safety", "random_safety"])
-    ablation = settings.pop("ablation_arm", None)
-    p_reward_seconds = settings.pop("p_reward_seconds", 60.0)
-    parallel = settings.pop("parallel_arms", 1)
-    env = _env(cfg)
-    from steer_torchrl.collectors import CollectorConfig
-
-    collector = CollectorConfig.from_mapping(cfg.collector)
-    results = {}
+    arms, ablation = list(cfg.rl.arms), cfg.rl.ablation_arm
     plan = [(arm, arm, inputs["reward"]) for arm in arms]
     if ablation and "reward_ablation" in inputs:
         plan.append((f"{ablation}_reward_ablation", ablation, inputs["reward_ablation"]))
+    # Every arm is judged by the full-label R (the paper's R_lane), the ablation arm included.
     jobs = [
-        (RLConfig(**settings, arm=arm, env=env, collector=collector, seed=cfg.seed), out / name,
-         inputs["policy"], reward, inputs["safety"])
+        (rl_config(cfg, arm), out / name, inputs["policy"], reward, inputs["safety"])
+        + ((inputs["reward"],) if reward != inputs["reward"] else ())
         for name, arm, reward in plan
-    ]  # fmt: skip
-    if parallel > 1 and len(jobs) > 1:
-        # Arms side by side, one process each (spawned: no forked torch state), each with
-        # its progress bar on its own line; every arm still resumes from its checkpoint.
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
-        with ProcessPoolExecutor(
-            min(parallel, len(jobs)),
-            mp_context=mp.get_context("spawn"),
-            initializer=_die_with_parent,
-        ) as ex:
-            futures = [ex.submit(rl, *job, progress, i) for i, job in enumerate(jobs)]
-            done = [f.result() for f in futures]
-    else:
-        done = [rl(*job, progress) for job in jobs]
-    for (name, _, _), res in zip(plan, done):
-        results[name] = {k: v for k, v in res.items() if k != "rows"}
+    ]
+    done = run_arms(jobs, cfg.rl.parallel_arms, progress)
+    results = {name: {k: v for k, v in res.items() if k != "rows"}
+               for (name, _, _), res in zip(plan, done)}  # fmt: skip
     # The paper's yardstick: P's own average reward under R ("-0.45" in the paper).
     p, _ = load_network(inputs["policy"], head="policy")
     r, _ = load_network(inputs["reward"], head="reward")
     runs = drive_policy(
         make_policy_module(p),
-        env,
-        p_reward_seconds,
+        _env(cfg),
+        cfg.rl.p_reward_seconds,
         [cfg.seed + 77],
         make_reward_module(r),
         progress,

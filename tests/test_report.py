@@ -4,7 +4,7 @@ import cv2
 
 from steer_torchrl.cli import main
 from steer_torchrl.recipes import run_recipe
-from steer_torchrl.report import periods
+from steer_torchrl.report import _rows, periods
 
 TINY = [
     "record.demos_frames=160",
@@ -42,9 +42,22 @@ def test_periods_scale_the_papers_table():
 
 
 def test_report_from_a_tiny_quickstart(tmp_path, capsys):
-    over = [*TINY, f"run_dir={tmp_path}", "report_video_steps=12"]
+    stages = ("stages=[record_demos,imitation,dagger,record_reward,reward_induction,"
+              "reward_ablation,record_safety,safety,rl]")  # fmt: skip
+    over = [*TINY, f"run_dir={tmp_path}", "report_video_steps=12", stages,
+            "rl.ablation_arm=il_safety", "env.game.track=imola", "env.game.latency_ms=70",
+            "env.game.sim_hz=100", "stage.reward_ablation_fraction=0.5"]  # fmt: skip
     run_recipe("quickstart", over, progress=False, log=lambda *_: None)
     report = (tmp_path / "report" / "report.md").read_text()  # the run wrote it
+    # The video's agent is the run's own: DAgger's P, the run's track and latency.
+    assert "track imola, latency 70 ms, P from `dagger/policy.pt`" in report
+    # Fig. 8: the ablation arm trains on its own R but is scored, as the full arm, by R_lane.
+    full, ablation = (_rows(tmp_path / "rl" / a / "metrics.csv")
+                      for a in ("il_safety", "il_safety_reward_ablation"))  # fmt: skip
+    assert all(r["avg_judge_reward"] == r["avg_reward"] for r in full)
+    assert any(r["avg_judge_reward"] != r["avg_reward"] for r in ablation)
+    assert "both arms scored by the full-label R" in report
+    assert (tmp_path / "report" / "reward_ablation_lane.png").stat().st_size > 1000
     assert "## Table 1: accidents per epoch" in report
     assert "| Random |" in report and "| IL + Safety |" in report
     assert "P's own average reward" in report

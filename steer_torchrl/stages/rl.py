@@ -424,6 +424,7 @@ def batch_sums(b, evaluating: bool, p_net: nn.Module | None = None) -> dict[str,
         "frames": b.numel(),
         "evaluating": b.numel() * evaluating,
         "reward": float(r.sum()),  # R(s_t) of the states visited
+        "judge_reward": float(b.get(("next", "judge_reward"), b["next", "reward"]).sum()),
         "action_value": float(b["action_value"].max(-1).values.sum()),
         "off_road": int(truth["off_road_event"].sum()),
         "crashes": int(truth["crash_event"].sum()),
@@ -455,6 +456,7 @@ def epoch_row(sums: dict[str, float], epoch: int, frames: int, updates: int) -> 
         "epoch": epoch,
         "frames": frames,
         "avg_reward": per("reward"),
+        "avg_judge_reward": per("judge_reward"),
         "avg_action_value": per("action_value"),
         "accidents": int(sums.get("off_road", 0) + sums.get("crashes", 0)),
         "off_road_events": int(sums.get("off_road", 0)),
@@ -509,8 +511,10 @@ def make_rl_env(
     safety_net: nn.Module | None = None,
     safe_policy: nn.Module | None = None,
     threshold: float = 0.0,
+    keep_pixels: bool = False,
 ) -> TransformedEnv:
-    """``make_env`` + the network input (+ LearnedReward, + SafetyArbiter), screen dropped.
+    """``make_env`` + the network input (+ LearnedReward, + SafetyArbiter), screen dropped
+    (``keep_pixels``: kept, e.g. for a video).
 
     The RL stage itself calls it with no networks: its driver takes the safety decision
     (:class:`Driver`) and R(s) is computed batched on the learner side, where it costs a
@@ -526,6 +530,8 @@ def make_rl_env(
     if safety_net is not None:  # after CruiseControl: its inverse must run first
         env.append_transform(SafetyArbiter(safety_net, safe_policy, threshold, cfg.safety_hold))
     env.append_transform(InitTracker())  # TorchRL's is_init, which the collector expects
+    if keep_pixels:
+        return env
     # The raw screen has been read by now; keeping it would triple the collector's batches.
     return env.append_transform(ExcludeTransform("pixels"))
 
@@ -544,6 +550,7 @@ def rl(
     safety: str | Path | PaperCNN | None = None,
     progress: bool = True,
     progress_position: int | None = None,
+    judge: str | Path | PaperCNN | None = None,
 ) -> dict[str, Any]:
     """Train Q by double DQN on R(s); writes ``q.pt``, ``metrics.csv``, ``rl_curves.png``.
 
@@ -555,6 +562,10 @@ def rl(
         safety: S (``safety.pt``, whose ``extra["threshold"]`` is used, or a network).
         progress: show a progress bar with the epoch's live figures.
         progress_position: the bar's line (tqdm's ``position``), for arms run side by side.
+        judge: another reward network that scores the visited states for the metrics only
+            (``avg_judge_reward``), never for learning: the paper's reward-quality ablation
+            trains on R from 20% of the labels and is judged, as the full arm, by R_lane.
+            Default: R itself (``avg_judge_reward`` = ``avg_reward``).
 
     Returns:
         The last epoch's metrics, ``rows`` (one per epoch), ``artifact`` and ``resumed_from``.
@@ -566,11 +577,13 @@ def rl(
         >>> out["avg_reward"], out["takeover_fraction"]  # doctest: +SKIP
     """
     with torch_threads(cfg.threads):  # restored after: the caller's other work keeps its own
-        return _train_q(cfg, Path(out_dir), policy, reward, safety, progress, progress_position)
+        return _train_q(
+            cfg, Path(out_dir), policy, reward, safety, progress, progress_position, judge
+        )
 
 
 def _train_q(
-    cfg: RLConfig, out_dir: Path, policy, reward, safety, progress: bool, position=None
+    cfg: RLConfig, out_dir: Path, policy, reward, safety, progress: bool, position=None, judge=None
 ) -> dict[str, Any]:
     out_dir.mkdir(parents=True, exist_ok=True)
     for stale in out_dir.glob(".checkpoint.pt.tmp*"):  # a checkpoint write a kill cut short
@@ -579,6 +592,7 @@ def _train_q(
     r = _network(reward, "reward", "reward network")
     p = _network(policy, "policy", "policy network")
     s = _network(safety, "safety", "safety network")
+    judge_net = _network(judge, "reward", "judge reward network")
     if (
         r is None
         or ((cfg.il_init or cfg.uses_safety) and p is None)
@@ -600,7 +614,7 @@ def _train_q(
     # (multiprocess, async) share the weights' memory, any layout.
     nhwc = cfg.channels_last
     ray = cfg.collector.backend == "ray"
-    for net, sent in ((r, False), (p, True), (s, True)):
+    for net, sent in ((r, False), (p, True), (s, True), (judge_net, False)):
         if isinstance(net, PaperCNN) and nhwc and not (sent and ray):
             net.to_channels_last()
         if isinstance(net, PaperCNN):
@@ -628,6 +642,7 @@ def _train_q(
     # R(s_t) of each collected batch at once, on the learner side (LearnedReward.forward):
     # batched it costs ~1/4 of a forward pass per decision, and it is off the decision path.
     learned_reward = LearnedReward(r)
+    judge_reward = LearnedReward(judge_net, out_key="judge_reward") if judge_net else None
 
     frames, updates, credit, rows, epoch = 0, 0, 0.0, [], {}
     ckpt_path = out_dir / "checkpoint.pt"
@@ -692,6 +707,8 @@ def _train_q(
             for worker, part in worker_batches(batch):  # each worker's frames in time order
                 learned_reward(part)  # ("next", "reward") = R(s_t), the only reward there is
                 memory.extend(part, worker)
+            if judge_reward is not None:  # for the metrics only: nothing learns from it
+                judge_reward(batch)
             for key, value in batch_sums(batch, evaluating, p).items():
                 epoch[key] = epoch.get(key, 0) + value
             frames += batch.numel()

@@ -1,0 +1,59 @@
+"""tools/table1.py: the paper's periods scaled to a run, weighted epochs, t intervals over seeds."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import pytest
+
+from tools.table1 import mean_ci, period_mean, periods, table
+
+FIELDS = ["epoch", "frames", "accidents", "lane_fraction", "avg_reward",
+          "reward_lane_balanced", "takeover_fraction", "policy_evaluation_fraction"]  # fmt: skip
+
+
+def _write(root, arm, seed, accidents, pe_epochs=0):
+    path = root / arm / f"seed{seed}" / "metrics.csv"
+    path.parent.mkdir(parents=True)
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, FIELDS)
+        w.writeheader()
+        for e, a in enumerate(accidents):
+            w.writerow({"epoch": e, "frames": 750 * (e + 1), "accidents": a,
+                        "lane_fraction": 0.5, "avg_reward": -0.1 * a,
+                        "reward_lane_balanced": 0.8, "takeover_fraction": 0.0,
+                        "policy_evaluation_fraction": 1.0 if e < pe_epochs else 0.0})  # fmt: skip
+
+
+def test_the_papers_periods_scale_to_twenty_epochs():
+    assert periods(20) == [(0, 0.5), (0.5, 2), (2, 6.5), (6.5, 20)]
+    assert periods(120) == [(0, 3), (3, 12), (12, 39), (39, 120)]
+
+
+def test_a_fractional_epoch_counts_with_its_overlap():
+    rows = [{"accidents": a} for a in (10.0, 20.0, 30.0)]
+    assert period_mean(rows, "accidents", 0, 0.5) == 10.0
+    # half of epoch 0, all of epoch 1, half of epoch 2: (5 + 20 + 15) / 2
+    assert period_mean(rows, "accidents", 0.5, 2.5) == pytest.approx(20.0)
+
+
+def test_the_interval_is_students_t_over_seeds():
+    m, h, n = mean_ci([1.0, 2.0, 3.0])
+    assert (m, n) == (2.0, 3)
+    assert h == pytest.approx(4.303 * 1.0 / math.sqrt(3), rel=1e-4)
+    assert math.isnan(mean_ci([5.0])[1])
+
+
+def test_table_says_where_the_ordering_holds(tmp_path):
+    for seed in range(3):
+        _write(tmp_path, "random", seed, [30 + seed] * 20)
+        _write(tmp_path, "il", seed, [2] + [10 + seed] * 19, pe_epochs=1)
+        # IL + Safety below IL late in the run only, and not at the start
+        _write(tmp_path, "il_safety", seed, [2] + [10 + seed] * 6 + [3 + seed] * 13, pe_epochs=1)
+    text = table(tmp_path)
+    assert "| IL + Safety | 2.0 ± 0.0 |" in text  # P drove epoch 0 in both IL arms
+    lines = [ln for ln in text.splitlines() if ln.startswith("- epochs")]
+    assert lines[0].startswith("- epochs 0–0.5: does not hold")  # IL + Safety == IL
+    assert lines[-1].startswith("- epochs 6.5–20: holds, intervals disjoint")
+    assert "P alone (3 epochs of 750 frames" in text  # il's only, once per seed
