@@ -1,10 +1,18 @@
 """Recipes: the stage graph, run by config name, with artifacts, caching and resume.
 
-A recipe is a YAML file in ``recipes/`` composed by Hydra from the config groups in ``conf/``
-(``env``, ``model``, ``stage``, ``instructor``, ``collector``, ``logger``) and validated
-against :class:`RunSchema` (a structured config: a typo in a key or a wrong type is an error
-naming the key). Its ``stages`` list is the graph: each stage reads the artifacts of the
-stages it depends on and writes its own into ``<run_dir>/<stage>/``.
+A recipe is a YAML file composed by Hydra from config groups (``env``, ``model``, ``stage``,
+``instructor``, ``collector``, ``logger``) and validated against :class:`RunSchema` (a
+structured config: a typo in a key or a wrong type is an error naming the key). The built-in
+recipes and groups ship inside the package, in ``steer_torchrl/conf/`` (Hydra's usual layout:
+recipes at the top, one directory per group), found with :mod:`importlib.resources`. A user's
+own directories, laid out the same way, come first: ``--recipes DIR`` on the command line, or
+``STEER_TORCHRL_RECIPES`` (directories separated by ``os.pathsep``). Their recipes join (or
+shadow, by name) the built-in ones, and their group files (``DIR/collector/mine.yaml``) are
+selectable from any recipe (``collector=mine``); a recipe's own directory is searched first
+for its groups.
+
+A recipe's ``stages`` list is the graph: each stage reads the artifacts of the stages it
+depends on and writes its own into ``<run_dir>/<stage>/``.
 
 A stage whose settings and inputs are unchanged is not run again: its ``stage.json`` holds a
 content hash of both. ``--from STAGE`` reruns that stage and everything after it; an
@@ -31,7 +39,9 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import hashlib
+import importlib.resources
 import json
+import os
 import threading
 import time
 from collections.abc import Iterator, Sequence
@@ -55,18 +65,20 @@ from steer_torchrl.stage_graph import (
 )
 from steer_torchrl.stages.training import TrainConfig
 
-ROOT = Path(__file__).resolve().parents[1]
-CONF_DIR = ROOT / "conf"
-RECIPES_DIR = ROOT / "recipes"
+#: A user's recipe directories (``os.pathsep``-separated), searched before the built-in ones.
+RECIPES_ENV_VAR = "STEER_TORCHRL_RECIPES"
 
 __all__ = [
+    "RECIPES_ENV_VAR",
     "RecipeError",
     "RunSchema",
     "STAGES",
     "graph",
     "list_recipes",
     "load_recipe",
+    "recipe_paths",
     "run_recipe",
+    "search_dirs",
 ]
 
 
@@ -213,13 +225,50 @@ class RunSchema:
     report_video_steps: int = 300
 
 
-def list_recipes() -> dict[str, str]:
-    """Recipe name -> its one-line description."""
-    out = {}
-    for path in sorted(RECIPES_DIR.glob("*.yaml")):
-        raw = OmegaConf.load(path)
-        out[path.stem] = str(raw.get("description", ""))
+def builtin_conf_dir() -> Path:
+    """The recipes and config groups shipped in the package: ``steer_torchrl/conf``."""
+    conf = importlib.resources.files("steer_torchrl") / "conf"
+    if not isinstance(conf, Path) or not conf.is_dir():  # e.g. imported from a zip file
+        raise RecipeError(
+            f"steer-torchrl's built-in recipes are not on the file system ({conf}); "
+            "install the wheel with pip instead of importing the package from an archive"
+        )
+    return conf
+
+
+def search_dirs(extra: Sequence[str | Path] = ()) -> list[Path]:
+    """Where recipes and config groups are looked up, first match first: ``extra`` (the
+    CLI's ``--recipes DIR``), then ``$STEER_TORCHRL_RECIPES``, then the built-in ones."""
+    env = [d for d in os.environ.get(RECIPES_ENV_VAR, "").split(os.pathsep) if d]
+    dirs = [(Path(d), "--recipes") for d in extra] + [(Path(d), f"${RECIPES_ENV_VAR}") for d in env]
+    for d, source in dirs:
+        if not d.is_dir():
+            raise RecipeError(
+                f"recipe directory {str(d)!r} (from {source}) is not a directory; give one that "
+                "holds recipe YAMLs"
+            )
+    out: list[Path] = []
+    for d in [d.resolve() for d, _ in dirs] + [builtin_conf_dir()]:
+        if d not in out:
+            out.append(d)
     return out
+
+
+def recipe_paths(extra: Sequence[str | Path] = ()) -> dict[str, Path]:
+    """Recipe name -> its YAML file; a name in an earlier directory shadows a later one."""
+    out: dict[str, Path] = {}
+    for d in search_dirs(extra):
+        for path in sorted(d.glob("*.yaml")):
+            out.setdefault(path.stem, path)
+    return dict(sorted(out.items()))
+
+
+def list_recipes(extra: Sequence[str | Path] = ()) -> dict[str, str]:
+    """Recipe name -> its one-line description (``extra``: more recipe directories)."""
+    return {
+        name: str(OmegaConf.load(path).get("description", ""))
+        for name, path in recipe_paths(extra).items()
+    }
 
 
 def _explain(err: Exception, overrides: Sequence[str]) -> str:
@@ -275,18 +324,28 @@ def _recipe_config_store() -> Iterator[None]:
             store.repo = saved
 
 
-def load_recipe(name: str, overrides: Sequence[str] = ()) -> DictConfig:
-    """Compose recipe ``name`` with Hydra overrides and validate it against :class:`RunSchema`."""
+def load_recipe(
+    name: str, overrides: Sequence[str] = (), recipe_dirs: Sequence[str | Path] = ()
+) -> DictConfig:
+    """Compose recipe ``name`` with Hydra overrides and validate it against :class:`RunSchema`.
+
+    ``recipe_dirs``: more directories of recipes and config groups, searched first.
+    """
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
-    recipes = list_recipes()
+    recipes = recipe_paths(recipe_dirs)
     if name not in recipes:
         raise RecipeError(f"unknown recipe {name!r}; choose one of {sorted(recipes)}")
+    main = recipes[name].parent
+    # Group files: the recipe's own directory first (Hydra's main config directory), then the
+    # others in search_dirs' order, the built-in ones last. So a built-in recipe keeps its
+    # built-in groups, and a user's group file of a new name is there for any recipe.
+    search = ",".join(f"'file://{d}'" for d in search_dirs(recipe_dirs) if d != main)
     GlobalHydra.instance().clear()
     try:
-        with _recipe_config_store(), initialize_config_dir(str(RECIPES_DIR), version_base=None):
-            cfg = compose(name, overrides=[*overrides, f"hydra.searchpath=[file://{CONF_DIR}]"])
+        with _recipe_config_store(), initialize_config_dir(str(main), version_base=None):
+            cfg = compose(name, overrides=[*overrides, f"hydra.searchpath=[{search}]"])
     except Exception as err:  # Hydra wraps OmegaConf's validation errors
         raise RecipeError(f"recipe {name!r}: {_explain(err, overrides)}") from None
     finally:
@@ -467,9 +526,13 @@ def run_recipe(
     from_stage: str | None = None,
     progress: bool = True,
     log=print,
+    recipe_dirs: Sequence[str | Path] = (),
 ) -> dict[str, Any]:
-    """Run a recipe's stages in order (rounds expanded); returns ``{node: {"status", "metrics"}}``."""
-    cfg = load_recipe(name, overrides)
+    """Run a recipe's stages in order (rounds expanded); returns ``{node: {"status", "metrics"}}``.
+
+    ``recipe_dirs``: more directories of recipes and config groups (see :func:`load_recipe`).
+    """
+    cfg = load_recipe(name, overrides, recipe_dirs)
     run_dir = run_dir_of(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
