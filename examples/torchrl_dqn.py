@@ -12,9 +12,10 @@ No steer-torchrl runner: TorchRL's ``Collector``, ``ReplayBuffer``, ``DQNLoss`` 
 from __future__ import annotations
 
 import argparse
-import os
 
-os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+from steer_torchrl.display import use_video_driver
+
+use_video_driver(window=False)  # no window here: offscreen, unless SDL_VIDEODRIVER says
 
 import torch  # noqa: E402
 from tensordict.nn import TensorDictSequential  # noqa: E402

@@ -1,20 +1,25 @@
 """The ``steer-torchrl`` command line: the user's workflow, one subcommand per step.
 
-Errors a user can fix (a bad file, an unknown name) print one line and exit with code 2.
+Errors a user can fix (a bad file, an unknown name: a :class:`~steer_torchrl.errors.UserError`)
+print one line and exit with code 2. A failed write (a full disk, an unwritable ``--out``)
+prints one line and exits with 1. Anything else is a bug in steer-torchrl: one line saying
+so, exit 1, and ``--debug`` shows its traceback.
+
+The SDL video driver is chosen where a window opens (:mod:`steer_torchrl.display`): a real
+one for ``--instructor keyboard`` on a desktop, an error without a display.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
+import traceback
 from collections.abc import Callable, Sequence
 
-os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")  # pygame-ce: "dummy" renders black frames
+from steer_torchrl.display import use_video_driver
+from steer_torchrl.errors import UserError
 
-
-class UserError(Exception):
-    """An error the user can fix; the CLI prints its one-line message and exits with 2."""
+__all__ = ["UserError", "build_parser", "main"]
 
 
 def _cmd_tracks(args: argparse.Namespace) -> int:
@@ -41,35 +46,69 @@ def _cmd_drive(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_record(args: argparse.Namespace) -> int:
-    from steer_torchrl.record import record
+def _load_driving_policy(path: str):
+    """A policy that can drive, from a ``policy.pt`` (P) or any ``q.pt`` (greedy on Q)."""
+    from steer_torchrl.models import make_policy_module, make_qvalue_module
+    from steer_torchrl.stages.artifacts import load_network
 
+    net, _ = load_network(path, what="policy or Q network")
+    head = net.cfg.head.value if hasattr(net.cfg.head, "value") else str(net.cfg.head)
+    if head == "policy":
+        return make_policy_module(net)
+    if head == "q":
+        return make_qvalue_module(net)
+    raise UserError(f"{path}: a {head} network cannot drive; give a policy.pt or a q.pt")
+
+
+def _cmd_record(args: argparse.Namespace) -> int:
+    keyboard = args.instructor == "keyboard"
+    driver = use_video_driver(window=keyboard)  # before pygame loads; no display: one line
+    if keyboard and driver in ("offscreen", "dummy"):
+        print(f"note: SDL_VIDEODRIVER={driver}: the keyboard window is not shown", file=sys.stderr)
     if args.frames < 1:
         raise UserError("--frames must be at least 1")
-    instructor = policy = None
     if args.kind == "corrections" and args.policy is None:
         raise UserError("record corrections needs --policy PATH (the policy.pt that drives)")
-    if args.policy is not None:
-        from steer_torchrl.models import make_policy_module
-        from steer_torchrl.stages.artifacts import load_network
+    if args.kind == "corrections" and keyboard:
+        raise UserError(
+            "record corrections takes the scripted instructor's keys; drop --instructor"
+        )
+    if args.policy is not None and args.kind in ("demos", "safety"):
+        raise UserError(
+            f"record {args.kind}: the instructor drives; --policy is for reward-labels and "
+            "corrections"
+        )
+    from steer_torchrl.game import TRACK_SPECS
 
-        policy = make_policy_module(load_network(args.policy, head="policy")[0])
-    if args.instructor == "keyboard":
+    if args.track not in TRACK_SPECS:
+        raise UserError(f"unknown track {args.track!r}; choose one of {sorted(TRACK_SPECS)}")
+    from steer_torchrl.record import record
+
+    policy = None if args.policy is None else _load_driving_policy(args.policy)
+    instructor = None
+    if keyboard:
+        from steer_torchrl.instructors import ScriptedDriver
         from steer_torchrl.instructors.keyboard import KeyboardInstructor
 
-        if not os.environ.get("DISPLAY") and os.environ.get("SDL_VIDEODRIVER") == "offscreen":
-            print("note: no display found; the keyboard window is offscreen", file=sys.stderr)
-        instructor = KeyboardInstructor(mode="drive" if args.kind == "demos" else "label")
-    info = record(
-        args.kind,
-        args.out,
-        track=args.track,
-        frames=args.frames,
-        seed=args.seed,
-        instructor=instructor,
-        policy=policy,
-        progress=not args.quiet,
-    )
+        mode = {"demos": "drive", "reward-labels": "label", "safety": "safety"}[args.kind]
+        watched = policy
+        if mode == "label" and watched is None:  # the scripted driver, on a wandering line
+            watched = ScriptedDriver(track=args.track, seed=args.seed)
+        instructor = KeyboardInstructor(mode=mode, policy=watched, frames=args.frames)
+    try:
+        info = record(
+            args.kind,
+            args.out,
+            track=args.track,
+            frames=args.frames,
+            seed=args.seed,
+            instructor=instructor,
+            policy=policy,
+            progress=not args.quiet,
+        )
+    finally:
+        if instructor is not None:
+            instructor.close()
     _print_summary(info)
     return 0
 
@@ -153,12 +192,16 @@ def _cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+_DEBUG_HELP = "on an internal error, show its traceback"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="steer-torchrl",
         description="Teach a vision-only agent to steer from human supervision "
         "(Hilleli & El-Yaniv), with TorchRL.",
     )
+    parser.add_argument("--debug", action="store_true", help=_DEBUG_HELP)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     p = sub.add_parser(
         "run",
@@ -210,7 +253,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="what to record (corrections: P drives, the instructor's keys are recorded)",
     )
     p.add_argument(
-        "--policy", default=None, help="policy.pt that drives (corrections; reward-labels)"
+        "--policy",
+        default=None,
+        metavar="PATH",
+        help="the network that drives: a policy.pt (P) or a q.pt (corrections; reward-labels, "
+        "where the default is the scripted driver)",
     )
     p.add_argument("--track", default="county", help="track name (see `steer-torchrl tracks`)")
     p.add_argument("--frames", type=int, default=1000, help="samples to record (10 per second)")
@@ -219,7 +266,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--instructor",
         choices=["scripted", "keyboard"],
         default="scripted",
-        help="scripted stand-in, or you at the keyboard (arrows drive; G/B label good/bad)",
+        help="scripted stand-in, or you at the keyboard, in a window: arrows steer (demos, "
+        "safety), hold G/B for good/bad (reward-labels) or B while unsafe (safety), P pauses, "
+        "Esc ends and keeps the file",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -227,6 +276,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("inspect", help="describe recordings: samples, duration, channels, labels")
     p.add_argument("files", nargs="+", help=".mcap recordings")
     p.set_defaults(func=_cmd_inspect)
+    for p in sub.choices.values():  # `--debug` after the command too; SUPPRESS keeps the first
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=_DEBUG_HELP)
     return parser
 
 
@@ -251,19 +302,34 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return int(func(args) or 0)
-    except (UserError, KeyError, FileNotFoundError, ValueError) as err:
-        msg = err.args[0] if isinstance(err, KeyError) and err.args else str(err)
-        print(f"steer-torchrl {args.command}: error: {msg}", file=sys.stderr)
+    except UserError as err:
+        print(f"steer-torchrl {args.command}: error: {_one_line(err)}", file=sys.stderr)
         return 2
-    except Exception as err:
-        if not _is_write_failure(err):
-            raise
-        keep = "" if isinstance(err, OSError) else "; the file keeps what was recorded before it"
-        print(f"steer-torchrl {args.command}: error: {err}{keep}", file=sys.stderr)
-        return 1
     except KeyboardInterrupt:
         print(f"steer-torchrl {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Exception as err:
+        if _is_write_failure(err):
+            keep = (
+                "" if isinstance(err, OSError) else "; the file keeps what was recorded before it"
+            )
+            print(f"steer-torchrl {args.command}: error: {err}{keep}", file=sys.stderr)
+            return 1
+        if args.debug:
+            traceback.print_exc()
+        else:
+            print(
+                f"steer-torchrl {args.command}: internal error ({type(err).__name__}: "
+                f"{_one_line(err)}); this is a bug, not your input: rerun with --debug for "
+                "the traceback and report it",
+                file=sys.stderr,
+            )
+        return 1
+
+
+def _one_line(err: BaseException) -> str:
+    text = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
+    return " ".join(text.split())
 
 
 if __name__ == "__main__":

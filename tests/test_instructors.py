@@ -120,7 +120,9 @@ def test_window_shows_the_screen():
     kb = KeyboardInstructor(mode="drive", realtime=False, scale=1)
     kb(td)
     shown = pygame.surfarray.array3d(pygame.display.get_surface()).transpose(1, 0, 2)
-    assert np.array_equal(shown, td["pixels"].numpy())
+    h, w = td["pixels"].shape[:2]
+    assert shown.shape[1] == w and shown.shape[0] > h  # the status panel sits below the screen
+    assert np.array_equal(shown[:h], td["pixels"].numpy())
 
 
 @pytest.mark.parametrize("bad", [{"target_lan": 1}])
@@ -150,3 +152,81 @@ def test_corrector_executes_the_learners_key_and_mixes_at_beta():
     assert torch.equal(mixed["action"][drove], mixed["instructor_action"][drove])
     with pytest.raises(ValueError, match="probability"):
         Corrector(env, left, beta=1.5)
+
+
+def _panel(kb):
+    """The window's status panel (below the game's screen), as an RGB array."""
+    shown = pygame.surfarray.array3d(pygame.display.get_surface()).transpose(1, 0, 2)
+    return shown[kb._frame.shape[0] * kb.scale :]
+
+
+def _has(img, colour) -> bool:
+    return bool((img == np.array(colour, np.uint8)).all(-1).sum() > 100)
+
+
+def test_keyboard_safety_session_drives_and_labels_together():
+    from steer_torchrl.instructors.keyboard import BAD_COLOUR, GOOD_COLOUR
+
+    env = make_env()
+    td = env.reset()
+    kb = KeyboardInstructor(mode="safety", realtime=False, scale=1, frames=50)
+    out = kb(td.clone())  # nothing held: the person drives straight, the state is safe
+    assert int(out["action"].argmax()) == 0 and int(out["label"]) == 1
+    assert _has(_panel(kb), GOOD_COLOUR) and not _has(_panel(kb), BAD_COLOUR)
+    pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=pygame.K_RIGHT))
+    pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=pygame.K_b))
+    out = kb(td.clone())  # steering off the road and holding B: unsafe, in one session
+    assert int(out["action"].argmax()) == 2 and int(out["label"]) == -1
+    assert _has(_panel(kb), BAD_COLOUR) and not _has(_panel(kb), GOOD_COLOUR)
+    pygame.event.post(pygame.event.Event(pygame.KEYUP, key=pygame.K_b))
+    out = kb(td.clone())
+    assert int(out["action"].argmax()) == 2 and int(out["label"]) == 1
+    assert kb.frames_done == 3
+
+
+def test_keyboard_label_panel_shows_the_held_label_and_not_the_recorded_screen():
+    from steer_torchrl.instructors.keyboard import BAD_COLOUR, GOOD_COLOUR
+
+    env = make_env()
+    td = env.reset()
+    kb = KeyboardInstructor(mode="label", env=env, realtime=False, scale=1)
+    pixels = td["pixels"].clone()
+    kb(td.clone())
+    assert not _has(_panel(kb), GOOD_COLOUR) and not _has(_panel(kb), BAD_COLOUR)
+    pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=pygame.K_g))
+    out = kb(td.clone())
+    assert int(out["label"]) == 1 and _has(_panel(kb), GOOD_COLOUR)
+    assert torch.equal(out["pixels"], pixels)  # the panel is drawn on the window only
+
+
+def test_keyboard_pause_holds_the_session_until_p_again():
+    import threading
+    import time
+
+    env = make_env()
+    td = env.reset()
+    kb = KeyboardInstructor(mode="drive", realtime=False)
+    kb(td.clone())
+    pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=pygame.K_p))
+    threading.Timer(
+        0.5, lambda: pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=pygame.K_p))
+    ).start()
+    t0 = time.perf_counter()
+    kb(td.clone())  # paused on this frame until the timer presses P again
+    assert time.perf_counter() - t0 >= 0.45 and not kb.paused
+    assert kb.frames_done == 2 and kb.elapsed < 0.3  # paused time is not session time
+    assert pygame.K_p not in kb.held  # P is no steering key
+
+
+def test_keyboard_instructor_without_a_display_is_one_user_error(monkeypatch):
+    from steer_torchrl.display import NoDisplayError, choose_video_driver
+    from steer_torchrl.errors import UserError
+
+    for var in ("SDL_VIDEODRIVER", "DISPLAY", "WAYLAND_DISPLAY"):
+        monkeypatch.delenv(var, raising=False)
+    with pytest.raises(NoDisplayError, match="needs a display") as err:
+        KeyboardInstructor(mode="drive")
+    assert isinstance(err.value, UserError) and "\n" not in str(err.value)
+    assert choose_video_driver(window=False) == "offscreen"
+    assert choose_video_driver(window=True, environ={"WAYLAND_DISPLAY": "wayland-0"}) is None
+    assert choose_video_driver(window=True, environ={"SDL_VIDEODRIVER": "x11"}) == "x11"

@@ -33,7 +33,9 @@ import os
 import statistics
 import time
 
-os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+from steer_torchrl.display import use_video_driver
+
+use_video_driver(window=False)  # no window here: offscreen, unless SDL_VIDEODRIVER says
 
 import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402

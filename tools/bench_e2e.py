@@ -58,7 +58,9 @@ import sys
 import tempfile
 import time
 
-os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+from steer_torchrl.display import use_video_driver
+
+use_video_driver(window=False)  # no window here: offscreen, unless SDL_VIDEODRIVER says
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import sb3_baseline  # noqa: E402

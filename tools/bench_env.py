@@ -22,11 +22,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import time
 
-os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+from steer_torchrl.display import use_video_driver
+
+use_video_driver(window=False)  # no window here: offscreen, unless SDL_VIDEODRIVER says
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402

@@ -21,7 +21,9 @@ import os
 import statistics
 import tempfile
 
-os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+from steer_torchrl.display import use_video_driver
+
+use_video_driver(window=False)  # no window here: offscreen, unless SDL_VIDEODRIVER says
 
 import torch  # noqa: E402
 

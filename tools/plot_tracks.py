@@ -7,9 +7,10 @@ Usage:
 from __future__ import annotations
 
 import argparse
-import os
 
-os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+from steer_torchrl.display import use_video_driver
+
+use_video_driver(window=False)  # no window here: offscreen, unless SDL_VIDEODRIVER says
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402

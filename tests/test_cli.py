@@ -1,0 +1,167 @@
+"""The CLI's error contract and checkpoint safety: user errors exit 2, bugs exit 1, no pickles."""
+
+import ast
+import os
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+
+import steer_torchrl
+from steer_torchrl import cli
+from steer_torchrl.checkpoint import ArtifactError, load_artifact
+
+PACKAGE = Path(steer_torchrl.__file__).parent
+
+
+def _cli(*args, env=None, timeout=300):
+    return subprocess.run(
+        [sys.executable, "-m", "steer_torchrl.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
+
+
+class _Payload:
+    """Unpickling this runs code: it creates ``marker`` (what a tampered checkpoint would do)."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.touch, (self.marker,))
+
+
+def _malicious(path: Path, marker: Path, **tensors) -> Path:
+    torch.save({"stage": "imitation", **tensors, "payload": _Payload(marker)}, path)
+    return path
+
+
+def test_every_torch_load_in_the_package_is_weights_only():
+    calls = []
+    for py in PACKAGE.rglob("*.py"):
+        for node in ast.walk(ast.parse(py.read_text())):
+            f = node.func if isinstance(node, ast.Call) else None
+            if (
+                isinstance(f, ast.Attribute)
+                and f.attr == "load"
+                and getattr(f.value, "id", "") == "torch"
+            ):
+                kw = {k.arg: k.value for k in node.keywords}
+                safe = isinstance(kw.get("weights_only"), ast.Constant) and kw["weights_only"].value
+                calls.append((f"{py.relative_to(PACKAGE)}:{node.lineno}", safe is True))
+    assert calls, "no torch.load found: the scan is broken"
+    assert [c for c, safe in calls if not safe] == []
+
+
+def test_a_malicious_checkpoint_is_refused_with_one_line(tmp_path):
+    marker = tmp_path / "pwned"
+    evil = _malicious(tmp_path / "policy.pt", marker)
+    with pytest.raises(ArtifactError, match="refused to load") as err:
+        load_artifact(evil, "policy")
+    assert "\n" not in str(err.value) and not marker.exists()
+    # Through the CLI, as a user would meet it: one line, exit 2, and the code never ran.
+    res = _cli("record", "corrections", "--policy", str(evil), "--frames", "5", "--out",
+               str(tmp_path / "c.mcap"), "--quiet")  # fmt: skip
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "refused to load" in lines[0] and str(evil) in lines[0]
+    assert not marker.exists()
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    from steer_torchrl.data.frames import FrameDataset
+    from steer_torchrl.data.reader import read_recordings
+    from steer_torchrl.record import record
+
+    path = tmp_path_factory.mktemp("demos") / "demos.mcap"
+    record("demos", path, frames=120, seed=3, progress=False)
+    return FrameDataset(read_recordings(path))
+
+
+def test_a_tampered_resume_checkpoint_is_refused_not_run(demos, tmp_path):
+    from steer_torchrl.stages import ImitationConfig, TrainConfig, imitation
+
+    marker = tmp_path / "pwned"
+    _malicious(tmp_path / "checkpoint.pt", marker, epoch=0)
+    cfg = ImitationConfig(train=TrainConfig(epochs=1, batch_size=16, block_len=40))
+    with pytest.raises(ArtifactError, match="refused to load"):
+        imitation(cfg, demos, tmp_path, progress=False)
+    assert not marker.exists()
+
+
+def test_imitation_with_its_progress_bar_prints_no_detach_warning(demos, tmp_path):
+    from steer_torchrl.stages import ImitationConfig, TrainConfig, imitation
+
+    cfg = ImitationConfig(train=TrainConfig(epochs=1, batch_size=16, block_len=40))
+    torch.set_warn_always(True)  # torch warns once per process: make it warn every time
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            imitation(cfg, demos, tmp_path, progress=True)
+    finally:
+        torch.set_warn_always(False)
+    assert [str(w.message) for w in caught if "detach" in str(w.message)] == []
+
+
+def test_an_internal_error_is_exit_1_with_a_hint_and_debug_shows_the_traceback(monkeypatch, capsys):
+    def buggy(args):
+        return {}["lane"]  # a KeyError from a bug: not the user's input
+
+    monkeypatch.setattr(cli, "_cmd_tracks", buggy)
+    assert cli.main(["tracks"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "internal error (KeyError: lane)" in err[0] and "--debug" in err[0]
+    for argv in (["--debug", "tracks"], ["tracks", "--debug"]):
+        assert cli.main(argv) == 1
+        err = capsys.readouterr().err
+        assert "Traceback (most recent call last)" in err and "buggy" in err, argv
+
+
+def test_a_user_error_stays_one_line_with_exit_2(capsys):
+    assert cli.main(["record", "demos", "--frames", "0", "--out", "x.mcap"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["steer-torchrl record: error: --frames must be at least 1"]
+
+
+def test_record_reward_labels_policy_must_be_one_that_drives(tmp_path, capsys):
+    from steer_torchrl.models import PaperCNN
+    from steer_torchrl.stages.artifacts import save_network
+
+    reward = save_network(PaperCNN(head="reward"), tmp_path / "reward.pt", "reward_induction")
+    args = ["record", "reward-labels", "--policy", str(reward), "--out", str(tmp_path / "r.mcap")]
+    assert cli.main(args) == 2
+    assert "a reward network cannot drive" in capsys.readouterr().err
+
+
+def test_record_reward_labels_with_a_q_network_driving(tmp_path):
+    from steer_torchrl.data import read_recordings
+    from steer_torchrl.models import PaperCNN
+    from steer_torchrl.stages.artifacts import save_network
+
+    q = save_network(PaperCNN(head="q"), tmp_path / "q.pt", "rl")
+    out = tmp_path / "r.mcap"
+    assert cli.main(["record", "reward-labels", "--policy", str(q), "--frames", "20", "--out",
+                     str(out), "--quiet"]) == 0  # fmt: skip
+    td = read_recordings(out)
+    assert td.shape == (20,) and bool(td["has_label"].all())  # the scripted labeller labels
+
+
+def test_keyboard_without_a_display_is_one_line_and_exit_2(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k not in ("SDL_VIDEODRIVER", "DISPLAY",
+                                                             "WAYLAND_DISPLAY")}  # fmt: skip
+    out = tmp_path / "d.mcap"
+    res = _cli("record", "demos", "--instructor", "keyboard", "--out", str(out), env=env)
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "needs a display" in lines[0] and "Traceback" not in res.stderr
+    assert not out.exists()
+    # The scripted instructors need no display: they render offscreen.
+    res = _cli("record", "safety", "--frames", "10", "--out", str(out), "--quiet", env=env)
+    assert res.returncode == 0, res.stderr
