@@ -16,6 +16,7 @@ import sys
 import traceback
 from collections.abc import Callable, Sequence
 
+from steer_torchrl import __version__
 from steer_torchrl.display import use_video_driver
 from steer_torchrl.errors import UserError
 
@@ -148,10 +149,12 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
-    from steer_torchrl.recipes import list_recipes
+    from steer_torchrl.recipes import builtin_conf_dir, list_recipes, recipe_paths
 
-    for name, desc in list_recipes().items():
-        print(f"{name:<14} {desc}")
+    paths = recipe_paths(args.recipes)
+    for name, desc in list_recipes(args.recipes).items():
+        where = "" if paths[name].parent == builtin_conf_dir() else f"  [{paths[name]}]"
+        print(f"{name:<14} {desc}{where}")
     return 0
 
 
@@ -160,7 +163,7 @@ def _cmd_show(args: argparse.Namespace) -> int:
 
     from steer_torchrl.recipes import graph, load_recipe, run_dir_of
 
-    cfg = load_recipe(args.recipe, args.overrides)
+    cfg = load_recipe(args.recipe, args.overrides, args.recipes)
     print(OmegaConf.to_yaml(cfg), end="")
     print(f"# run directory: {run_dir_of(cfg)}")
     print("# stage graph:")
@@ -174,11 +177,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from steer_torchrl.recipes import run_dir_of, run_recipe
 
     summary = run_recipe(
-        args.recipe, args.overrides, from_stage=args.from_stage, progress=not args.quiet
+        args.recipe,
+        args.overrides,
+        from_stage=args.from_stage,
+        progress=not args.quiet,
+        recipe_dirs=args.recipes,
     )
     from steer_torchrl.recipes import load_recipe
 
-    run_dir = run_dir_of(load_recipe(args.recipe, args.overrides))
+    run_dir = run_dir_of(load_recipe(args.recipe, args.overrides, args.recipes))
     ran = sum(1 for v in summary.values() if v["status"] == "ran")
     print(f"done: {ran} stage(s) ran, {len(summary) - ran} up to date; results in {run_dir}/")
     return 0
@@ -202,6 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(Hilleli & El-Yaniv), with TorchRL.",
     )
     parser.add_argument("--debug", action="store_true", help=_DEBUG_HELP)
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     p = sub.add_parser(
         "run",
@@ -276,6 +284,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("inspect", help="describe recordings: samples, duration, channels, labels")
     p.add_argument("files", nargs="+", help=".mcap recordings")
     p.set_defaults(func=_cmd_inspect)
+    for name in ("run", "list", "show"):
+        sub.choices[name].add_argument(
+            "--recipes",
+            action="append",
+            default=[],
+            metavar="DIR",
+            help="a directory of your own recipes (and config groups), searched before the "
+            "built-in ones; repeatable, and $STEER_TORCHRL_RECIPES adds more",
+        )
     for p in sub.choices.values():  # `--debug` after the command too; SUPPRESS keeps the first
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=_DEBUG_HELP)
     return parser
