@@ -1,8 +1,9 @@
 """Where the RL stage's frames come from: TorchRL's ``Collector`` in-process, in local worker
 processes, or on Ray actors (issue 7, "scale beyond one machine").
 
-One front door, :func:`make_collector`, turns a :class:`CollectorConfig` (``conf/collector/``)
-into TorchRL's ``Collector(..., backend=...)``:
+One front door, :func:`make_collector`, turns a :class:`CollectorConfig` (the recipes'
+``collector`` group, ``steer_torchrl/conf/collector/``) into TorchRL's
+``Collector(..., backend=...)``:
 
 ===============  ==========================================  =================================
 ``backend``      TorchRL collector                           each batch

@@ -299,7 +299,7 @@ def _recipe_config_store() -> Iterator[None]:
     name ("automatic schema matching", deprecated since Hydra 1.1, still on in 1.3), and the
     store is one per process. Importing ``torchrl.trainers.algorithms.configs`` registers
     ``collector/sync``, ``collector/async``, ``logger/csv``, ``model/...``, ``env/...``, so
-    ``conf/collector/sync.yaml`` was checked against TorchRL's collector schema ("unknown key
+    ``collector/sync.yaml`` was checked against TorchRL's collector schema ("unknown key
     'worker_threads'"). Namespacing our groups (``steer_torchrl/collector@collector``) would
     change every override users type (``collector=async``) and only dodge today's names: the
     next package to register a ``logger/tensorboard`` or an ``env/county`` would break a recipe
