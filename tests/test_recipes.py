@@ -40,7 +40,10 @@ def test_list_names_every_recipe(capsys):
 @pytest.mark.parametrize(
     "args, expect",
     [
-        (["run", "quickstrat"], "choose one of ['imitation', 'paper', 'paper_plus', 'quickstart', 'rounds']"),
+        (
+            ["run", "quickstrat"],
+            "choose one of ['imitation', 'paper', 'paper_plus', 'quickstart', 'rounds']",
+        ),
         (["run", "quickstart", "env.game.trak=county"], "allowed keys of env.game"),
         (
             ["run", "quickstart", "env.game.track=monza"],
