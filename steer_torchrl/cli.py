@@ -31,7 +31,19 @@ def _cmd_tracks(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_track(name: str) -> None:
+    from steer_torchrl.game import TRACK_SPECS
+
+    if name not in TRACK_SPECS:
+        raise UserError(f"unknown track {name!r}; choose one of {sorted(TRACK_SPECS)}")
+
+
 def _cmd_drive(args: argparse.Namespace) -> int:
+    _check_track(args.track)
+    if args.lane != "racing" and not args.lane.isdigit():
+        raise UserError(
+            f"--lane must be a lane number from the right (0, 1, ...) or 'racing', got {args.lane!r}"
+        )
     from steer_torchrl.drive import drive
 
     summary = drive(
@@ -64,8 +76,6 @@ def _load_driving_policy(path: str):
 def _cmd_record(args: argparse.Namespace) -> int:
     keyboard = args.instructor == "keyboard"
     driver = use_video_driver(window=keyboard)  # before pygame loads; no display: one line
-    if keyboard and driver in ("offscreen", "dummy"):
-        print(f"note: SDL_VIDEODRIVER={driver}: the keyboard window is not shown", file=sys.stderr)
     if args.frames < 1:
         raise UserError("--frames must be at least 1")
     if args.kind == "corrections" and args.policy is None:
@@ -79,10 +89,7 @@ def _cmd_record(args: argparse.Namespace) -> int:
             f"record {args.kind}: the instructor drives; --policy is for reward-labels and "
             "corrections"
         )
-    from steer_torchrl.game import TRACK_SPECS
-
-    if args.track not in TRACK_SPECS:
-        raise UserError(f"unknown track {args.track!r}; choose one of {sorted(TRACK_SPECS)}")
+    _check_track(args.track)
     from steer_torchrl.record import record
 
     policy = None if args.policy is None else _load_driving_policy(args.policy)
@@ -91,6 +98,10 @@ def _cmd_record(args: argparse.Namespace) -> int:
         from steer_torchrl.instructors import ScriptedDriver
         from steer_torchrl.instructors.keyboard import KeyboardInstructor
 
+        if driver in ("offscreen", "dummy"):
+            print(
+                f"note: SDL_VIDEODRIVER={driver}: the keyboard window is not shown", file=sys.stderr
+            )
         mode = {"demos": "drive", "reward-labels": "label", "safety": "safety"}[args.kind]
         watched = policy
         if mode == "label" and watched is None:  # the scripted driver, on a wandering line

@@ -124,10 +124,31 @@ def test_an_internal_error_is_exit_1_with_a_hint_and_debug_shows_the_traceback(m
         assert "Traceback (most recent call last)" in err and "buggy" in err, argv
 
 
-def test_a_user_error_stays_one_line_with_exit_2(capsys):
-    assert cli.main(["record", "demos", "--frames", "0", "--out", "x.mcap"]) == 2
+@pytest.mark.parametrize(
+    "argv, expect",
+    [
+        (["record", "demos", "--frames", "0"], "--frames must be at least 1"),
+        (["record", "demos", "--track", "monza"], "unknown track 'monza'; choose one of"),
+        (["record", "demos", "--policy", "p.pt"], "--policy is for reward-labels and corrections"),
+        (
+            ["record", "corrections", "--policy", "p.pt", "--instructor", "keyboard"],
+            "drop --instructor",
+        ),
+        (["drive", "--track", "monza"], "unknown track 'monza'; choose one of"),
+        (["drive", "--lane", "left"], "--lane must be a lane number"),
+    ],
+)
+def test_a_user_error_stays_one_line_with_exit_2(argv, expect, tmp_path, capsys):
+    if argv[0] == "record":
+        argv = [*argv, "--out", str(tmp_path / "x.mcap")]
+    assert cli.main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["steer-torchrl record: error: --frames must be at least 1"]
+    assert (
+        len(err) == 1
+        and err[0].startswith(f"steer-torchrl {argv[0]}: error: ")
+        and expect in err[0]
+    )
+    assert not (tmp_path / "x.mcap").exists()
 
 
 def test_record_reward_labels_policy_must_be_one_that_drives(tmp_path, capsys):
