@@ -46,6 +46,7 @@ from steer_torchrl.collectors import (
     worker_batches,
 )
 from steer_torchrl.envs import EnvConfig, make_env
+from steer_torchrl.loggers import LoggerConfig, close_logger, log_row, make_logger
 from steer_torchrl.models import (
     POLICY_EVALUATION_LAYERS,
     CNNConfig,
@@ -57,6 +58,7 @@ from steer_torchrl.models import (
     make_qvalue_module,
 )
 from steer_torchrl.models.cnn import CONV_DTYPES
+from steer_torchrl.models.precision import resolve_conv_dtype
 from steer_torchrl.stages.artifacts import load_network, save_network
 from steer_torchrl.stages.dqn_loss import CachedTargetDQNLoss
 from steer_torchrl.stages.replay import StreamReplay
@@ -143,13 +145,15 @@ class RLConfig:
         compile: ``torch.compile`` the decision's network pass (:class:`Driver`): S + Q at
             batch 1 in ~1.8 ms instead of 2.1-2.6, the same keys; ~25 s of compiling in each
             process that acts (off by default: the quickstart's arms are shorter than that).
-        conv_dtype: ``"float32"`` or ``"bfloat16"`` (mixed precision, like AMP): the
-            convolutions of Q, R, S and P run in bfloat16 (``CNNConfig.conv_dtype``; weights,
-            FC layers, Q's values and the loss stay float32; the replay samples bf16). On a
-            CPU with AMX or AVX512-BF16 (``amx_bf16`` or ``avx512_bf16`` in ``lscpu``) updates
-            are ~1.6x faster, R's batched scoring ~1.6x, a decision ~1.3x; elsewhere it is
-            slower. Values move by ~1e-3, so keys pressed at near-ties may differ from
-            float32's (off by default).
+        conv_dtype: ``"auto"`` (default), ``"float32"`` or ``"bfloat16"`` (mixed precision,
+            like AMP): the convolutions of Q, R, S and P run in bfloat16
+            (``CNNConfig.conv_dtype``; weights, FC layers, Q's values and the loss stay
+            float32; the replay samples bf16). It pays only on a CPU with bf16 units (AMX or
+            AVX512-BF16) and is several times slower elsewhere, so ``auto`` picks it only where
+            the CPU has them and a probe measures it faster
+            (:func:`~steer_torchrl.models.precision.resolve_conv_dtype`); the field holds the
+            resolved choice. Values move by ~1e-3, so keys pressed at near-ties may differ
+            from float32's.
     """
 
     arm: str = "il_safety"
@@ -177,7 +181,7 @@ class RLConfig:
     threads: int = 1
     channels_last: bool = True
     compile: bool = False
-    conv_dtype: str = "float32"
+    conv_dtype: str = "auto"
     restart: str = "truncate"
 
     def __post_init__(self) -> None:
@@ -185,6 +189,9 @@ class RLConfig:
             raise ValueError(f"arm must be one of {ARMS}, got {self.arm!r}")
         if self.restart not in RESTART_MODES:
             raise ValueError(f"rl.restart must be one of {RESTART_MODES}, got {self.restart!r}")
+        # "auto": bf16 only where this CPU has bf16 units and a probe measures it faster
+        # (cached per machine); the resolved choice is what the stage runs and records.
+        self.conv_dtype = resolve_conv_dtype(self.conv_dtype)
         CNNConfig(conv_dtype=self.conv_dtype)  # the same check, the same message
         for name in ("frames", "epoch_frames", "checkpoint_frames", "policy_eval_frames"):
             if getattr(self, name) % self.frames_per_batch:
@@ -551,6 +558,7 @@ def rl(
     progress: bool = True,
     progress_position: int | None = None,
     judge: str | Path | PaperCNN | None = None,
+    logger: LoggerConfig | None = None,
 ) -> dict[str, Any]:
     """Train Q by double DQN on R(s); writes ``q.pt``, ``metrics.csv``, ``rl_curves.png``.
 
@@ -566,6 +574,8 @@ def rl(
             (``avg_judge_reward``), never for learning: the paper's reward-quality ablation
             trains on R from 20% of the labels and is judged, as the full arm, by R_lane.
             Default: R itself (``avg_judge_reward`` = ``avg_reward``).
+        logger: also log each epoch's row there, step = frames (picklable settings: each
+            arm's process makes its own logger; experiment: ``out_dir``'s path in the run).
 
     Returns:
         The last epoch's metrics, ``rows`` (one per epoch), ``artifact`` and ``resumed_from``.
@@ -578,13 +588,14 @@ def rl(
     """
     with torch_threads(cfg.threads):  # restored after: the caller's other work keeps its own
         return _train_q(
-            cfg, Path(out_dir), policy, reward, safety, progress, progress_position, judge
+            cfg, Path(out_dir), policy, reward, safety, progress, progress_position, judge, logger
         )
 
 
 def _train_q(
-    cfg: RLConfig, out_dir: Path, policy, reward, safety, progress: bool, position=None, judge=None
-) -> dict[str, Any]:
+    cfg: RLConfig, out_dir: Path, policy, reward, safety, progress: bool, position=None, judge=None,
+    logger: LoggerConfig | None = None,
+) -> dict[str, Any]:  # fmt: skip
     out_dir.mkdir(parents=True, exist_ok=True)
     for stale in out_dir.glob(".checkpoint.pt.tmp*"):  # a checkpoint write a kill cut short
         stale.unlink()
@@ -702,6 +713,7 @@ def _train_q(
             cfg.collector, functools.partial(make_rl_env, cfg), driver,
             cfg.frames_per_batch, cfg.frames - frames, seed=cfg.seed + frames,
         )  # fmt: skip
+        log = make_logger(logger, out_dir, fresh=not rows)
         t0 = time.perf_counter()
         for batch in collector:  # frames_per_batch decisions of the driver (and arbiter)
             for worker, part in worker_batches(batch):  # each worker's frames in time order
@@ -739,6 +751,7 @@ def _train_q(
             if frames % cfg.epoch_frames == 0 or frames == cfg.frames:
                 rows.append(epoch_row(epoch, len(rows), frames, updates))
                 epoch = {}
+                log_row(log, rows[-1], by="frames")
             if (
                 frames % cfg.checkpoint_frames == 0
                 or frames % cfg.epoch_frames == 0
@@ -752,10 +765,11 @@ def _train_q(
                 live = epoch_row(epoch, len(rows), frames, updates) if epoch else rows[-1]
                 bar.set_postfix({k: live[k] for k in LIVE}, refresh=False)
         collector.shutdown()
+        close_logger(log)
     if bar is not None:
         bar.close()
     q.requires_grad_(True)
-    metrics = {**(rows[-1] if rows else {}), "arm": cfg.arm}
+    metrics = {**(rows[-1] if rows else {}), "arm": cfg.arm, "conv_dtype": cfg.conv_dtype}
     path = save_network(
         q, out_dir / "q.pt", "rl", metrics, extra={"arm": cfg.arm, "frames": frames}
     )
@@ -799,7 +813,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 default=f.default,
                 choices={
                     "arm": ARMS,
-                    "conv_dtype": sorted(CONV_DTYPES),
+                    "conv_dtype": ["auto", *sorted(CONV_DTYPES)],
                     "restart": RESTART_MODES,
                 }.get(f.name),
                 help="RLConfig." + f.name,
