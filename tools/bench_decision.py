@@ -156,6 +156,9 @@ def main() -> None:
     base_cpu = med_cpu["naive (S then Q, nn.MaxPool2d)"]
     load = os.getloadavg()[0]
     print(f"decision latency, batch 1, {args.threads} torch thread(s), load {load:.2f}")
+    from steer_torchrl.models.precision import resolve_conv_dtype
+
+    print(f"rl.conv_dtype=auto resolves to {resolve_conv_dtype('auto')} on this CPU")
     print("(CPU ms: the process's CPU time per decision, less sensitive to a busy machine)")
     print(f"{'variant':40s} {'wall ms':>8s} {'vs naive':>9s} {'CPU ms':>8s} {'vs naive':>9s}")
     for k, v in med.items():

@@ -53,6 +53,7 @@ from torch.utils.flop_counter import flop_registry  # noqa: E402
 
 from steer_torchrl.models import CNNConfig, PaperCNN  # noqa: E402
 from steer_torchrl.models.cnn import CONV_DTYPES  # noqa: E402
+from steer_torchrl.models.precision import resolve_conv_dtype  # noqa: E402
 from steer_torchrl.stages.replay import FrameReplay, to_uint8  # noqa: E402
 from steer_torchrl.stages.rl import RLConfig, make_learner, make_rl_env  # noqa: E402
 from steer_torchrl.threads import torch_threads  # noqa: E402
@@ -292,8 +293,8 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"torch {torch.__version__}, {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} cores, torch default threads {default_threads}, ours' convolutions "
-        f"in {args.conv_dtype}, "
-        f"load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}"
+        f"in {args.conv_dtype} (rl.conv_dtype=auto resolves to {resolve_conv_dtype('auto')} "
+        f"here), load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}"
     )
     fns, samplers, info, loss_fn = build(args)
     print(
