@@ -6,7 +6,6 @@ screen: a worker's frames show which weights it drove with.
 
 import importlib.util
 from functools import partial
-from pathlib import Path
 
 import pytest
 import torch
@@ -24,9 +23,10 @@ from steer_torchrl.collectors import (
     worker_seed,
 )
 from steer_torchrl.models import PaperCNN, make_qvalue_module
+from steer_torchrl.recipes import builtin_conf_dir
 from steer_torchrl.stages.rl import RLConfig, make_rl_env
 
-CONF = Path(__file__).resolve().parents[1] / "conf" / "collector"
+CONF = builtin_conf_dir() / "collector"
 SEED = 11
 OLD, NEW = (1.0, 2.0, 3.0), (3.0, 2.0, 1.0)
 
