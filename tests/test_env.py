@@ -1,13 +1,14 @@
 """make_env: the pixels-only TorchRL env, its specs, its transforms in the loop."""
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from steer_torchrl.envs import EnvConfig, make_env, network_input_transforms
-from steer_torchrl.game import TRACK_SPECS, GameConfig
+from steer_torchrl.envs import EnvConfig, TruthReader, make_env, network_input_transforms
+from steer_torchrl.game import TRACK_SPECS, TRUTH_KEYS, GameConfig
 from steer_torchrl.game.hud import read_speed
 from steer_torchrl.instructors import ScriptedDriver
 from steer_torchrl.transforms import RESTART_STUCK, RESTART_WRONG_WAY
@@ -21,6 +22,36 @@ def test_check_env_specs(network_input):
     assert env.observation_spec["pixels"].shape == (288, 384, 3)
     if network_input:
         assert env.observation_spec["observation"].shape == (6, 144, 192)
+
+
+def test_truth_comes_from_info_through_the_info_dict_reader():
+    # The gym game's observation is the screen alone; TorchRL's info-dict reader puts
+    # info["truth"] back under ("truth", ...), on the specs, at reset and at every step.
+    env = make_env(network_input=True)
+    base = env.base_env
+    assert not isinstance(base._env.observation_space, gym.spaces.Dict)
+    assert [type(r) for r in base.info_dict_reader] == [TruthReader]
+    truth_keys = {("truth", k) for k in TRUTH_KEYS}
+    assert set(env.observation_spec.keys(True, True)) == {
+        "pixels",
+        ("hud", "speed"),
+        "restart_reason",
+        "observation",
+        *truth_keys,
+    }
+    for k in TRUTH_KEYS:
+        assert env.observation_spec["truth", k].shape == (1,)
+    assert env.observation_spec["truth", "lane_index"].dtype == torch.int64
+    assert env.observation_spec["truth", "on_road"].dtype == torch.bool
+    assert env.observation_spec["truth", "speed"].dtype == torch.float32
+    env.set_seed(0)
+    rollout = env.rollout(30, break_when_any_done=False)
+    assert env.observation_spec["truth"].is_in(rollout[0]["truth"])
+    game = base._env
+    truth = game._truth()  # the game's state now, as info last carried it (events aside)
+    for k in set(TRUTH_KEYS) - {"off_road_event", "crash_event"}:
+        assert rollout[-1]["next", "truth", k].item() == pytest.approx(truth[k].item(), abs=1e-6)
+    assert rollout["next", "truth", "speed"].std() > 0  # it moves: read every step
 
 
 @pytest.mark.parametrize("track", sorted(TRACK_SPECS))

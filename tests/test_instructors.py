@@ -22,7 +22,7 @@ def _demo_drive(seed: int, seconds: float = 300.0) -> tuple[int, int]:
     """
     cfg = RecordConfig()
     game = SteerGameEnv(GameConfig(track="county"))
-    obs, _ = game.reset(seed=seed)
+    screen, info = game.reset(seed=seed)
     driver = ScriptedDriver(
         track="county",
         seed=seed,
@@ -32,10 +32,10 @@ def _demo_drive(seed: int, seconds: float = 300.0) -> tuple[int, int]:
     off = 0
     steps = int(seconds * 10)
     for _ in range(steps):
-        steer = driver.act(obs["truth"])
-        pedal = int(cruise.pedal(torch.tensor([float(read_speed(obs["pixels"]))])))
-        obs, *_ = game.step((steer, pedal))
-        off += int(not obs["truth"]["on_road"])
+        steer = driver.act(info["truth"])
+        pedal = int(cruise.pedal(torch.tensor([float(read_speed(screen))])))
+        screen, *_, info = game.step((steer, pedal))
+        off += int(not info["truth"]["on_road"])
     return steps, off
 
 

@@ -24,10 +24,9 @@ from steer_torchrl.game.dynamics import PEDAL_NONE, STEER_NONE  # noqa: E402
 
 def panel(name: str) -> np.ndarray:
     env = SteerGameEnv(GameConfig(track=name, random_start=True, start_lane=1))
-    obs, _ = env.reset(seed=3)
+    env.reset(seed=3)
     for _ in range(6):
-        obs, *_ = env.step((STEER_NONE, PEDAL_NONE))
-    screen = obs["pixels"]
+        screen, *_ = env.step((STEER_NONE, PEDAL_NONE))  # the observation is the screen
     td = TensorDict(pixels=torch.from_numpy(screen)[None], batch_size=[1])
     net = network_input_transforms(EnvConfig())(td)["observation"][0, :3]
     net = (net.permute(1, 2, 0).numpy() * 255).astype(np.uint8)

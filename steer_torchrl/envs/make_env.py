@@ -7,7 +7,11 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from tensordict import TensorDictBase
+from torchrl.data import Composite
 from torchrl.envs import GymWrapper, TransformedEnv
+from torchrl.envs.gym_like import default_info_dict_reader
+from torchrl.envs.libs.gym import _gym_to_torchrl_spec_transform
 from torchrl.envs.transforms import Compose
 
 from steer_torchrl.game import GameConfig, SteerGameEnv
@@ -20,7 +24,7 @@ from steer_torchrl.transforms import (
     SpeedIndicatorMask,
 )
 
-__all__ = ["EnvConfig", "make_env", "network_input_transforms"]
+__all__ = ["EnvConfig", "TruthReader", "game_env", "make_env", "network_input_transforms"]
 
 
 @dataclass
@@ -71,6 +75,67 @@ def _check_keys(cls, given: Mapping, where: str) -> None:
         raise KeyError(f"unknown key(s) {unknown} in {where}; allowed: {sorted(allowed)}")
 
 
+class TruthReader(default_info_dict_reader):
+    """TorchRL's info-dict reader for the game's truth: ``info["truth"]`` to ``("truth", ...)``.
+
+    The game's observation is the screen alone; its truth travels in ``info["truth"]``, a dict
+    of 0-d arrays described by ``SteerGameEnv.truth_space``. This reader puts it back on the
+    truth key namespace that instructors and metrics read, with the spec declared up front
+    (no dummy rollout to infer it), and the same encoding the observation used to get.
+
+    Args:
+        truth_spec: the TorchRL spec of one truth sample (``Composite`` of the truth names).
+
+    Examples:
+        >>> from torchrl.envs import GymWrapper
+        >>> from steer_torchrl.game import SteerGameEnv
+        >>> game = SteerGameEnv()
+        >>> env = GymWrapper(game, categorical_action_encoding=False)
+        >>> env = env.set_info_dict_reader(TruthReader.for_game(game))
+        >>> env.reset()["truth", "on_road"]
+        tensor([True])
+    """
+
+    def __init__(self, truth_spec: Composite) -> None:
+        super().__init__(keys=["truth"], spec=Composite(truth=truth_spec, shape=()))
+        self._truth_spec = self._info_spec["truth"]
+
+    @classmethod
+    def for_game(cls, game) -> TruthReader:
+        """The reader for a :class:`~steer_torchrl.game.SteerGameEnv` (its ``truth_space``)."""
+        return cls(_gym_to_torchrl_spec_transform(game.truth_space))
+
+    def __call__(self, info_dict: dict, tensordict: TensorDictBase) -> TensorDictBase:
+        try:
+            truth = info_dict["truth"]
+        except KeyError:
+            raise KeyError(
+                "the game's info has no 'truth' entry; was SteerGameEnv wrapped by something "
+                "that drops its info?"
+            ) from None
+        tensordict.set("truth", self._truth_spec.encode(truth, ignore_device=True))
+        return tensordict
+
+
+def game_env(game: GameConfig | None = None) -> GymWrapper:
+    """The bare game as a TorchRL env: ``pixels`` and ``("truth", ...)``, no transforms.
+
+    TorchRL's ``GymWrapper`` over :class:`~steer_torchrl.game.SteerGameEnv` (one-hot actions
+    over its two keys), with :class:`TruthReader` registered. :func:`make_env` adds the
+    agent-side transforms on top.
+
+    Examples:
+        >>> env = game_env()
+        >>> sorted(env.observation_spec.keys())
+        ['pixels', 'truth']
+        >>> env.full_action_spec["action"].shape
+        torch.Size([2, 3])
+    """
+    gym_env = SteerGameEnv(game or GameConfig())
+    env = GymWrapper(gym_env, categorical_action_encoding=False)
+    return env.set_info_dict_reader(TruthReader.for_game(gym_env))
+
+
 def network_input_transforms(cfg: EnvConfig | None = None) -> Compose:
     """The screen-to-network chain: Preprocess, SpeedIndicatorMask, FramePair.
 
@@ -113,7 +178,7 @@ def make_env(cfg: EnvConfig | Mapping[str, Any] | None = None, **overrides: Any)
         cfg = EnvConfig.from_mapping(cfg)
     if overrides:
         cfg = dataclasses.replace(cfg, **overrides)
-    base = GymWrapper(SteerGameEnv(cfg.game), categorical_action_encoding=False)
+    base = game_env(cfg.game)
     transforms = []
     if cfg.cruise_kmh:
         transforms.append(CruiseControl(target_kmh=cfg.cruise_kmh))

@@ -1,8 +1,21 @@
 """The game behind the screen: highway-env tracks, a HUD, keyboard dynamics and truth.
 
 Importing this package registers one gymnasium environment per track,
-``steer_torchrl/<track>-v0`` (``county``, ``imola``, ``nurburgring``). Nothing here imports
-TorchRL: the game knows nothing of the learner.
+``steer_torchrl/<track>-v0`` (``county``, ``imola``, ``nurburgring``). Until it is imported,
+``gymnasium.make("steer_torchrl/county-v0")`` raises ``NamespaceNotFound``; so import it
+first, or spell the id with its module prefix, ``"steer_torchrl.game:steer_torchrl/county-v0"``,
+and gymnasium imports it itself. The observation is the screen alone (uint8 HxWx3); the truth
+is in ``info["truth"]`` (see :mod:`steer_torchrl.game.env`). Nothing here imports TorchRL: the
+game knows nothing of the learner.
+
+Examples:
+    >>> import gymnasium as gym
+    >>> env = gym.make("steer_torchrl.game:steer_torchrl/county-v0")
+    >>> obs, info = env.reset(seed=0)
+    >>> env.observation_space
+    Box(0, 255, (288, 384, 3), uint8)
+    >>> bool(info["truth"]["on_road"])
+    True
 """
 
 from __future__ import annotations

@@ -1,15 +1,20 @@
 """The game: highway-env behind a screen, as a gymnasium environment.
 
-The player's view of the game is all the agent gets: an RGB screen with a HUD, and keys. The
-game also reports *truth* (lane, on-road, heading error, ...) on its own observation entry;
-only instructors (stand-ins for the human) and evaluation metrics may read it.
+The player's view of the game is all the agent gets: an RGB screen with a HUD, and keys. So the
+observation is the screen alone, and any gymnasium learner (Stable-Baselines3's ``CnnPolicy``,
+say) trains on pixels. The game also reports *truth* (lane, on-road, heading error, ...) in
+``info["truth"]``, outside the observation space; only instructors (stand-ins for the human)
+and evaluation metrics may read it.
 
-* Observation: ``{"pixels": uint8 (H, W, 3), "truth": {name: scalar}}``. Truth:
-  ``lane_index`` (0 = rightmost lane), ``on_road``, ``heading_error`` (rad, car minus road),
-  ``lateral_offset`` (m from the road's centreline, positive right), ``steering`` (rad, the
-  wheel angle the held keys produced), ``speed`` (km/h), ``off_road_event`` and
-  ``crash_event`` (True on the step it happened), ``wrong_way`` (heading error beyond 90
-  degrees), ``in_designated_lane`` (on the road, in the second lane from the right).
+* Observation: the screen, ``Box(0, 255, (H, W, 3), uint8)``.
+* Info: ``{"truth": {name: 0-d array}}``, at reset and at every step, each entry in
+  :attr:`SteerGameEnv.truth_space`. Truth: ``lane_index`` (0 = rightmost lane), ``on_road``,
+  ``heading_error`` (rad, car minus road), ``lateral_offset`` (m from the road's centreline,
+  positive right), ``steering`` (rad, the wheel angle the held keys produced), ``speed``
+  (km/h), ``off_road_event`` and ``crash_event`` (True on the step it happened),
+  ``wrong_way`` (heading error beyond 90 degrees), ``in_designated_lane`` (on the road, in the
+  second lane from the right). TorchRL's side (:func:`steer_torchrl.envs.make_env`) reads it
+  into ``("truth", ...)`` with an info-dict reader.
 * Action: ``MultiDiscrete([3, 3])``: the steering key (none, left, right) and the pedal key
   (none, throttle, brake) held until the next decision.
 * Reward: always 0. The game has no reward; the agent learns one (paper section 4).
@@ -17,15 +22,18 @@ only instructors (stand-ins for the human) and evaluation metrics may read it.
   ``duration`` seconds of game time (0 disables it). Restarts come from the agent's side
   (:class:`~steer_torchrl.transforms.RestartDetector`), from pixels, as in the paper.
 
+The ids are registered by importing :mod:`steer_torchrl.game` (or anything that imports it);
+``gymnasium.make("steer_torchrl.game:steer_torchrl/county-v0")`` imports it for you.
+
 Examples:
     >>> import gymnasium as gym
     >>> import steer_torchrl.game  # registers the tracks
     >>> env = gym.make("steer_torchrl/county-v0")
     >>> obs, info = env.reset(seed=0)
-    >>> obs["pixels"].shape
-    (288, 384, 3)
+    >>> obs.shape, obs.dtype
+    ((288, 384, 3), dtype('uint8'))
     >>> obs, reward, terminated, truncated, info = env.step([0, 1])
-    >>> sorted(obs["truth"])[:3]
+    >>> sorted(info["truth"])[:3]
     ['crash_event', 'heading_error', 'in_designated_lane']
 """
 
@@ -144,23 +152,21 @@ class SteerGameEnv(gym.Env):
         self.latency_substeps = min(self.substeps, round(config.latency_ms * config.sim_hz / 1000))
         self.action_space = spaces.MultiDiscrete([3, 3])
         f32, inf = np.float32, np.inf
-        self.observation_space = spaces.Dict(
+        # The observation is the screen: a player sees nothing else.
+        self.observation_space = spaces.Box(0, 255, (config.height, config.width, 3), np.uint8)
+        # What ``info["truth"]`` holds; not part of the observation.
+        self.truth_space = spaces.Dict(
             {
-                "pixels": spaces.Box(0, 255, (config.height, config.width, 3), np.uint8),
-                "truth": spaces.Dict(
-                    {
-                        "lane_index": spaces.Box(0, self.track.n_lanes - 1, (), np.int64),
-                        "on_road": spaces.Box(0, 1, (), bool),
-                        "heading_error": spaces.Box(-np.pi, np.pi, (), f32),
-                        "lateral_offset": spaces.Box(-inf, inf, (), f32),
-                        "steering": spaces.Box(-inf, inf, (), f32),
-                        "speed": spaces.Box(0, inf, (), f32),
-                        "off_road_event": spaces.Box(0, 1, (), bool),
-                        "crash_event": spaces.Box(0, 1, (), bool),
-                        "wrong_way": spaces.Box(0, 1, (), bool),
-                        "in_designated_lane": spaces.Box(0, 1, (), bool),
-                    }
-                ),
+                "lane_index": spaces.Box(0, self.track.n_lanes - 1, (), np.int64),
+                "on_road": spaces.Box(0, 1, (), bool),
+                "heading_error": spaces.Box(-np.pi, np.pi, (), f32),
+                "lateral_offset": spaces.Box(-inf, inf, (), f32),
+                "steering": spaces.Box(-inf, inf, (), f32),
+                "speed": spaces.Box(0, inf, (), f32),
+                "off_road_event": spaces.Box(0, 1, (), bool),
+                "crash_event": spaces.Box(0, 1, (), bool),
+                "wrong_way": spaces.Box(0, 1, (), bool),
+                "in_designated_lane": spaces.Box(0, 1, (), bool),
             }
         )
         self.road: Road | None = None
@@ -196,7 +202,7 @@ class SteerGameEnv(gym.Env):
         self.steer, self.prev_steer_key, self.time = 0.0, STEER_NONE, 0.0
         self._was_on_road, self._was_crashed = True, False
         truth = self._truth()
-        return self._observe(truth), {}
+        return self._observe(truth), {"truth": truth}
 
     def step(self, action):
         steer_key, pedal_key = int(action[0]), int(action[1])
@@ -219,7 +225,7 @@ class SteerGameEnv(gym.Env):
         self._was_on_road = on_road_before
         truth = self._truth()
         truncated = bool(self.config.duration) and self.time >= self.config.duration - 1e-9
-        return self._observe(truth), 0.0, False, truncated, {}
+        return self._observe(truth), 0.0, False, truncated, {"truth": truth}
 
     def render(self) -> np.ndarray | None:
         return None if self._frame is None else self._frame.copy()
@@ -276,7 +282,7 @@ class SteerGameEnv(gym.Env):
         self._was_crashed = bool(car.crashed)
         return truth
 
-    def _observe(self, truth: dict) -> dict:
+    def _observe(self, truth: dict) -> np.ndarray:
         car = self.car
         others = [
             (v.position, v.heading, v.LENGTH, v.WIDTH) for v in self.road.vehicles if v is not car
@@ -286,7 +292,7 @@ class SteerGameEnv(gym.Env):
         if truth["wrong_way"]:
             hud.draw_wrong_way(frame, self.layout)
         self._frame = frame
-        return {"pixels": frame, "truth": truth}
+        return frame
 
     def config_dict(self) -> dict:
         return asdict(self.config)
