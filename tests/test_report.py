@@ -1,5 +1,6 @@
 """``steer-torchrl report``: the paper's Table 1, curves, frames and a video from a real (tiny) run."""
 
+import av
 import cv2
 
 from steer_torchrl.cli import main
@@ -70,6 +71,8 @@ def test_report_from_a_tiny_quickstart(tmp_path, capsys):
         assert (tmp_path / "report" / png).stat().st_size > 1000, png
     video = cv2.VideoCapture(str(tmp_path / "report" / "agent_il_safety.mp4"))
     assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 12
+    with av.open(str(tmp_path / "report" / "agent_il_safety.mp4")) as mp4:  # FFmpeg's probe
+        assert mp4.streams.video[0].codec_context.name == "h264"  # browsers play it; mp4v no
     (tmp_path / "report" / "report.md").unlink()  # by hand, with the CLI, as a user does
     assert main(["report", str(tmp_path), "--video-steps", "5"]) == 0
     assert "## Table 1: accidents per epoch" in (tmp_path / "report" / "report.md").read_text()
