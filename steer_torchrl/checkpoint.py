@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import re
 from pathlib import Path
 from typing import Any
 
@@ -37,13 +38,14 @@ def load_artifact(path: str | Path, what: str = "artifact", hint: str = "") -> d
         )
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError:  # weights_only met a class it will not build: never run it
-        raise ArtifactError(
-            f"{path}: refused to load {what}: it holds Python objects, not only tensors and "
-            "numbers, and loading them could run code (torch.load weights_only=True); "
-            "delete it and re-run its stage"
-        ) from None
-    except Exception as err:  # a truncated or foreign file
+    except Exception as err:  # a truncated, foreign or tampered file
+        blocked = re.search(r"GLOBAL ([\w.]+)", str(err))  # weights_only refused a callable
+        if isinstance(err, pickle.UnpicklingError) and blocked:
+            raise ArtifactError(
+                f"{path}: refused to load {what}: it holds Python objects ({blocked[1]}), not "
+                "only tensors and numbers, and loading them could run code (torch.load "
+                "weights_only=True); delete it and re-run its stage"
+            ) from None
         raise ArtifactError(
             f"{path}: cannot read {what} ({type(err).__name__}); re-run its stage"
         ) from None

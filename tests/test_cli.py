@@ -65,6 +65,9 @@ def test_a_malicious_checkpoint_is_refused_with_one_line(tmp_path):
     with pytest.raises(ArtifactError, match="refused to load") as err:
         load_artifact(evil, "policy")
     assert "\n" not in str(err.value) and not marker.exists()
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")  # damage is not an attack
+    with pytest.raises(ArtifactError, match=r"cannot read policy \(UnpicklingError\)"):
+        load_artifact(tmp_path / "junk.pt", "policy")
     # Through the CLI, as a user would meet it: one line, exit 2, and the code never ran.
     res = _cli("record", "corrections", "--policy", str(evil), "--frames", "5", "--out",
                str(tmp_path / "c.mcap"), "--quiet")  # fmt: skip
