@@ -478,3 +478,11 @@ def test_rounds_agent_acts_in_the_precision_q_was_trained_in():
     td = agent(TensorDict({"observation": torch.rand(6, 144, 192)}, []))
     assert td["action"].shape == (3,) and agent.takeovers == 1
     assert s.cfg.conv_dtype == p.cfg.conv_dtype == "bfloat16" and agent.fused is not None
+
+
+def test_resuming_another_arms_checkpoint_is_a_user_error(nets, tmp_path):
+    from steer_torchrl.checkpoint import ArtifactError, save_atomic
+
+    save_atomic({"arm": "random"}, tmp_path / "checkpoint.pt")
+    with pytest.raises(ArtifactError, match="holds a 'random' run; use another --out"):
+        rl(RLConfig(arm="il", **TINY), tmp_path, **nets, progress=False)

@@ -37,7 +37,7 @@ from torchrl.envs import ExcludeTransform, InitTracker, TransformedEnv
 from torchrl.modules import EGreedyModule
 from torchrl.objectives import DQNLoss, HardUpdate
 
-from steer_torchrl.checkpoint import save_atomic
+from steer_torchrl.checkpoint import ArtifactError, load_artifact, save_atomic
 from steer_torchrl.collectors import (
     BACKENDS,
     CollectorConfig,
@@ -658,9 +658,9 @@ def _train_q(
     frames, updates, credit, rows, epoch = 0, 0, 0.0, [], {}
     ckpt_path = out_dir / "checkpoint.pt"
     if ckpt_path.exists():
-        ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+        ck = load_artifact(ckpt_path, "stage 5's resume checkpoint")
         if ck["arm"] != cfg.arm:
-            raise ValueError(
+            raise ArtifactError(
                 f"{out_dir} holds a {ck['arm']!r} run; use another --out for {cfg.arm!r}"
             )
         loss_fn.load_state_dict(ck["loss"])  # Q (theta) and its target (theta~)
