@@ -57,3 +57,16 @@ def test_table_says_where_the_ordering_holds(tmp_path):
     assert lines[0].startswith("- epochs 0–0.5: does not hold")  # IL + Safety == IL
     assert lines[-1].startswith("- epochs 6.5–20: holds, intervals disjoint")
     assert "P alone (3 epochs of 750 frames" in text  # il's only, once per seed
+
+
+def test_compare_reads_each_runs_first_frames_only(tmp_path):
+    from tools.compare import compare
+
+    for seed in range(3):
+        _write(tmp_path / "long", "il", seed, [1] * 6 + [50] * 14)  # 20 epochs
+        _write(tmp_path / "short", "il", seed, [3 + seed] * 6)  # 6 epochs
+    text = compare({"long": tmp_path / "long", "short": tmp_path / "short"}, ["il"], 4500, (1, 5),
+                   metrics=(("accidents", "accidents", 1),))  # fmt: skip
+    rows = [ln for ln in text.splitlines() if ln.startswith(("| long", "| short"))]
+    assert rows[0] == "| long | IL | [0, 1, 2] | 1.0 ± 0.0 |"  # epochs 6+ are past 4 500 frames
+    assert rows[1].startswith("| short | IL | [0, 1, 2] | 4.0 ± 2.5")  # 4.303 * 1 / sqrt(3)
