@@ -157,7 +157,9 @@ class InstructorSchema:
 
 @dataclasses.dataclass
 class LoggerSchema:
-    """Where metrics go: ``csv`` (always, beside PNG curves) or ``tensorboard`` as well."""
+    """The TorchRL logger the stages also log to (``metrics.csv`` is always written): a kind of
+    :data:`steer_torchrl.loggers.LOGGERS` (``csv``, ``tensorboard``, ``wandb``, ``mlflow``);
+    in no cache hash."""
 
     kind: str = "csv"
 
@@ -410,12 +412,14 @@ def stage_configs(cfg: DictConfig) -> dict[str, Any]:
 
     They are the stages' own dataclasses, built with the stage graph's helpers (``_env``,
     ``_train``, ``_cnn``, ``_record_config``): their ``__post_init__`` checks the values, and fixed choices come from one table each (the
-    collector's ``BACKENDS``, the RL stage's ``ARMS``, the CNN's ``CONV_DTYPES``), so nothing
+    collector's ``BACKENDS``, the RL stage's ``ARMS``, the CNN's ``CONV_DTYPES``, the loggers'
+    ``LOGGERS``), so nothing
     here repeats a check. :func:`load_recipe` calls every one, so a bad setting fails when
     the recipe loads rather than days later when its stage starts. Every section is built
     whether or not the recipe runs its stage: a bad value is a mistake either way.
     """
     from steer_torchrl.collectors import CollectorConfig
+    from steer_torchrl.loggers import LoggerConfig
     from steer_torchrl.stage_graph import _cnn, _env, _record_config, _train
     from steer_torchrl.stages import ImitationConfig, RewardConfig, SafetyConfig
     from steer_torchrl.stages import UnsupervisedConfig as Unsupervised
@@ -450,6 +454,7 @@ def stage_configs(cfg: DictConfig) -> dict[str, Any]:
         "'dagger'": dagger,
         "'collector'": lambda: CollectorConfig.from_mapping(cfg.collector),
         "'rl'": lambda: rl_configs(cfg),
+        "'logger'": lambda: LoggerConfig(kind=cfg.logger.kind),
     }
 
 

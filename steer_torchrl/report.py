@@ -6,13 +6,16 @@ budget), average reward and average action value per epoch for each arm with P's
 line, the takeover fraction, random initialisation with and without safety, the reward-quality
 ablation (when the run has it), sample frames with R's and S's values in the lower-right corner,
 an MP4 of the trained agent with those overlays and, for a run with ``rounds: N``, a table of
-the rounds (R's accuracy, each arm's average reward and accidents per round).
+the rounds (R's accuracy, each arm's average reward and accidents per round). The figures and
+the agent's video also go to the run's TorchRL logger (``logger.kind`` of its config), where it
+takes them (experiment ``report``; :mod:`steer_torchrl.loggers`).
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +24,7 @@ import numpy as np
 import torch
 
 from steer_torchrl.checkpoint import ArtifactError
+from steer_torchrl.loggers import LoggerConfig, close_logger, log_images, log_video, make_logger
 
 __all__ = ["PAPER_PERIODS", "periods", "rounds_section", "write_report"]
 
@@ -89,13 +93,16 @@ def _overlay(frame: np.ndarray, r: float, s: float | None) -> np.ndarray:
     return out
 
 
-def _drive_agent(run_dir: Path, arm: str, steps: int, out_dir: Path) -> dict[str, Any]:
+def _drive_agent(
+    run_dir: Path, arm: str, steps: int, out_dir: Path, keep: list | None = None
+) -> dict[str, Any]:
     """Drive the trained agent of ``arm`` as stage 5 built it; frames with R and S.
 
     The run's own networks (P: DAgger's where the run replaced imitation's with it, as every
     stage after it did) and its own env config (track, latency, physics rate, transforms),
     read from ``config.yaml``. The agent is stage 5's (greedy Q, P taking over where S is
     below its threshold in a safety arm: :func:`~steer_torchrl.stage_graph.AgentDriver`).
+    ``keep``: a list the video's frames are appended to, at half size (for the logger).
     """
     from omegaconf import OmegaConf
 
@@ -132,6 +139,8 @@ def _drive_agent(run_dir: Path, arm: str, steps: int, out_dir: Path) -> dict[str
             td, nxt = env.step_and_maybe_reset(td)
             frame = _overlay(td["pixels"].numpy(), float(td["next", "reward"]), score)
             video.write(frame)
+            if keep is not None:
+                keep.append(cv2.resize(frame, (frame.shape[1] // 2, frame.shape[0] // 2)))
             if t % max(1, steps // 6) == 0 and len(samples) < 6:
                 samples.append(frame)
             td = nxt
@@ -153,6 +162,8 @@ def write_report(run_dir: str | Path, video_steps: int = 300) -> Path:
         raise ArtifactError(f"{run_dir}: not a run directory (no config.yaml); run a recipe first")
     out = run_dir / "report"
     out.mkdir(exist_ok=True)
+    logger = _logger_of(run_dir)
+    frames = [] if logger is not None and logger.takes_video else None
     lines = [f"# Report: {run_dir.name}", ""]
     stages = {}
     for info in sorted(run_dir.glob("*/stage.json")):
@@ -237,7 +248,7 @@ def write_report(run_dir: str | Path, video_steps: int = 300) -> Path:
                 "Reward-quality ablation: not in this run (add stage `reward_ablation` and `rl.ablation_arm`).",
             ]
         arm = "il_safety" if "il_safety" in arms else next(iter(arms))
-        drive = _drive_agent(run_dir, arm, video_steps, out)
+        drive = _drive_agent(run_dir, arm, video_steps, out, frames)
         policy_rel = Path(drive["policy"]).relative_to(run_dir)
         lines += ["", f"## The trained agent ({ARM_NAMES.get(arm, arm)})", "",
                   f"Stage 5's agent on the run's env: track {drive['track']}, latency "
@@ -250,7 +261,26 @@ def write_report(run_dir: str | Path, video_steps: int = 300) -> Path:
     lines += rounds_section(run_dir)
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
+    if logger is not None and (logger.takes_images or frames):
+        log = make_logger(logger, out, fresh=True)  # a report is written whole each time
+        log_images(log, sorted(out.glob("*.png")))
+        if frames:  # the agent's video, at 10 decisions a second as the MP4
+            log_video(log, f"agent_{arm}", frames, fps=10.0)
+        close_logger(log)
     return path
+
+
+def _logger_of(run_dir: Path) -> LoggerConfig | None:
+    """The run's logger settings from its ``config.yaml`` (None, with a warning, where this
+    machine lacks its package: the report itself does not need it)."""
+    from omegaconf import OmegaConf
+
+    kind = OmegaConf.select(OmegaConf.load(run_dir / "config.yaml"), "logger.kind", default="csv")
+    try:
+        return LoggerConfig(kind=kind, run_dir=str(run_dir))
+    except ValueError as err:
+        warnings.warn(f"the report's figures go to no logger: {err}", stacklevel=3)
+        return None
 
 
 def _stage_metrics(stage_dir: Path) -> dict[str, Any]:

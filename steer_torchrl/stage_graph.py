@@ -145,13 +145,22 @@ def _train(node: DictConfig, seed: int) -> TrainConfig:
     return TrainConfig(**{**OmegaConf.to_container(node, resolve=True), "seed": seed})
 
 
+def _logger(cfg: DictConfig):
+    """The run's TorchRL logger settings (``logger``): where the stages log, in no cache hash."""
+    from steer_torchrl.loggers import LoggerConfig
+    from steer_torchrl.recipes import run_dir_of
+
+    return LoggerConfig(kind=cfg.logger.kind, run_dir=str(run_dir_of(cfg)))
+
+
 def _unsupervised(cfg, out, inputs, progress):
     from steer_torchrl.stages import UnsupervisedConfig, unsupervised
 
     ucfg = UnsupervisedConfig(
         train=_train(cfg.stage.unsupervised, cfg.seed), cnn=_cnn(cfg, "policy")
     )
-    return unsupervised(ucfg, _frames(cfg, inputs["demos"], progress), out, progress)
+    data = _frames(cfg, inputs["demos"], progress)
+    return unsupervised(ucfg, data, out, progress, logger=_logger(cfg))
 
 
 def _imitation(cfg, out, inputs, progress):
@@ -159,9 +168,8 @@ def _imitation(cfg, out, inputs, progress):
 
     icfg = ImitationConfig(train=_train(cfg.stage.imitation, cfg.seed), cnn=_cnn(cfg, "policy"))
     encoder = inputs.get("encoder") if cfg.stage.use_encoder else None
-    return imitation(
-        icfg, _frames(cfg, inputs["demos"], progress), out, encoder=encoder, progress=progress
-    )
+    data = _frames(cfg, inputs["demos"], progress)
+    return imitation(icfg, data, out, encoder=encoder, progress=progress, logger=_logger(cfg))
 
 
 def _dagger(cfg, out, inputs, progress):
@@ -176,9 +184,8 @@ def _dagger(cfg, out, inputs, progress):
         rounds=d.rounds, frames=d.frames, beta=d.beta, warm_start=d.warm_start,
         imitation=ImitationConfig(train=train, cnn=cnn), record=_record_config(cfg), seed=cfg.seed,
     )  # fmt: skip
-    res = dagger(
-        dcfg, _frames(cfg, inputs["demos"], progress), inputs["policy"], out, _env(cfg), progress
-    )
+    data = _frames(cfg, inputs["demos"], progress)
+    res = dagger(dcfg, data, inputs["policy"], out, _env(cfg), progress, logger=_logger(cfg))
     return {k: v for k, v in res.items() if k != "rounds"} | {"rounds": len(res["rounds"])}
 
 
@@ -211,9 +218,8 @@ def _reward(fraction_key: str | None, artifact: str):
             cnn=_cnn(cfg, "reward"),
             data_fraction=fraction,
         )
-        res = reward_induction(
-            rcfg, _frames(cfg, inputs["reward_labels"], progress), out, inputs["policy"], progress
-        )
+        data = _frames(cfg, inputs["reward_labels"], progress)
+        res = reward_induction(rcfg, data, out, inputs["policy"], progress, logger=_logger(cfg))
         if artifact != "reward.pt":
             os.replace(out / "reward.pt", out / artifact)
         return res
@@ -228,9 +234,8 @@ def _safety(cfg, out, inputs, progress):
         train=_train(cfg.stage.safety, cfg.seed), cnn=_cnn(cfg, "safety"),
         unsafe_recall=cfg.stage.unsafe_recall, required_accuracy=cfg.stage.required_accuracy,
     )  # fmt: skip
-    return safety(
-        scfg, _frames(cfg, inputs["safety_labels"], progress), out, inputs["policy"], progress
-    )
+    data = _frames(cfg, inputs["safety_labels"], progress)
+    return safety(scfg, data, out, inputs["policy"], progress, logger=_logger(cfg))
 
 
 def _die_with_parent() -> None:
@@ -270,14 +275,17 @@ def rl_config(cfg: DictConfig, arm: str, seed: int | None = None, **overrides: A
     )  # fmt: skip
 
 
-def run_arms(jobs: list[tuple], parallel: int = 1, progress: bool = True) -> list[dict[str, Any]]:
+def run_arms(
+    jobs: list[tuple], parallel: int = 1, progress: bool = True, logger=None
+) -> list[dict[str, Any]]:
     """Run :func:`~steer_torchrl.stages.rl.rl` on each ``(cfg, out_dir, policy, reward,
     safety[, judge])``, ``parallel`` at a time, one process each (spawned: no forked torch state), each
-    progress bar on its own line. Every job resumes from its own checkpoint."""
+    progress bar on its own line. Every job resumes from its own checkpoint. ``logger``: a
+    :class:`~steer_torchrl.loggers.LoggerConfig`, from which each job makes its own logger."""
     from steer_torchrl.stages.rl import rl
 
     def kwargs(job: tuple) -> dict[str, Any]:  # a sixth element: the judge reward network
-        return {"judge": job[5]} if len(job) > 5 else {}
+        return {"logger": logger} | ({"judge": job[5]} if len(job) > 5 else {})
 
     if parallel <= 1 or len(jobs) <= 1:
         return [rl(*job[:5], progress, **kwargs(job)) for job in jobs]
@@ -310,7 +318,7 @@ def _rl(cfg, out, inputs, progress):
         + ((inputs["reward"],) if reward != inputs["reward"] else ())
         for name, arm, reward in plan
     ]
-    done = run_arms(jobs, cfg.rl.parallel_arms, progress)
+    done = run_arms(jobs, cfg.rl.parallel_arms, progress, _logger(cfg))
     results = {name: {k: v for k, v in res.items() if k != "rows"}
                for (name, _, _), res in zip(plan, done)}  # fmt: skip
     # The paper's yardstick: P's own average reward under R ("-0.45" in the paper).
@@ -353,7 +361,7 @@ STAGES: dict[str, StageDef] = {
     "safety": StageDef(_safety, ("safety_labels", "policy"), ("safety",),
                        ("env", "model", "stage.safety", "stage.unsafe_recall", "stage.required_accuracy", "seed"),
                        "stage 4: S(s) and its threshold"),
-    "rl": StageDef(_rl, ("policy", "reward", "safety", "reward_ablation?"), ("q",), ("env", "rl", "collector", "logger", "seed"),
+    "rl": StageDef(_rl, ("policy", "reward", "safety", "reward_ablation?"), ("q",), ("env", "rl", "collector", "seed"),
                    "stage 5: double DQN on the learned reward, with the safety module, per arm"),
 }  # fmt: skip
 
@@ -531,7 +539,7 @@ def _reward_union(k: int):
         paths = recordings(list(inputs["reward_labels"]))  # rounds 1..k
         data = FrameDataset.from_recordings(paths, _env(cfg), progress=progress, scratch_dir=out)
         rcfg = RewardConfig(train=_train(cfg.stage.reward, cfg.seed), cnn=_cnn(cfg, "reward"))
-        res = reward_induction(rcfg, data, out, inputs["policy"], progress)
+        res = reward_induction(rcfg, data, out, inputs["policy"], progress, logger=_logger(cfg))
         return {**res, "union_samples": len(data), "label_recordings": [str(p) for p in paths]}
 
     return run

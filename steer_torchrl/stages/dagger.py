@@ -35,6 +35,7 @@ import torch
 
 from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.envs import EnvConfig
+from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig, make_policy_module
 from steer_torchrl.record import RecordConfig, record
 from steer_torchrl.stages.artifacts import load_network
@@ -110,6 +111,7 @@ def dagger(
     env: EnvConfig | None = None,
     progress: bool = True,
     final_eval: tuple[int, float] | None = None,
+    logger: LoggerConfig | None = None,
 ) -> dict[str, Any]:
     """Run ``cfg.rounds`` DAgger rounds from ``policy``; writes ``out_dir/policy.pt``.
 
@@ -122,6 +124,8 @@ def dagger(
         progress: show progress bars.
         final_eval: ``(runs, seconds)`` of the evaluation after the last round, instead of
             ``cfg.eval_runs`` / ``cfg.eval_seconds``.
+        logger: also log each retraining's epochs there (experiments
+            ``<stage>/round<r>/imitation``).
 
     Returns:
         ``artifact`` (the final P), the last round's validation metrics and ``rounds``: per
@@ -172,6 +176,7 @@ def dagger(
             rdir / "imitation",
             progress=progress,
             init=current if cfg.warm_start else None,
+            logger=logger,
         )
         current = Path(res["artifact"])
         _, val_idx = split(data, cfg.imitation.train)

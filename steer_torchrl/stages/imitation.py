@@ -17,6 +17,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 
 from steer_torchrl.data.frames import FrameDataset
+from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig, PaperCNN, init_from
 from steer_torchrl.stages.artifacts import load_network, save_network
 from steer_torchrl.stages.training import TrainConfig, fit, seed_everything, split
@@ -68,6 +69,7 @@ def imitation(
     encoder: str | Path | None = None,
     progress: bool = True,
     init: str | Path | None = None,
+    logger: LoggerConfig | None = None,
 ) -> dict[str, Any]:
     """Train P on demonstrations; writes ``out_dir/policy.pt`` and the stage's metrics.
 
@@ -79,6 +81,7 @@ def imitation(
         progress: show a progress bar.
         init: a ``policy.pt`` to start from (all its parameters; e.g. the previous DAgger
             round's P). Its network shape must match ``cfg.cnn``.
+        logger: also log each epoch's metrics there (:mod:`steer_torchrl.loggers`).
 
     Returns:
         The validation metrics of the kept parameters, the split sizes and the artifact path.
@@ -96,7 +99,16 @@ def imitation(
     train_idx, val_idx = split(data, cfg.train)
     train_idx = subsample_blocks(train_idx, cfg.data_fraction, cfg.train.block_len, cfg.train.seed)
     result = fit(
-        "imitation", model, data, train_idx, val_idx, policy_loss, cfg.train, out_dir, progress
+        "imitation",
+        model,
+        data,
+        train_idx,
+        val_idx,
+        policy_loss,
+        cfg.train,
+        out_dir,
+        progress,
+        logger=logger,
     )
     metrics = {
         **result["best"],

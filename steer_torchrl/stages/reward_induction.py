@@ -16,6 +16,7 @@ import torch
 from tensordict import TensorDict
 
 from steer_torchrl.data.frames import FrameDataset
+from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig, PaperCNN, init_from
 from steer_torchrl.stages.artifacts import load_network, save_network
 from steer_torchrl.stages.imitation import subsample_blocks
@@ -69,6 +70,7 @@ def train_label_network(
     out_dir: Path,
     policy: str | Path | None,
     progress: bool,
+    logger: LoggerConfig | None = None,
 ) -> tuple[PaperCNN, dict[str, Any], torch.Tensor]:
     """Shared by stages 3 and 4: init from P, fit on labels, keep the best validation sign accuracy."""
     seed_everything(cfg.train.seed)
@@ -77,7 +79,18 @@ def train_label_network(
         p, _ = load_network(policy, head="policy", what="policy")
         init_from(model, p, cfg.init_layers)
     train_idx, val_idx = labelled_split(data, cfg)
-    result = fit(stage, model, data, train_idx, val_idx, label_loss, cfg.train, out_dir, progress)
+    result = fit(
+        stage,
+        model,
+        data,
+        train_idx,
+        val_idx,
+        label_loss,
+        cfg.train,
+        out_dir,
+        progress,
+        logger=logger,
+    )
     labels = data.meta["label"][train_idx]
     metrics = {
         **result["best"],
@@ -96,6 +109,7 @@ def reward_induction(
     out_dir: str | Path,
     policy: str | Path | None = None,
     progress: bool = True,
+    logger: LoggerConfig | None = None,
 ) -> dict[str, Any]:
     """Train R on reward labels; writes ``out_dir/reward.pt``.
 
@@ -105,10 +119,11 @@ def reward_induction(
         out_dir: the stage's directory.
         policy: P's ``policy.pt`` to initialise R's trunk from.
         progress: show a progress bar.
+        logger: also log each epoch's metrics there (:mod:`steer_torchrl.loggers`).
     """
     out_dir = Path(out_dir)
     model, metrics, _ = train_label_network(
-        "reward_induction", "reward", cfg, data, out_dir, policy, progress
+        "reward_induction", "reward", cfg, data, out_dir, policy, progress, logger
     )
     path = save_network(model, out_dir / "reward.pt", "reward_induction", metrics)
     return {"artifact": str(path), **metrics}

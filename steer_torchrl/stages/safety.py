@@ -18,6 +18,7 @@ from typing import Any
 import torch
 
 from steer_torchrl.data.frames import FrameDataset
+from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig
 from steer_torchrl.stages.artifacts import save_network
 from steer_torchrl.stages.reward_induction import RewardConfig, train_label_network
@@ -85,11 +86,13 @@ def safety(
     out_dir: str | Path,
     policy: str | Path | None = None,
     progress: bool = True,
+    logger: LoggerConfig | None = None,
 ) -> dict[str, Any]:
-    """Train S on safety labels and choose its threshold; writes ``out_dir/safety.pt``."""
+    """Train S on safety labels and choose its threshold; writes ``out_dir/safety.pt``
+    (``logger``: also log each epoch's metrics there)."""
     out_dir = Path(out_dir)
     model, metrics, val_idx = train_label_network(
-        "safety", "safety", cfg, data, out_dir, policy, progress
+        "safety", "safety", cfg, data, out_dir, policy, progress, logger
     )
     # Threshold on alternate validation blocks, report on the others.
     blocks = torch.split(val_idx, cfg.train.block_len)

@@ -5,7 +5,8 @@ parameters that achieved best validation accuracy were chosen". Each stage gives
 loss and a score on batches of a :class:`~steer_torchrl.data.frames.FrameDataset`; this loop
 does the rest, as any stage of this project should:
 
-* a progress bar; per-epoch metrics in ``metrics.csv``; ``learning_curve.png``;
+* a progress bar; per-epoch metrics in ``metrics.csv``; ``learning_curve.png``; the same
+  rows in the run's TorchRL logger, step = epoch (:mod:`steer_torchrl.loggers`);
 * ``checkpoint.pt`` after every epoch (model, optimiser, RNG states, rows, best so far),
   written atomically; a rerun of the same stage resumes after the last finished epoch;
 * deterministic under a seed (shuffling uses its own generator; CPU kernels are).
@@ -28,6 +29,7 @@ from torch import nn
 
 from steer_torchrl.checkpoint import load_artifact, save_atomic
 from steer_torchrl.data.frames import FrameDataset
+from steer_torchrl.loggers import LoggerConfig, close_logger, log_row, make_logger
 
 __all__ = ["TrainConfig", "fit", "plot_curves", "seed_everything", "split"]
 
@@ -153,6 +155,7 @@ def fit(
     out_dir: str | Path,
     progress: bool = True,
     params: list[nn.Parameter] | None = None,
+    logger: LoggerConfig | None = None,
 ) -> dict[str, Any]:
     """Train ``model`` and keep its best-validation parameters (loaded into it on return).
 
@@ -165,6 +168,7 @@ def fit(
         out_dir: where ``metrics.csv``, ``learning_curve.png`` and ``checkpoint.pt`` go.
         progress: show a progress bar.
         params: the parameters to optimise (default: all of the model's).
+        logger: also log each epoch's row there (experiment: ``out_dir``'s path in the run).
 
     Returns:
         ``{"best_epoch", "best": {val metrics}, "rows": [...], "resumed_from": epoch}``.
@@ -192,6 +196,7 @@ def fit(
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.epochs * steps, initial=start_epoch * steps, desc=name, unit="step")
+    log = make_logger(logger, out_dir, fresh=start_epoch == 0) if start_epoch < cfg.epochs else None
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.perf_counter()
         model.train()
@@ -235,10 +240,12 @@ def fit(
             },
             ckpt_path,
         )
+        log_row(log, row, by="epoch")
         if bar is not None:
             bar.set_postfix(epoch=epoch, **{f"val_{cfg.select}": f"{val[cfg.select]:.3f}"})
     if bar is not None:
         bar.close()
+    close_logger(log)
     if best_state is not None:
         model.load_state_dict(best_state)
     best = {k[4:]: v for k, v in rows[best_epoch].items() if k.startswith("val_")} if rows else {}

@@ -14,6 +14,7 @@ import torch
 from tensordict import TensorDict
 
 from steer_torchrl.data.frames import FrameDataset
+from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig, ConvAutoencoder
 from steer_torchrl.stages.artifacts import save_network
 from steer_torchrl.stages.training import TrainConfig, fit, seed_everything, split
@@ -41,9 +42,14 @@ def reconstruction_loss(
 
 
 def unsupervised(
-    cfg: UnsupervisedConfig, data: FrameDataset, out_dir: str | Path, progress: bool = True
+    cfg: UnsupervisedConfig,
+    data: FrameDataset,
+    out_dir: str | Path,
+    progress: bool = True,
+    logger: LoggerConfig | None = None,
 ) -> dict[str, Any]:
-    """Train the autoencoder on any recordings (labels ignored); writes ``out_dir/encoder.pt``."""
+    """Train the autoencoder on any recordings (labels ignored); writes ``out_dir/encoder.pt``
+    (``logger``: also log each epoch's metrics there)."""
     out_dir = Path(out_dir)
     seed_everything(cfg.train.seed)
     model = ConvAutoencoder(cfg.cnn)
@@ -58,6 +64,7 @@ def unsupervised(
         cfg.train,
         out_dir,
         progress,
+        logger=logger,
     )
     metrics = {
         "val_reconstruction_mse": -result["best"]["neg_loss"],

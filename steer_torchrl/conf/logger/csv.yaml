@@ -1,2 +1,2 @@
-# Metrics as CSV (and PNG curves) in each stage's directory.
+# Metrics as CSV: each stage's metrics.csv and PNG curves, and TorchRL's CSVLogger in logs/ under the run.
 kind: csv
