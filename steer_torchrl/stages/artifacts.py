@@ -14,8 +14,15 @@ from torch import nn
 
 from steer_torchrl.checkpoint import ArtifactError, load_artifact, save_atomic
 from steer_torchrl.models import CNNConfig, ConvAutoencoder, PaperCNN
+from steer_torchrl.transforms import LearnedReward, SafetyArbiter
 
-__all__ = ["cnn_config_dict", "load_network", "save_network"]
+__all__ = [
+    "cnn_config_dict",
+    "learned_reward_from_artifact",
+    "load_network",
+    "safety_arbiter_from_artifacts",
+    "save_network",
+]
 
 
 def cnn_config_dict(cfg: CNNConfig) -> dict[str, Any]:
@@ -65,3 +72,57 @@ def load_network(
     if head is not None and art["cnn"]["head"] != head and art.get("stage") != "unsupervised":
         raise ArtifactError(f"{path}: a {art['cnn']['head']} network, expected a {head} network")
     return model.eval(), art
+
+
+def learned_reward_from_artifact(
+    path: str | Path, in_key: str = "observation", out_key: str = "reward"
+) -> LearnedReward:
+    """:class:`~steer_torchrl.transforms.LearnedReward` with R read from ``reward.pt`` (stage 3).
+
+    The target of :class:`~steer_torchrl.transforms.learned_reward.LearnedRewardConfig`.
+
+    Examples:
+        >>> import tempfile
+        >>> from steer_torchrl.models import PaperCNN
+        >>> path = save_network(PaperCNN(head="reward"), tempfile.mkdtemp() + "/r.pt", "reward")
+        >>> learned_reward_from_artifact(path).out_keys
+        ['reward']
+    """
+    net, _ = load_network(path, head="reward", what="reward network")
+    return LearnedReward(net, in_key=in_key, out_key=out_key)
+
+
+def safety_arbiter_from_artifacts(
+    safety: str | Path,
+    policy: str | Path,
+    threshold: float | None = None,
+    hold: int = 0,
+    in_key: str = "observation",
+    action_key: str = "action",
+) -> SafetyArbiter:
+    """:class:`~steer_torchrl.transforms.SafetyArbiter` with S from ``safety.pt`` and P from
+    ``policy.pt``; ``threshold=None`` takes the one stage 4 chose (``safety.pt``'s ``extra``).
+
+    The target of :class:`~steer_torchrl.transforms.safety_arbiter.SafetyArbiterConfig`.
+
+    Examples:
+        >>> import tempfile
+        >>> from steer_torchrl.models import PaperCNN
+        >>> d = tempfile.mkdtemp()
+        >>> s = save_network(PaperCNN(head="safety"), d + "/s.pt", "safety", {}, {"threshold": 0.1})
+        >>> p = save_network(PaperCNN(head="policy"), d + "/p.pt", "imitation")
+        >>> safety_arbiter_from_artifacts(s, p).threshold  # stage 4's
+        0.1
+        >>> safety_arbiter_from_artifacts(s, p, threshold=0.5).threshold
+        0.5
+    """
+    s, art = load_network(safety, head="safety", what="safety network")
+    p, _ = load_network(policy, head="policy", what="policy network")
+    if threshold is None:
+        if "threshold" not in art.get("extra", {}):
+            raise ArtifactError(
+                f"{safety}: no threshold in the safety network's artifact; give one "
+                "(threshold=...) or re-run stage 4, which stores it"
+            )
+        threshold = float(art["extra"]["threshold"])
+    return SafetyArbiter(s, p, threshold, hold=hold, in_key=in_key, action_key=action_key)

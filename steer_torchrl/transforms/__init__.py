@@ -9,35 +9,51 @@ Preprocess             ``pixels``                   ``observation`` (3x144x192, 
 SpeedIndicatorMask     ``observation``              ``observation``
 FramePair              ``observation``              ``observation`` (6x144x192)
 =====================  ===========================  ===========================================
+
+Each transform has a config beside it (``CruiseControlConfig``, ...): TorchRL config-store
+entries ``transform/steer_<name>`` once :func:`steer_torchrl.torchrl_configs.register` has run.
 """
 
-from steer_torchrl.transforms.cruise_control import HUD_SPEED_KEY, CruiseControl
-from steer_torchrl.transforms.frame_pair import FramePair, pair_indices
-from steer_torchrl.transforms.preprocess import Preprocess
+from steer_torchrl.transforms.cruise_control import (
+    HUD_SPEED_KEY,
+    CruiseControl,
+    CruiseControlConfig,
+)
+from steer_torchrl.transforms.frame_pair import FramePair, FramePairConfig, pair_indices
+from steer_torchrl.transforms.preprocess import Preprocess, PreprocessConfig
 from steer_torchrl.transforms.restart_detector import (
     RESTART_NONE,
     RESTART_STUCK,
     RESTART_WRONG_WAY,
     RestartDetector,
+    RestartDetectorConfig,
 )
-from steer_torchrl.transforms.speed_indicator_mask import SpeedIndicatorMask
+from steer_torchrl.transforms.speed_indicator_mask import (
+    SpeedIndicatorMask,
+    SpeedIndicatorMaskConfig,
+)
 
 __all__ = [
     "CruiseControl",
+    "CruiseControlConfig",
     "FramePair",
+    "FramePairConfig",
     "HUD_SPEED_KEY",
     "Preprocess",
+    "PreprocessConfig",
     "RESTART_NONE",
     "RESTART_STUCK",
     "RESTART_WRONG_WAY",
     "RestartDetector",
+    "RestartDetectorConfig",
     "SpeedIndicatorMask",
+    "SpeedIndicatorMaskConfig",
     "pair_indices",
 ]
 
 # RL stage (issue 5): LearnedReward reads ``observation``, writes ``("next", "reward")`` = R(s_t);
 # SafetyArbiter reads ``observation``, writes ``("safety", "score" | "takeover")``, inv ``action``.
-from steer_torchrl.transforms.learned_reward import LearnedReward  # noqa: E402
-from steer_torchrl.transforms.safety_arbiter import SafetyArbiter  # noqa: E402
+from steer_torchrl.transforms.learned_reward import LearnedReward, LearnedRewardConfig  # noqa: E402
+from steer_torchrl.transforms.safety_arbiter import SafetyArbiter, SafetyArbiterConfig  # noqa: E402
 
-__all__ += ["LearnedReward", "SafetyArbiter"]
+__all__ += ["LearnedReward", "LearnedRewardConfig", "SafetyArbiter", "SafetyArbiterConfig"]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Composite, OneHot, Unbounded
@@ -11,7 +13,7 @@ from steer_torchrl.game.dynamics import PEDAL_BRAKE, PEDAL_NONE, PEDAL_THROTTLE
 from steer_torchrl.game.hud import read_speed
 from steer_torchrl.transforms._common import ResetCallsCall
 
-__all__ = ["CruiseControl", "HUD_SPEED_KEY"]
+__all__ = ["CruiseControl", "CruiseControlConfig", "HUD_SPEED_KEY"]
 
 HUD_SPEED_KEY = ("hud", "speed")
 
@@ -94,3 +96,26 @@ class CruiseControl(ResetCallsCall, Transform):
             3, shape=(*game.shape[:-2], 3), dtype=game.dtype, device=game.device
         )
         return input_spec
+
+
+@dataclass
+class CruiseControlConfig:
+    """TorchRL config of :class:`CruiseControl` (``transform/steer_cruise_control``).
+
+    The constructor's fields. A virtual subclass of TorchRL's
+    ``TransformConfig`` once :func:`steer_torchrl.torchrl_configs.register` has run, so that
+    importing this module leaves TorchRL's config package and Hydra's ConfigStore alone.
+
+    Examples:
+        >>> from hydra.utils import instantiate
+        >>> instantiate(CruiseControlConfig(target_kmh=40.0)).target_kmh
+        40.0
+    """
+
+    target_kmh: float = 50.0
+    band_kmh: float = 1.0
+    in_key: str = "pixels"
+    _target_: str = "steer_torchrl.transforms.cruise_control.CruiseControl"
+
+    def __post_init__(self) -> None:
+        """TorchRL's configs all have one (``ConfigBase``); there is nothing to check here."""

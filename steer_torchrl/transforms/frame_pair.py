@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
@@ -12,7 +13,7 @@ from torchrl.envs.transforms import ObservationTransform
 
 from steer_torchrl.transforms._common import reset_mask
 
-__all__ = ["FramePair", "pair_indices"]
+__all__ = ["FramePair", "FramePairConfig", "pair_indices"]
 
 
 def pair_indices(is_init: torch.Tensor, gap: int) -> torch.Tensor:
@@ -139,3 +140,26 @@ class FramePair(ObservationTransform):
                 new = Unbounded(shape=shape, dtype=spec.dtype, device=spec.device)
             observation_spec[out_key] = new
         return observation_spec
+
+
+@dataclass
+class FramePairConfig:
+    """TorchRL config of :class:`FramePair` (``transform/steer_frame_pair``).
+
+    The constructor's fields. A virtual subclass of TorchRL's
+    ``TransformConfig`` once :func:`steer_torchrl.torchrl_configs.register` has run, so that
+    importing this module leaves TorchRL's config package and Hydra's ConfigStore alone.
+
+    Examples:
+        >>> from hydra.utils import instantiate
+        >>> instantiate(FramePairConfig(gap=3)).gap
+        3
+    """
+
+    gap: int = 5
+    in_keys: list[str] | None = None
+    out_keys: list[str] | None = None
+    _target_: str = "steer_torchrl.transforms.frame_pair.FramePair"
+
+    def __post_init__(self) -> None:
+        """TorchRL's configs all have one (``ConfigBase``); there is nothing to check here."""

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
+from omegaconf import MISSING
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import Bounded, Composite
 from torchrl.envs.transforms import Transform
 
-__all__ = ["LearnedReward", "run_frozen"]
+__all__ = ["LearnedReward", "LearnedRewardConfig", "run_frozen"]
 
 
 def run_frozen(net: nn.Module, obs: torch.Tensor) -> torch.Tensor:
@@ -104,3 +107,32 @@ class LearnedReward(Transform):
         device = reward_spec.device
         reward_spec[key] = Bounded(-1.0, 1.0, shape=shape, dtype=torch.float32, device=device)
         return reward_spec
+
+
+@dataclass
+class LearnedRewardConfig:
+    """TorchRL config of :class:`LearnedReward` (``transform/steer_learned_reward``), R from
+    ``path``, a ``reward.pt`` that stage 3 wrote.
+
+    Built by :func:`~steer_torchrl.stages.artifacts.learned_reward_from_artifact`. A virtual
+    subclass of TorchRL's ``TransformConfig`` once :func:`steer_torchrl.torchrl_configs.register`
+    has run, so that importing this module leaves TorchRL's config package and Hydra's
+    ConfigStore alone.
+
+    Examples:
+        >>> import tempfile
+        >>> from hydra.utils import instantiate
+        >>> from steer_torchrl.models import PaperCNN
+        >>> from steer_torchrl.stages.artifacts import save_network
+        >>> path = save_network(PaperCNN(head="reward"), tempfile.mkdtemp() + "/r.pt", "reward")
+        >>> type(instantiate(LearnedRewardConfig(path=str(path)))).__name__
+        'LearnedReward'
+    """
+
+    path: str = MISSING
+    in_key: str = "observation"
+    out_key: str = "reward"
+    _target_: str = "steer_torchrl.stages.artifacts.learned_reward_from_artifact"
+
+    def __post_init__(self) -> None:
+        """TorchRL's configs all have one (``ConfigBase``); there is nothing to check here."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -13,7 +14,7 @@ from torchrl.envs.transforms import ObservationTransform
 
 from steer_torchrl.transforms._common import ResetCallsCall
 
-__all__ = ["Preprocess"]
+__all__ = ["Preprocess", "PreprocessConfig"]
 
 
 class Preprocess(ResetCallsCall, ObservationTransform):
@@ -81,3 +82,27 @@ class Preprocess(ResetCallsCall, ObservationTransform):
                 0.0, 1.0, shape=shape, dtype=torch.float32, device=spec.device
             )
         return observation_spec
+
+
+@dataclass
+class PreprocessConfig:
+    """TorchRL config of :class:`Preprocess` (``transform/steer_preprocess``).
+
+    The constructor's fields. A virtual subclass of TorchRL's
+    ``TransformConfig`` once :func:`steer_torchrl.torchrl_configs.register` has run, so that
+    importing this module leaves TorchRL's config package and Hydra's ConfigStore alone.
+
+    Examples:
+        >>> from hydra.utils import instantiate
+        >>> instantiate(PreprocessConfig(height=72, width=96)).width
+        96
+    """
+
+    in_keys: list[str] | None = None
+    out_keys: list[str] | None = None
+    height: int = 144
+    width: int = 192
+    _target_: str = "steer_torchrl.transforms.preprocess.Preprocess"
+
+    def __post_init__(self) -> None:
+        """TorchRL's configs all have one (``ConfigBase``); there is nothing to check here."""

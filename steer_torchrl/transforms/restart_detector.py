@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite
@@ -11,7 +13,13 @@ from steer_torchrl.game.hud import read_speed, read_wrong_way
 from steer_torchrl.transforms._common import reset_mask
 from steer_torchrl.transforms.cruise_control import HUD_SPEED_KEY
 
-__all__ = ["RestartDetector", "RESTART_NONE", "RESTART_STUCK", "RESTART_WRONG_WAY"]
+__all__ = [
+    "RestartDetector",
+    "RestartDetectorConfig",
+    "RESTART_NONE",
+    "RESTART_STUCK",
+    "RESTART_WRONG_WAY",
+]
 
 RESTART_NONE, RESTART_STUCK, RESTART_WRONG_WAY = 0, 1, 2
 
@@ -114,3 +122,29 @@ class RestartDetector(Transform):
             0, 2, shape=(*spec.shape[:-3], 1), dtype=torch.long, device=spec.device
         )
         return observation_spec
+
+
+@dataclass
+class RestartDetectorConfig:
+    """TorchRL config of :class:`RestartDetector` (``transform/steer_restart_detector``).
+
+    The constructor's fields (``speed_key`` keeps its default, CruiseControl's key). A
+    virtual subclass of TorchRL's ``TransformConfig`` once
+    :func:`steer_torchrl.torchrl_configs.register` has run, so that importing this module
+    leaves TorchRL's config package and Hydra's ConfigStore alone.
+
+    Examples:
+        >>> from hydra.utils import instantiate
+        >>> instantiate(RestartDetectorConfig(stuck_seconds=1.0)).stuck_steps
+        10
+    """
+
+    stuck_seconds: float = 2.0
+    wrong_way_seconds: float = 0.5
+    decision_hz: float = 10.0
+    in_key: str = "pixels"
+    terminal: bool = False
+    _target_: str = "steer_torchrl.transforms.restart_detector.RestartDetector"
+
+    def __post_init__(self) -> None:
+        """TorchRL's configs all have one (``ConfigBase``); there is nothing to check here."""

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
+from omegaconf import MISSING
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
@@ -12,7 +15,14 @@ from torchrl.envs.transforms import Transform
 from steer_torchrl.transforms._common import reset_mask
 from steer_torchrl.transforms.learned_reward import run_frozen
 
-__all__ = ["SCORE_KEY", "TAKEOVER_KEY", "SafetyArbiter", "greedy_keys", "takeover_rule"]
+__all__ = [
+    "SCORE_KEY",
+    "TAKEOVER_KEY",
+    "SafetyArbiter",
+    "SafetyArbiterConfig",
+    "greedy_keys",
+    "takeover_rule",
+]
 
 SCORE_KEY = ("safety", "score")
 TAKEOVER_KEY = ("safety", "takeover")
@@ -175,3 +185,38 @@ class SafetyArbiter(Transform):
             2, shape=shape, dtype=torch.bool, device=device
         )
         return observation_spec
+
+
+@dataclass
+class SafetyArbiterConfig:
+    """TorchRL config of :class:`SafetyArbiter` (``transform/steer_safety_arbiter``): S from
+    ``safety`` (a ``safety.pt``), P from ``policy`` (a ``policy.pt``).
+
+    ``threshold: null`` takes the one stage 4 chose and stored in ``safety.pt``. Built by
+    :func:`~steer_torchrl.stages.artifacts.safety_arbiter_from_artifacts`. A virtual subclass
+    of TorchRL's ``TransformConfig`` once :func:`steer_torchrl.torchrl_configs.register` has
+    run, so that importing this module leaves TorchRL's config package and Hydra's ConfigStore
+    alone.
+
+    Examples:
+        >>> import tempfile
+        >>> from hydra.utils import instantiate
+        >>> from steer_torchrl.models import PaperCNN
+        >>> from steer_torchrl.stages.artifacts import save_network
+        >>> d = tempfile.mkdtemp()
+        >>> s = save_network(PaperCNN(head="safety"), d + "/s.pt", "safety", {}, {"threshold": 0.2})
+        >>> p = save_network(PaperCNN(head="policy"), d + "/p.pt", "imitation")
+        >>> instantiate(SafetyArbiterConfig(safety=str(s), policy=str(p), hold=3)).threshold
+        0.2
+    """
+
+    safety: str = MISSING
+    policy: str = MISSING
+    threshold: float | None = None
+    hold: int = 0
+    in_key: str = "observation"
+    action_key: str = "action"
+    _target_: str = "steer_torchrl.stages.artifacts.safety_arbiter_from_artifacts"
+
+    def __post_init__(self) -> None:
+        """TorchRL's configs all have one (``ConfigBase``); there is nothing to check here."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import torch
 from tensordict.utils import NestedKey
@@ -13,7 +14,7 @@ from torchrl.envs.transforms import ObservationTransform
 from steer_torchrl.game.hud import HudLayout
 from steer_torchrl.transforms._common import ResetCallsCall
 
-__all__ = ["SpeedIndicatorMask"]
+__all__ = ["SpeedIndicatorMask", "SpeedIndicatorMaskConfig"]
 
 
 class SpeedIndicatorMask(ResetCallsCall, ObservationTransform):
@@ -78,3 +79,28 @@ class SpeedIndicatorMask(ResetCallsCall, ObservationTransform):
         for in_key, out_key in zip(self.in_keys, self.out_keys):
             observation_spec[out_key] = observation_spec[in_key].clone()
         return observation_spec
+
+
+@dataclass
+class SpeedIndicatorMaskConfig:
+    """TorchRL config of :class:`SpeedIndicatorMask` (``transform/steer_speed_indicator_mask``).
+
+    The constructor's fields; ``screen_size`` is ``[height, width]``. A virtual subclass of
+    TorchRL's ``TransformConfig`` once :func:`steer_torchrl.torchrl_configs.register` has run,
+    so that importing this module leaves TorchRL's config package and Hydra's ConfigStore
+    alone.
+
+    Examples:
+        >>> from hydra.utils import instantiate
+        >>> instantiate(SpeedIndicatorMaskConfig()).box(144, 192)
+        (2, 2, 28, 17)
+    """
+
+    screen_size: list[int] = field(default_factory=lambda: [288, 384])
+    in_keys: list[str] | None = None
+    out_keys: list[str] | None = None
+    margin: int = 1
+    _target_: str = "steer_torchrl.transforms.speed_indicator_mask.SpeedIndicatorMask"
+
+    def __post_init__(self) -> None:
+        """TorchRL's configs all have one (``ConfigBase``); there is nothing to check here."""
