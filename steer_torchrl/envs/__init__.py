@@ -2,10 +2,20 @@
 
 from steer_torchrl.envs.make_env import (
     EnvConfig,
+    SteerGameEnvConfig,
     TruthReader,
     game_env,
     make_env,
     network_input_transforms,
+    steer_game_env,
 )
 
-__all__ = ["EnvConfig", "TruthReader", "game_env", "make_env", "network_input_transforms"]
+__all__ = [
+    "EnvConfig",
+    "SteerGameEnvConfig",
+    "TruthReader",
+    "game_env",
+    "make_env",
+    "network_input_transforms",
+    "steer_game_env",
+]

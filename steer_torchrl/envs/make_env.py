@@ -24,7 +24,15 @@ from steer_torchrl.transforms import (
     SpeedIndicatorMask,
 )
 
-__all__ = ["EnvConfig", "TruthReader", "game_env", "make_env", "network_input_transforms"]
+__all__ = [
+    "EnvConfig",
+    "SteerGameEnvConfig",
+    "TruthReader",
+    "game_env",
+    "make_env",
+    "network_input_transforms",
+    "steer_game_env",
+]
 
 
 @dataclass
@@ -207,3 +215,42 @@ def _instantiate(spec: Mapping[str, Any]):
     except InstantiationException as err:
         first = str(err).strip().splitlines()[0]
         raise ValueError(f"cannot build transform {spec['_target_']!r}: {first}") from None
+
+
+def steer_game_env(**game: Any) -> GymWrapper:
+    """:func:`game_env` from :class:`~steer_torchrl.game.GameConfig`'s fields as keywords.
+
+    ``keys`` is a mapping of :class:`~steer_torchrl.game.dynamics.KeyDynamics`' fields; an
+    unknown name is an error that lists the allowed ones. The target of
+    :class:`SteerGameEnvConfig`.
+
+    Examples:
+        >>> steer_game_env(track="imola", latency_ms=0.0).full_action_spec["action"].shape
+        torch.Size([2, 3])
+    """
+    return game_env(EnvConfig.from_mapping({"game": game}).game)
+
+
+@dataclass
+class SteerGameEnvConfig(GameConfig):
+    """TorchRL config of the game as a bare TorchRL env (``env/steer_game``): :func:`game_env`.
+
+    The fields are :class:`~steer_torchrl.game.GameConfig`'s (``track``, ``latency_ms``,
+    ``traffic``, ...; ``keys`` the key dynamics), checked as ``GameConfig`` checks them. The env
+    it builds is the game alone: ``pixels`` and ``("truth", ...)`` out, the game's (steering,
+    pedal) keys in; the agent's side comes from the transforms' configs
+    (``transform/steer_cruise_control`` first, which makes the action the three steering
+    keys), in TorchRL's ``env/transformed_env``. A virtual subclass of TorchRL's ``EnvConfig``
+    once :func:`steer_torchrl.torchrl_configs.register` has run, so that importing this module
+    leaves TorchRL's config package and Hydra's ConfigStore alone.
+
+    Examples:
+        >>> from hydra.utils import instantiate
+        >>> env = instantiate(SteerGameEnvConfig(track="nurburgring"))
+        >>> sorted(env.observation_spec.keys())
+        ['pixels', 'truth']
+    """
+
+    _partial_: bool = False
+    # (the package path: in steer_torchrl.envs, the name make_env is the function)
+    _target_: str = "steer_torchrl.envs.steer_game_env"
