@@ -32,6 +32,7 @@ resume), so a broken stream never pairs frames from two episodes.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -40,7 +41,15 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.envs.transforms import Transform
 
-__all__ = ["FramePairSampler", "FrameReplay", "RebuildFramePairs", "StreamReplay", "to_uint8"]
+__all__ = [
+    "FramePairReplayBuffer",
+    "FramePairReplayConfig",
+    "FramePairSampler",
+    "FrameReplay",
+    "RebuildFramePairs",
+    "StreamReplay",
+    "to_uint8",
+]
 
 
 def to_uint8(obs: torch.Tensor) -> torch.Tensor:
@@ -421,3 +430,142 @@ class StreamReplay:
             )
         for m, s in zip(self.streams, state["streams"]):
             m.load_state_dict(s)
+
+
+class FramePairReplayBuffer(ReplayBuffer):
+    """:class:`FrameReplay` as a TorchRL ``ReplayBuffer``: what ``ReplayBufferTrainer`` (and so
+    ``DQNTrainer``) takes, with each screen stored once, as uint8.
+
+    ``extend`` takes one env's steps in time order (a single-env collector's batch ``[T]``, or
+    the ``reshape(-1)`` of its ``[1, T]``, which is what ``DQNTrainer``'s
+    ``ReplayBufferTrainer(flatten_tensordicts=True)`` passes) and writes them into the ring;
+    ``sample`` returns full transitions ``[B]`` with both frame pairs rebuilt, exactly the
+    observations the agent saw. The ring and its sampler are :class:`FrameReplay`'s (the
+    storage is shared with its inner buffer, which TorchRL's storages allow).
+
+    One stream only. A frame ring rebuilds each pair from the frames around it, so several
+    envs' steps flattened into one batch (``[envs, T]`` to ``[envs * T]``: a batched env or
+    several collector workers) would break each env's stream at every batch and pair its
+    first ``gap`` frames with the wrong past. ``extend`` refuses such a batch where it can see
+    one (the collector's ``("collector", "traj_ids")`` changes without an episode's end);
+    :class:`StreamReplay`, one ring per worker, is our own loop's answer.
+
+    Args:
+        capacity: screens kept (paper: 5000 frames).
+        gap: FramePair's gap in decisions (paper: 5).
+        batch_size: transitions per :meth:`sample` (and per step of ``iter(buffer)``).
+        reuse_sample_buffer, channels_last, dtype: :class:`FrameReplay`'s (``dtype`` also as
+            a name, ``"float32"`` or ``"bfloat16"``, as a config gives it).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> frames = torch.randint(0, 256, (9, 3, 144, 192), dtype=torch.uint8) / 255.0
+        >>> obs = torch.cat([frames, frames[[0, 0, 0, 0, 0, 0, 1, 2, 3]]], 1)  # t and t-5
+        >>> steps = TensorDict({"observation": obs[:8], "action": torch.zeros(8, 3).long(),
+        ...     "next": {"observation": obs[1:], "reward": torch.zeros(8, 1),
+        ...              "done": torch.zeros(8, 1).bool(), "terminated": torch.zeros(8, 1).bool()}},
+        ...     batch_size=[8])
+        >>> buffer = FramePairReplayBuffer(capacity=100, batch_size=4)
+        >>> _ = buffer.extend(steps)
+        >>> len(buffer), buffer.sample()["next", "observation"].shape
+        (7, torch.Size([4, 6, 144, 192]))
+    """
+
+    def __init__(
+        self,
+        capacity: int = 5000,
+        gap: int = 5,
+        batch_size: int | None = 32,
+        reuse_sample_buffer: bool = False,
+        channels_last: bool = False,
+        dtype: torch.dtype | str = torch.float32,
+    ) -> None:
+        if isinstance(dtype, str):
+            dtype = getattr(torch, dtype)
+        frames = FrameReplay(capacity, gap, 3, reuse_sample_buffer, channels_last, dtype)
+        super().__init__(
+            storage=frames.buffer.storage, sampler=frames.sampler, batch_size=batch_size
+        )
+        self.frames = frames
+
+    def __len__(self) -> int:
+        """Sampleable transitions."""
+        return len(self.frames)
+
+    @property
+    def write_count(self) -> int:
+        """Screens written so far (steps, plus one last screen per episode end)."""
+        return self.frames.written
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes the ring allocates (all ``capacity`` slots, from the first write on)."""
+        return self.frames.nbytes
+
+    def extend(self, data: TensorDictBase, *, update_priority: bool | None = None) -> torch.Tensor:
+        """Write one env's time-ordered steps ``[T]``; returns each step's absolute position."""
+        if data.batch_dims == 2 and data.shape[0] == 1:
+            data = data[0]
+        ids = data.get(("collector", "traj_ids"), None) if data.batch_dims == 1 else None
+        if ids is not None and len(data) > 1:
+            ended = data.get(("next", "done")).reshape(-1)[:-1]
+            if ((ids[1:] != ids[:-1]) & ~ended).any():
+                raise ValueError(
+                    "FramePairReplayBuffer holds one env's stream, but this batch interleaves "
+                    "several (its trajectory ids change without an episode's end): collect "
+                    "with one env and one collector worker, or use StreamReplay"
+                )
+        return self.frames.extend(data)
+
+    def add(self, data: TensorDictBase) -> int:
+        """Write one step (a ``[]`` tensordict)."""
+        return int(self.extend(data.unsqueeze(0))[0])
+
+    def sample(self, batch_size: int | None = None, return_info: bool = False) -> Any:
+        """``batch_size`` (default: the buffer's) transitions drawn uniformly, with replacement."""
+        batch_size = self.batch_size if batch_size is None else batch_size
+        if batch_size is None:
+            raise RuntimeError("give sample() a batch_size, or the buffer one (batch_size=)")
+        out = self.frames.sample(batch_size)
+        return (out, {}) if return_info else out
+
+    def empty(self, empty_write_count: bool = True) -> None:
+        """Forget every screen (a fresh ring)."""
+        empty = {"slots": {}, "written": 0, "episode_start": 0, "last_was_end": True}
+        self.frames.load_state_dict({**empty, "pending": None})
+
+    def state_dict(self) -> dict[str, Any]:
+        """:meth:`FrameReplay.state_dict`: plain tensors and numbers."""
+        return self.frames.state_dict()
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.frames.load_state_dict(state_dict)
+
+
+@dataclass
+class FramePairReplayConfig:
+    """TorchRL config of :class:`FramePairReplayBuffer` (``replay_buffer/steer_frame_pair``).
+
+    The constructor's fields. A virtual subclass of TorchRL's ``ReplayBufferBaseConfig`` once
+    :func:`steer_torchrl.torchrl_configs.register` has run, so that importing this module
+    leaves TorchRL's config package and Hydra's ConfigStore alone.
+
+    Examples:
+        >>> from hydra.utils import instantiate
+        >>> buffer = instantiate(FramePairReplayConfig(capacity=100, batch_size=8))
+        >>> buffer.frames.capacity, buffer.batch_size
+        (100, 8)
+    """
+
+    capacity: int = 5000
+    gap: int = 5
+    batch_size: int | None = 32
+    reuse_sample_buffer: bool = False
+    channels_last: bool = False
+    dtype: str = "float32"
+    _partial_: bool = False
+    _target_: str = "steer_torchrl.stages.replay.FramePairReplayBuffer"
+
+    def __post_init__(self) -> None:
+        """TorchRL's configs all have one (``ConfigBase``); there is nothing to check here."""
