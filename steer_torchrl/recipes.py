@@ -372,39 +372,36 @@ def load_recipe(
     _check_rounds(name, cfg)
     from steer_torchrl.game import TRACK_SPECS
 
-    if cfg.env.game.track not in TRACK_SPECS:
-        raise RecipeError(
-            f"bad value for 'env.game.track': {cfg.env.game.track!r}; choose one of {sorted(TRACK_SPECS)}"
-        )
+    for key, tracks in (
+        ("env.game.track", [cfg.env.game.track]),
+        ("record.tracks", cfg.record.tracks),
+    ):
+        for track in tracks:
+            if track not in TRACK_SPECS:
+                raise RecipeError(
+                    f"bad value for {key!r}: {track!r}; choose one of {sorted(TRACK_SPECS)}"
+                )
     for section, build in stage_configs(cfg).items():
         try:
             build()
         except (ValueError, KeyError, TypeError) as err:
             msg = err.args[0] if isinstance(err, KeyError) and err.args else str(err)
             raise RecipeError(f"recipe {name!r}: bad setting in {section}: {msg}") from None
+    from steer_torchrl.models.precision import resolve_conv_dtype
+
+    # rl.conv_dtype=auto resolved once, here: the run's config.yaml and stage 5's cache key
+    # hold the precision it actually runs in (a machine that resolves otherwise reruns it).
+    cfg.rl.conv_dtype = resolve_conv_dtype(cfg.rl.conv_dtype)
     return cfg
-
-
-#: Settings of ``rl`` that the recipe's stage reads itself; the rest are RLConfig's fields.
-RL_RECIPE_ONLY = ("arms", "ablation_arm", "p_reward_seconds", "parallel_arms")
 
 
 def rl_configs(cfg: DictConfig) -> dict[str, Any]:
     """Stage 5's :class:`~steer_torchrl.stages.rl.RLConfig` for each arm a recipe trains
     (``rl.arms``, then ``rl.ablation_arm``), built as the stage builds them."""
-    from steer_torchrl.collectors import CollectorConfig
-    from steer_torchrl.stage_graph import _env
-    from steer_torchrl.stages.rl import RLConfig
+    from steer_torchrl.stage_graph import rl_config
 
-    settings = OmegaConf.to_container(cfg.rl, resolve=True)
-    arms = list(settings["arms"]) + ([settings["ablation_arm"]] if settings["ablation_arm"] else [])
-    for key in RL_RECIPE_ONLY:
-        settings.pop(key)
-    env, collector = _env(cfg), CollectorConfig.from_mapping(cfg.collector)
-    return {
-        arm: RLConfig(**settings, arm=arm, env=env, collector=collector, seed=cfg.seed)
-        for arm in arms
-    }
+    arms = list(cfg.rl.arms) + ([cfg.rl.ablation_arm] if cfg.rl.ablation_arm else [])
+    return {arm: rl_config(cfg, arm) for arm in arms}
 
 
 def stage_configs(cfg: DictConfig) -> dict[str, Any]:

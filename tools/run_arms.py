@@ -69,11 +69,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--jobs", type=int, default=2, help="runs side by side (one process each)")
     parser.add_argument("--results", type=Path, help="copy each metrics.csv here when done")
+    parser.add_argument(
+        "--policy", type=Path, help="another P than the run's (e.g. imitation's, to ablate DAgger)"
+    )
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument(
         "overrides", nargs="*", help="RLConfig fields, key=value (e.g. frames=15000)"
     )
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)  # options and key=value overrides in any order
     config = args.run_dir / "config.yaml"
     if not config.exists():
         parser.error(f"{config} not found: give the directory of a recipe run")
@@ -85,6 +88,10 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"override {item!r} is not key=value")
         overrides[key.removeprefix("rl.")] = _parse_value(value)
     nets = artifacts(args.run_dir)
+    if args.policy is not None:
+        if not args.policy.exists():
+            parser.error(f"--policy {args.policy} not found")
+        nets["policy"] = args.policy
     try:
         jobs = [
             (rl_config(cfg, arm, seed, **overrides), args.out / arm / f"seed{seed}",

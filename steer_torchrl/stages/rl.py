@@ -49,7 +49,6 @@ from steer_torchrl.envs import EnvConfig, make_env
 from steer_torchrl.loggers import LoggerConfig, close_logger, log_row, make_logger
 from steer_torchrl.models import (
     POLICY_EVALUATION_LAYERS,
-    CNNConfig,
     FusedCNNs,
     PaperCNN,
     action_spec,
@@ -191,8 +190,11 @@ class RLConfig:
             raise ValueError(f"rl.restart must be one of {RESTART_MODES}, got {self.restart!r}")
         # "auto": bf16 only where this CPU has bf16 units and a probe measures it faster
         # (cached per machine); the resolved choice is what the stage runs and records.
+        if self.conv_dtype not in ("auto", *CONV_DTYPES):
+            raise ValueError(
+                f"conv_dtype must be one of {['auto', *sorted(CONV_DTYPES)]}, got {self.conv_dtype!r}"
+            )
         self.conv_dtype = resolve_conv_dtype(self.conv_dtype)
-        CNNConfig(conv_dtype=self.conv_dtype)  # the same check, the same message
         for name in ("frames", "epoch_frames", "checkpoint_frames", "policy_eval_frames"):
             if getattr(self, name) % self.frames_per_batch:
                 raise ValueError(
