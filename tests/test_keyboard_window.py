@@ -89,7 +89,8 @@ class Session:
         return subprocess.run(["xdotool", *args], env=self.env, capture_output=True, text=True,
                               timeout=10)  # fmt: skip
 
-    def wait_for_window(self, timeout: float = 60.0) -> None:
+    def wait_for_window(self, timeout: float = 180.0) -> None:
+        # Generous: the recorder imports torch and TorchRL first, slow on a loaded 2-core box.
         deadline = time.time() + timeout
         while time.time() < deadline:
             if self.proc.poll() is not None:
@@ -101,7 +102,7 @@ class Session:
             if self.x("search", "--class", ".").stdout.strip():
                 return
             time.sleep(0.2)
-        pytest.fail("no window appeared on the X server within 60 s")
+        pytest.fail(f"no window appeared on the X server within {timeout:g} s")
 
     def key(self, name: str, down: bool) -> None:
         t0 = time.time_ns()
