@@ -291,3 +291,27 @@ def test_two_rounds_label_the_agents_states_cache_and_rerun_from_a_round(tmp_pat
     assert redo["round_2/rl"]["status"] == "ran"
     with pytest.raises(RecipeError, match="round_2/rl"):
         run_recipe("rounds", over, from_stage="round_3/rl", **quiet)
+
+
+def test_record_tracks_make_one_file_per_track_each_split_on_its_own(tmp_path):
+    from steer_torchrl.data import summarize
+    from steer_torchrl.data.frames import FrameDataset
+    from steer_torchrl.envs import EnvConfig
+    from steer_torchrl.stage_graph import recordings
+    from steer_torchrl.stages.training import TrainConfig, split
+
+    over = [*TINY, f"run_dir={tmp_path}", "stages=[record_demos,imitation]",
+            "record.tracks=[county,imola]", "record.demos_frames=201"]  # fmt: skip
+    run_recipe("quickstart", over, progress=False, log=lambda *_: None)
+    files = recordings(tmp_path / "record_demos")
+    assert [f.name for f in files] == ["demos-county.mcap", "demos-imola.mcap"]
+    assert [summarize(f)["tracks"] for f in files] == [["county"], ["imola"]]
+    assert [summarize(f)["samples"] for f in files] == [101, 100]  # 201 split evenly
+    data = FrameDataset.from_recordings(files, EnvConfig())
+    _, val = split(data, TrainConfig(block_len=40))
+    per_file = data.meta["recording"][val].bincount(minlength=2)
+    assert (per_file > 0).all()  # each track gives its own validation blocks
+    # Back to one track: the other track's file is not read along.
+    run_recipe("quickstart", [*over[:-2], "record.demos_frames=50"], progress=False,
+               log=lambda *_: None)  # fmt: skip
+    assert [f.name for f in recordings(tmp_path / "record_demos")] == ["demos.mcap"]
