@@ -56,7 +56,7 @@ def test_table_says_where_the_ordering_holds(tmp_path):
     lines = [ln for ln in text.splitlines() if ln.startswith("- epochs")]
     assert lines[0].startswith("- epochs 0–0.5: does not hold")  # IL + Safety == IL
     assert lines[-1].startswith("- epochs 6.5–20: holds, intervals disjoint")
-    assert "P alone (3 epochs of 750 frames" in text  # il's only, once per seed
+    assert "P alone, per epoch in any period (3 epochs of 750 frames)" in text  # il's, per seed
 
 
 def test_compare_reads_each_runs_first_frames_only(tmp_path):

@@ -131,7 +131,10 @@ def table(root: Path) -> str:
         "read). The paper's periods (epochs 0–3, 3–12, 12–39, 39–120 of 120) scaled to "
         f"{n_epochs} epochs; an epoch partly inside a period counts with the fraction inside. "
         "Cells: mean over seeds ± the 95% Student-t half-width (t₀.₉₇₅ with n−1 degrees of "
-        "freedom × sd / √n). Accidents are truth's off-road and crash events.",
+        "freedom × sd / √n). Accidents are truth's off-road and crash events. The IL arms' "
+        "policy-evaluation epochs are P driving greedily; P alone is those epochs of the IL "
+        "arm, one set per seed, and P does not learn, so its figure is the same in every "
+        "period.",
         "",
     ]
     p = policy_rows(runs)
@@ -147,7 +150,7 @@ def table(root: Path) -> str:
         if p and key != "takeover_fraction":
             m, h, n = mean_ci([r[key] for r in p])
             out.append(
-                f"| P alone ({n} epochs of {epoch_frames} frames, policy evaluation) | "
+                f"| P alone, per epoch in any period ({n} epochs of {epoch_frames} frames) | "
                 + " | ".join([_fmt(m, h, digits)] * len(spans)) + " |"
             )  # fmt: skip
         out.append("")
