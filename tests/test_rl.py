@@ -11,11 +11,12 @@ import time
 
 import pytest
 import torch
+from conftest import random_nets
 from tensordict import TensorDict
 
 from steer_torchrl.checkpoint import load_artifact
 from steer_torchrl.models import PaperCNN
-from steer_torchrl.stages.artifacts import load_network, save_network
+from steer_torchrl.stages.artifacts import load_network
 from steer_torchrl.stages.rl import (
     ARMS,
     Driver,
@@ -46,16 +47,7 @@ CONV = ("features.conv1.weight", "features.conv2.bias", "features.conv4.weight")
 @pytest.fixture(scope="module")
 def nets(tmp_path_factory):
     """Randomly initialised P, R, S artifacts; S's threshold 2 makes every state unsafe."""
-    d = tmp_path_factory.mktemp("nets")
-    torch.manual_seed(3)
-    paths = {}
-    for name, head, stage, extra in (
-        ("policy", "policy", "imitation", {}),
-        ("reward", "reward", "reward_induction", {}),
-        ("safety", "safety", "safety", {"threshold": 2.0}),
-    ):
-        paths[name] = str(save_network(PaperCNN(head=head), d / f"{name}.pt", stage, extra=extra))
-    return paths
+    return random_nets(tmp_path_factory.mktemp("nets"), threshold=2.0)
 
 
 def _rows(path):

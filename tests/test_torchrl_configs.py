@@ -8,6 +8,7 @@ from types import SimpleNamespace
 
 import pytest
 import torch
+from conftest import random_nets
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 from tensordict import TensorDict
@@ -16,8 +17,7 @@ from torchrl.data import ReplayBuffer
 from steer_torchrl import torchrl_configs
 from steer_torchrl.envs import EnvConfig, SteerGameEnvConfig, game_env, make_env
 from steer_torchrl.game import GameConfig
-from steer_torchrl.models import PaperCNN
-from steer_torchrl.stages.artifacts import load_network, save_network
+from steer_torchrl.stages.artifacts import load_network
 from steer_torchrl.stages.dqn_trainer import (
     PaperQValueConfig,
     PolicyEvaluation,
@@ -59,16 +59,7 @@ def registered():
 @pytest.fixture(scope="module")
 def nets(tmp_path_factory):
     """Random P, R, S artifacts; S's stored threshold 0.05 splits its random scores."""
-    d = tmp_path_factory.mktemp("nets")
-    torch.manual_seed(3)
-    return {
-        name: str(save_network(PaperCNN(head=head), d / f"{name}.pt", stage, extra=extra))
-        for name, head, stage, extra in (
-            ("policy", "policy", "imitation", {}),
-            ("reward", "reward", "reward_induction", {}),
-            ("safety", "safety", "safety", {"threshold": 0.05}),
-        )
-    }
+    return random_nets(tmp_path_factory.mktemp("nets"), threshold=0.05)
 
 
 ALONE = """

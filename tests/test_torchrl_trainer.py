@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import random_nets
 from omegaconf import OmegaConf
 
-from steer_torchrl.models import PaperCNN
-from steer_torchrl.stages.artifacts import load_network, save_network
+from steer_torchrl.stages.artifacts import load_network
 from steer_torchrl.stages.rl import epoch_row
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "torchrl_trainer"
@@ -37,16 +37,7 @@ TINY = [
 @pytest.fixture(scope="module")
 def nets(tmp_path_factory):
     """Random P, R, S artifacts, as tests/test_rl.py's."""
-    d = tmp_path_factory.mktemp("nets")
-    torch.manual_seed(3)
-    return {
-        name: str(save_network(PaperCNN(head=head), d / f"{name}.pt", stage, extra=extra))
-        for name, head, stage, extra in (
-            ("policy", "policy", "imitation", {}),
-            ("reward", "reward", "reward_induction", {}),
-            ("safety", "safety", "safety", {"threshold": 2.0}),
-        )
-    }
+    return random_nets(tmp_path_factory.mktemp("nets"), threshold=2.0)
 
 
 def test_the_yaml_holds_the_papers_settings():
