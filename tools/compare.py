@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     variants = {}
     for v in args.variants:
-        name, sep, path = v.partition("=")
+        name, sep, path = v.rpartition("=")  # names may hold "=", paths rarely do
         if not sep or not Path(path).is_dir():
             parser.error(f"variant {v!r} is not NAME=DIR with an existing DIR")
         variants[name] = Path(path)
