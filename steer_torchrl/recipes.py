@@ -96,6 +96,11 @@ class RecordSchema:
     """
 
     tracks: list[str] = dataclasses.field(default_factory=list)
+    #: existing recordings (e.g. made at the keyboard) a stage takes instead of, or beside, what
+    #: it records: ``demos_frames=0 'demos_from=[me.mcap]'`` trains on a person's demonstrations
+    demos_from: list[str] = dataclasses.field(default_factory=list)
+    reward_from: list[str] = dataclasses.field(default_factory=list)
+    safety_from: list[str] = dataclasses.field(default_factory=list)
     demos_frames: int = 3000
     reward_frames: int = 2000
     safety_frames: int = 2000
@@ -381,6 +386,7 @@ def load_recipe(
                 raise RecipeError(
                     f"bad value for {key!r}: {track!r}; choose one of {sorted(TRACK_SPECS)}"
                 )
+    _check_recordings_from(name, cfg)
     for section, build in stage_configs(cfg).items():
         try:
             build()
@@ -499,6 +505,36 @@ def _dep_hash(path: Path, run_dir: Path) -> str:
     return json.loads(info.read_text())["hash"] if info.exists() else str(path.stat().st_mtime_ns)
 
 
+#: ``record.<key>``: the recordings given to a recording stage, by the kind they must be.
+RECORDED_FROM = {"demos_from": "demos", "reward_from": "reward-labels", "safety_from": "safety"}
+
+
+def _file_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+def _check_recordings_from(name: str, cfg: DictConfig) -> None:
+    """Each ``record.*_from`` file exists, reads as a recording, and is of the stage's kind."""
+    from steer_torchrl.data import summarize
+
+    for key, kind in RECORDED_FROM.items():
+        for f in cfg.record[key]:
+            try:
+                found = summarize(f)["kind"]
+            except (OSError, ValueError) as err:
+                first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+                raise RecipeError(f"recipe {name!r}: record.{key}: {f}: {first}") from None
+            if found != kind:
+                raise RecipeError(
+                    f"recipe {name!r}: record.{key}: {f} is a {found!r} recording; "
+                    f"record.{key} takes {kind!r} ones"
+                )
+
+
 def _hash(cfg: DictConfig, node: Node, inputs: dict[str, Any], run_dir: Path) -> str:
     settings = {
         k: OmegaConf.to_container(OmegaConf.select(cfg, k), resolve=True)
@@ -506,6 +542,10 @@ def _hash(cfg: DictConfig, node: Node, inputs: dict[str, Any], run_dir: Path) ->
         else OmegaConf.select(cfg, k)
         for k in node.sdef.settings
     }
+    if "record" in node.sdef.settings:  # the given recordings' content, not just their names
+        settings["recordings_from"] = {
+            str(f): _file_digest(Path(f)) for key in RECORDED_FROM for f in cfg.record[key]
+        }
     deps = {
         name: [_dep_hash(p, run_dir) for p in path]
         if isinstance(path, list)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -77,7 +78,7 @@ def recordings(artifact: Path | list[Path]) -> list[Path]:
     return sorted(artifact.glob("*.mcap")) if artifact.is_dir() else [artifact]
 
 
-def _record(kind: str, frames_key: str, name: str, multi_track: bool):
+def _record(kind: str, frames_key: str, name: str, multi_track: bool, from_key: str):
     """A recording stage: ``record.<frames_key>`` samples of ``kind``, into ``name``.
 
     With ``multi_track`` (demonstrations, safety data) the tracks are ``record.tracks`` (empty:
@@ -85,10 +86,14 @@ def _record(kind: str, frames_key: str, name: str, multi_track: bool):
     (``demos-imola.mcap``; ``demos.mcap`` for a single track). The rest of the env config
     travels whole: only the track differs between the files. Reward labels are always taken on
     the env's track, where R is used by stage 5 (paper: County for R and RL, all three tracks
-    for P and S).
+    for P and S). The recordings in ``record.<from_key>`` (a person's, say) are copied in
+    beside them as ``given-<k>-<file name>``; with ``record.<frames_key>=0`` they are all the
+    stage has.
     """
 
     def run(cfg: DictConfig, out: Path, inputs: dict[str, Path], progress: bool) -> dict[str, Any]:
+        from steer_torchrl.data import summarize
+        from steer_torchrl.errors import UserError
         from steer_torchrl.record import record
 
         policy = None
@@ -102,26 +107,34 @@ def _record(kind: str, frames_key: str, name: str, multi_track: bool):
         total = cfg.record[frames_key]
         stem = name.removesuffix(".mcap")
         files = [name] if len(tracks) == 1 else [f"{stem}-{t}.mcap" for t in tracks]
-        for stale in out.glob("*.mcap"):  # another track list's files must not be read along
-            if stale.name not in files:
+        if total == 0:
+            files = []
+        given = {f"given-{k}-{Path(f).name}": Path(f) for k, f in enumerate(cfg.record[from_key])}
+        for stale in out.glob("*.mcap"):  # another setting's files must not be read along
+            if stale.name not in files and stale.name not in given:
                 stale.unlink()
-        sums = {"samples": 0, "episodes": 0, "pos": 0, "neg": 0}
-        per_track = {}
-        for i, (track, file) in enumerate(zip(tracks, files)):
+        for copy, source in given.items():
+            shutil.copyfile(source, out / copy)
+        if not files and not given:
+            raise UserError(f"record.{frames_key}=0 and no record.{from_key}: nothing to train on")
+        per_file: dict[str, dict[str, Any]] = {}  # a track's recording, or a given file
+        for i, (track, file) in enumerate(zip(tracks if files else [], files)):
             frames = total // len(tracks) + (i < total % len(tracks))
-            info = record(
+            per_file[track] = record(
                 kind, out / file, track=track, frames=frames, seed=cfg.seed, policy=policy,
                 config=_record_config(cfg), env=env, progress=progress,
             )  # fmt: skip
-            per_track[track] = {k: info[k] for k in ("samples", "episodes", "labels")}
-            counts = {"samples": info["samples"], "episodes": info["episodes"]} | {
-                k: info["labels"][k] for k in ("pos", "neg")
-            }
-            sums = {k: sums[k] + counts[k] for k in sums}
-        if len(tracks) == 1:
-            return per_track[tracks[0]]
-        return {"samples": sums["samples"], "episodes": sums["episodes"],
-                "labels": {"pos": sums["pos"], "neg": sums["neg"]}, "tracks": per_track}  # fmt: skip
+        per_file |= {copy: summarize(out / copy) for copy in given}
+        per_file = {k: {m: v[m] for m in ("samples", "episodes", "labels")}
+                    for k, v in per_file.items()}  # fmt: skip
+        if len(per_file) == 1:
+            return next(iter(per_file.values()))
+        return {
+            "samples": sum(v["samples"] for v in per_file.values()),
+            "episodes": sum(v["episodes"] for v in per_file.values()),
+            "labels": {k: sum(v["labels"][k] for v in per_file.values()) for k in ("pos", "neg")},
+            "files": per_file,
+        }
 
     return run
 
@@ -338,7 +351,7 @@ def _rl(cfg, out, inputs, progress):
 
 
 STAGES: dict[str, StageDef] = {
-    "record_demos": StageDef(_record("demos", "demos_frames", "demos.mcap", True), (), ("demos",), ("env", "record", "seed"),
+    "record_demos": StageDef(_record("demos", "demos_frames", "demos.mcap", True, "demos_from"), (), ("demos",), ("env", "record", "seed"),
                              "the demonstrator drives; its keys are recorded"),
     "unsupervised": StageDef(_unsupervised, ("demos",), ("encoder",), ("env", "model", "stage.unsupervised", "seed"),
                              "stage 1: a convolutional autoencoder on the recorded frames (F0)"),
@@ -349,14 +362,14 @@ STAGES: dict[str, StageDef] = {
                        "DAgger: P drives, the instructor's keys correct it, P retrains (replaces P downstream)"),
     "evaluate_policy": StageDef(_evaluate, ("policy",), (), ("env", "stage.eval_seconds", "stage.eval_runs", "seed"),
                                 "P drives the track; accidents counted from truth"),
-    "record_reward": StageDef(_record("reward-labels", "reward_frames", "reward-labels.mcap", False), ("policy",), ("reward_labels",),
+    "record_reward": StageDef(_record("reward-labels", "reward_frames", "reward-labels.mcap", False, "reward_from"), ("policy",), ("reward_labels",),
                               ("env", "record", "seed"), "the instructor labels states P visits: +1 designated lane, -1 elsewhere"),
     "reward_induction": StageDef(_reward(None, "reward.pt"), ("reward_labels", "policy"), ("reward",),
                                  ("env", "model", "stage.reward", "seed"), "stage 3: R(s) from the labels (MSE)"),
     "reward_ablation": StageDef(_reward("reward_ablation_fraction", "reward_ablation.pt"), ("reward_labels", "policy"), ("reward_ablation",),
                                 ("env", "model", "stage.reward", "stage.reward_ablation_fraction", "seed"),
                                 "stage 3 on a fraction of the labels (paper: 20%)"),
-    "record_safety": StageDef(_record("safety", "safety_frames", "safety.mcap", True), (), ("safety_labels",), ("env", "record", "seed"),
+    "record_safety": StageDef(_record("safety", "safety_frames", "safety.mcap", True, "safety_from"), (), ("safety_labels",), ("env", "record", "seed"),
                               "the safety driver alternates edge conditions and safe driving, labelling them"),
     "safety": StageDef(_safety, ("safety_labels", "policy"), ("safety",),
                        ("env", "model", "stage.safety", "stage.unsafe_recall", "stage.required_accuracy", "seed"),

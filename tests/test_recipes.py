@@ -315,3 +315,31 @@ def test_record_tracks_make_one_file_per_track_each_split_on_its_own(tmp_path):
     run_recipe("quickstart", [*over[:-2], "record.demos_frames=50"], progress=False,
                log=lambda *_: None)  # fmt: skip
     assert [f.name for f in recordings(tmp_path / "record_demos")] == ["demos.mcap"]
+
+
+def test_a_stage_takes_given_recordings_validated_and_hashed_by_content(tmp_path):
+    from steer_torchrl.record import record
+
+    mine = tmp_path / "mine.mcap"
+    record("demos", mine, frames=120, seed=5, progress=False)
+    run_dir = tmp_path / "run"
+    over = [*TINY, f"run_dir={run_dir}", "stages=[record_demos,imitation]",
+            "record.demos_frames=0", f"record.demos_from=[{mine}]"]  # fmt: skip
+    first = run_recipe("quickstart", over, progress=False, log=lambda *_: None)
+    assert first["record_demos"]["metrics"]["samples"] == 120  # the given file alone
+    assert (run_dir / "imitation" / "policy.pt").exists()
+    assert [p.name for p in (run_dir / "record_demos").glob("*.mcap")] == ["given-0-mine.mcap"]
+    again = run_recipe("quickstart", over, progress=False, log=lambda *_: None)
+    assert again["record_demos"]["status"] == "cached"
+    record("demos", mine, frames=130, seed=6, progress=False)  # same name, new content
+    changed = run_recipe("quickstart", over, progress=False, log=lambda *_: None)
+    assert changed["record_demos"]["status"] == "ran"
+    assert changed["record_demos"]["metrics"]["samples"] == 130
+    # Given and new together: both files are the stage's.
+    both = run_recipe("quickstart", [*over, "record.demos_frames=60"], progress=False,
+                      log=lambda *_: None)  # fmt: skip
+    assert both["record_demos"]["metrics"]["samples"] == 190
+    with pytest.raises(RecipeError, match=r"record.reward_from: .* is a 'demos' recording"):
+        load_recipe("quickstart", [f"record.reward_from=[{mine}]"])
+    with pytest.raises(RecipeError, match="record.demos_from"):
+        load_recipe("quickstart", [f"record.demos_from=[{tmp_path / 'nope.mcap'}]"])
