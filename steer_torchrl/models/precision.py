@@ -18,6 +18,7 @@ Examples:
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import platform
@@ -35,13 +36,14 @@ BF16_FLAGS = frozenset({"amx_bf16", "avx512_bf16"})
 MIN_SPEEDUP = 1.1
 
 
-def _cpuinfo() -> tuple[str, set[str]]:
+@functools.lru_cache(maxsize=1)  # RLConfig() resolves "auto" each time it is built
+def _cpuinfo() -> tuple[str, frozenset[str]]:
     """The CPU's model name and flags (Linux ``/proc/cpuinfo``; elsewhere no flags)."""
     model, flags = platform.processor() or platform.machine(), set()
     try:
         text = Path("/proc/cpuinfo").read_text()
     except OSError:
-        return model, flags
+        return model, frozenset()
     for line in text.splitlines():
         key, _, value = line.partition(":")
         if key.strip() == "model name" and value.strip():
@@ -49,12 +51,12 @@ def _cpuinfo() -> tuple[str, set[str]]:
         elif key.strip() == "flags":
             flags = set(value.split())
             break
-    return model, flags
+    return model, frozenset(flags)
 
 
 def cpu_bf16_flags() -> set[str]:
     """This CPU's bf16 flags (empty on a CPU without bf16 units)."""
-    return _cpuinfo()[1] & BF16_FLAGS
+    return set(_cpuinfo()[1] & BF16_FLAGS)
 
 
 def probe_bf16_speedup(repeats: int = 5) -> float:
