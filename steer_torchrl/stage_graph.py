@@ -40,7 +40,11 @@ __all__ = [
     "Node",
     "StageDef",
     "expand",
+    "record_watching_agent",
+    "reward_from_rounds",
     "round_name",
+    "rl_config",
+    "run_arms",
 ]
 
 
@@ -510,50 +514,72 @@ def _agent_labeller(driver, who: str, explore: float, seed: int):
     return AgentLabeller(None, policy=driver, explore=explore, seed=seed)
 
 
+def record_watching_agent(
+    cfg: DictConfig, path: Path, q_path: Path, arm: str, policy: Path, safety: Path,
+    seed: int, who: str, progress: bool = True,
+) -> dict[str, Any]:  # fmt: skip
+    """The instructor labels, into ``path``, the states that arm ``arm``'s agent (its Q at
+    ``q_path``, with the safety module for a safety arm) visits: a round's ``record_reward``.
+
+    Used by the recipe's rounds and by ``tools/run_rounds.py`` (one round-1 agent per seed).
+    """
+    from steer_torchrl.record import record
+    from steer_torchrl.stages.artifacts import load_network
+    from steer_torchrl.stages.rl import RLConfig
+
+    q, _ = load_network(q_path, head="q", what=f"Q of arm {arm!r}")
+    s = p = None
+    threshold = 0.0
+    if RLConfig(arm=arm, frames_per_batch=1).uses_safety:
+        s, art = load_network(safety, head="safety")
+        p, _ = load_network(policy, head="policy")
+        threshold = cfg.rl.safety_threshold
+        threshold = art["extra"]["threshold"] if threshold is None else threshold
+    driver = AgentDriver(q, s, p, threshold, cfg.rl.safety_hold)
+    info = record(
+        "reward-labels", path, track=cfg.env.game.track,
+        frames=cfg.record.reward_frames, seed=seed, policy=driver,
+        instructor=_agent_labeller(driver, who, cfg.record.explore, seed),
+        config=_record_config(cfg), env=_env(cfg), progress=progress,
+    )  # fmt: skip
+    return {
+        "samples": info["samples"], "episodes": info["episodes"], "labels": info["labels"],
+        "driver": who, "instructor": info.get("instructor", ""),
+        "takeover_fraction": round(driver.takeovers / max(1, driver.decisions), 4),
+    }  # fmt: skip
+
+
 def _record_agent(k: int):
     def run(cfg: DictConfig, out: Path, inputs: dict[str, Any], progress: bool) -> dict[str, Any]:
-        from steer_torchrl.record import record
-        from steer_torchrl.stages.artifacts import load_network
-        from steer_torchrl.stages.rl import RLConfig
-
         arm = cfg.rounds_arm
-        q_path = Path(inputs["q"]) / arm / "q.pt"
-        q, _ = load_network(q_path, head="q", what=f"Q of arm {arm!r}")
-        s = p = None
-        threshold = 0.0
-        if RLConfig(arm=arm, frames_per_batch=1).uses_safety:
-            s, art = load_network(inputs["safety"], head="safety")
-            p, _ = load_network(inputs["policy"], head="policy")
-            threshold = cfg.rl.safety_threshold
-            threshold = art["extra"]["threshold"] if threshold is None else threshold
-        driver = AgentDriver(q, s, p, threshold, cfg.rl.safety_hold)
-        who = f"{round_name('rl', k - 1)}/{arm}/q.pt"
-        seed = cfg.seed + 1000 * (k - 1)  # other episodes and bursts than round 1's
-        info = record(
-            "reward-labels", out / "reward-labels.mcap", track=cfg.env.game.track,
-            frames=cfg.record.reward_frames, seed=seed, policy=driver,
-            instructor=_agent_labeller(driver, who, cfg.record.explore, seed),
-            config=_record_config(cfg), env=_env(cfg), progress=progress,
+        return record_watching_agent(
+            cfg, out / "reward-labels.mcap", Path(inputs["q"]) / arm / "q.pt", arm,
+            inputs["policy"], inputs["safety"],
+            seed=cfg.seed + 1000 * (k - 1),  # other episodes and bursts than round 1's
+            who=f"{round_name('rl', k - 1)}/{arm}/q.pt", progress=progress,
         )  # fmt: skip
-        return {
-            "samples": info["samples"], "episodes": info["episodes"], "labels": info["labels"],
-            "driver": who, "instructor": info.get("instructor", ""),
-            "takeover_fraction": round(driver.takeovers / max(1, driver.decisions), 4),
-        }  # fmt: skip
 
     return run
 
 
+def reward_from_rounds(
+    cfg: DictConfig, out: Path, label_artifacts: list[Path], policy: Path, progress: bool = True
+) -> dict[str, Any]:
+    """R trained on the labels of several rounds together, from P's trunk: a round's
+    ``reward_induction`` (also ``tools/run_rounds.py``'s); ``cfg.seed`` seeds it."""
+    from steer_torchrl.data.frames import FrameDataset
+    from steer_torchrl.stages import RewardConfig, reward_induction
+
+    paths = recordings(list(label_artifacts))
+    data = FrameDataset.from_recordings(paths, _env(cfg), progress=progress, scratch_dir=out)
+    rcfg = RewardConfig(train=_train(cfg.stage.reward, cfg.seed), cnn=_cnn(cfg, "reward"))
+    res = reward_induction(rcfg, data, out, policy, progress, logger=_logger(cfg))
+    return {**res, "union_samples": len(data), "label_recordings": [str(p) for p in paths]}
+
+
 def _reward_union(k: int):
     def run(cfg: DictConfig, out: Path, inputs: dict[str, Any], progress: bool) -> dict[str, Any]:
-        from steer_torchrl.data.frames import FrameDataset
-        from steer_torchrl.stages import RewardConfig, reward_induction
-
-        paths = recordings(list(inputs["reward_labels"]))  # rounds 1..k
-        data = FrameDataset.from_recordings(paths, _env(cfg), progress=progress, scratch_dir=out)
-        rcfg = RewardConfig(train=_train(cfg.stage.reward, cfg.seed), cnn=_cnn(cfg, "reward"))
-        res = reward_induction(rcfg, data, out, inputs["policy"], progress, logger=_logger(cfg))
-        return {**res, "union_samples": len(data), "label_recordings": [str(p) for p in paths]}
+        return reward_from_rounds(cfg, out, inputs["reward_labels"], inputs["policy"], progress)
 
     return run
 

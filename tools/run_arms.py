@@ -58,6 +58,17 @@ def _scalar(text: str):
     return {"true": True, "false": False, "null": None}.get(text.lower(), text)
 
 
+def parse_overrides(items: list[str]) -> dict:
+    """``key=value`` (or ``rl.key=value``) overrides of RLConfig, values typed."""
+    overrides = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"override {item!r} is not key=value")
+        overrides[key.removeprefix("rl.")] = _parse_value(value)
+    return overrides
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0],
@@ -81,12 +92,10 @@ def main(argv: list[str] | None = None) -> int:
     if not config.exists():
         parser.error(f"{config} not found: give the directory of a recipe run")
     cfg = OmegaConf.load(config)
-    overrides = {}
-    for item in args.overrides:
-        key, sep, value = item.partition("=")
-        if not sep:
-            parser.error(f"override {item!r} is not key=value")
-        overrides[key.removeprefix("rl.")] = _parse_value(value)
+    try:
+        overrides = parse_overrides(args.overrides)
+    except ValueError as err:
+        parser.error(str(err))
     nets = artifacts(args.run_dir)
     if args.policy is not None:
         if not args.policy.exists():
