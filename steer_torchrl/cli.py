@@ -323,7 +323,14 @@ def _is_write_failure(err: BaseException) -> bool:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    # Options may come between the overrides (`run quickstart --quiet seed=1`), as with Hydra:
+    # argparse stops a positional list at the first option, so what it leaves are overrides.
+    args, rest = parser.parse_known_args(argv)
+    if rest:
+        bad = rest if not hasattr(args, "overrides") else [r for r in rest if not _is_override(r)]
+        if bad:
+            parser.error(f"unrecognized arguments: {' '.join(bad)}")  # one line, exit 2
+        args.overrides = [*args.overrides, *rest]
     func: Callable | None = getattr(args, "func", None)
     if func is None:
         parser.print_help()
@@ -353,6 +360,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                 file=sys.stderr,
             )
         return 1
+
+
+def _is_override(arg: str) -> bool:
+    """A Hydra override (``key=value``, ``+key=v``, ``~key``), not an option."""
+    return not arg.startswith("-") and ("=" in arg or arg.startswith("~"))
 
 
 def _one_line(err: BaseException) -> str:

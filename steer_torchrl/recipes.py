@@ -155,9 +155,16 @@ class StageSchema:
 
 @dataclasses.dataclass
 class InstructorSchema:
-    """Who teaches: the scripted stand-ins (``scripted``) or a person (``keyboard``)."""
+    """Who teaches: the scripted stand-ins (``scripted``) or a person (``keyboard``).
+
+    With ``keyboard`` every recording stage is a session with a person in a window, in the
+    paper's order (demonstrations, reward labels while P drives, safety labels), each with
+    its ``record.*_frames`` budget; a session ended early keeps its file and a rerun records
+    only the remainder. ``scale``: the game's screen in the window, as a multiple.
+    """
 
     kind: str = "scripted"
+    scale: int = 3
 
 
 @dataclasses.dataclass
@@ -387,6 +394,7 @@ def load_recipe(
                     f"bad value for {key!r}: {track!r}; choose one of {sorted(TRACK_SPECS)}"
                 )
     _check_recordings_from(name, cfg)
+    _check_instructor(name, cfg)
     for section, build in stage_configs(cfg).items():
         try:
             build()
@@ -517,6 +525,38 @@ def _file_digest(path: Path) -> str:
     return h.hexdigest()[:16]
 
 
+#: Who can teach (``instructor.kind``).
+INSTRUCTORS = ("scripted", "keyboard")
+
+
+def _check_instructor(name: str, cfg: DictConfig) -> None:
+    kind = cfg.instructor.kind
+    if kind not in INSTRUCTORS:
+        raise RecipeError(
+            f"recipe {name!r}: bad value for 'instructor.kind': {kind!r}; choose one of {list(INSTRUCTORS)}"
+        )
+    if kind == "keyboard" and "dagger" in cfg.stages:
+        raise RecipeError(
+            f"recipe {name!r}: stage 'dagger' takes its corrections from the scripted instructor, "
+            "not from the keyboard; drop it from stages (recipe 'paper' has none) or use "
+            "instructor=scripted"
+        )
+    if cfg.instructor.scale < 1:
+        raise RecipeError(
+            f"recipe {name!r}: bad value for 'instructor.scale': {cfg.instructor.scale}; at least 1"
+        )
+
+
+def keyboard_sessions(cfg: DictConfig) -> list[str]:
+    """The recording stages of a resolved recipe that a person records (``instructor=keyboard``,
+    a budget above 0): a display is needed before the first of them."""
+    if cfg.instructor.kind != "keyboard":
+        return []
+    budget = {"record_demos": "demos_frames", "record_reward": "reward_frames",
+              "record_safety": "safety_frames"}  # fmt: skip
+    return [n.name for n in graph(cfg) if n.stage in budget and cfg.record[budget[n.stage]] > 0]
+
+
 def _check_recordings_from(name: str, cfg: DictConfig) -> None:
     """Each ``record.*_from`` file exists, reads as a recording, and is of the stage's kind."""
     from steer_torchrl.data import summarize
@@ -575,6 +615,10 @@ def run_recipe(
     ``recipe_dirs``: more directories of recipes and config groups (see :func:`load_recipe`).
     """
     cfg = load_recipe(name, overrides, recipe_dirs)
+    if keyboard_sessions(cfg):  # no display: one line now, not after hours of training
+        from steer_torchrl.display import use_video_driver
+
+        use_video_driver(window=True)
     run_dir = run_dir_of(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))

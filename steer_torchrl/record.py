@@ -24,6 +24,7 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -43,7 +44,7 @@ from steer_torchrl.instructors import (
 from steer_torchrl.threads import torch_threads
 from steer_torchrl.transforms import CruiseControl
 
-__all__ = ["KINDS", "RecordConfig", "make_instructor", "record"]
+__all__ = ["KINDS", "RecordConfig", "make_instructor", "record", "session_metadata"]
 
 KINDS = ("demos", "reward-labels", "safety", "corrections")
 
@@ -102,6 +103,24 @@ def make_instructor(kind: str, env, seed: int = 0, policy=None, config: RecordCo
     raise ValueError(f"unknown recording kind {kind!r}; choose one of {list(KINDS)}")
 
 
+def _session_env(kind: str, track: str, env: EnvConfig, config: RecordConfig) -> EnvConfig:
+    """The env a session of ``kind`` drives: ``env`` on ``track`` at the session's speed."""
+    kmh = config.demo_kmh if kind == "demos" else config.label_kmh
+    return dataclasses.replace(env, game=dataclasses.replace(env.game, track=track), cruise_kmh=kmh)
+
+
+def session_metadata(
+    kind: str, track: str, env: EnvConfig | None = None, config: RecordConfig | None = None
+) -> dict[str, Any]:
+    """What a file recorded by :func:`record` with these arguments says of its session, as
+    :func:`~steer_torchrl.data.summarize` reads it back (``kind``, ``tracks``, and the
+    metadata's ``cruise_kmh`` and ``game``): a session continued in a second file must match."""
+    env_cfg = _session_env(kind, track, env or EnvConfig(), config or RecordConfig())
+    meta = json.loads(json.dumps({"cruise_kmh": env_cfg.cruise_kmh,
+                                  "game": dataclasses.asdict(env_cfg.game)}))  # fmt: skip
+    return {"kind": "demos" if kind == "corrections" else kind, "tracks": [track]} | meta
+
+
 def _truth(td) -> dict[str, Any]:
     return {k: v.item() for k, v in td.get("truth").items()}
 
@@ -150,17 +169,15 @@ def record(
     if kind not in KINDS:
         raise ValueError(f"unknown recording kind {kind!r}; choose one of {list(KINDS)}")
     config = config or RecordConfig()
-    kmh = config.demo_kmh if kind == "demos" else config.label_kmh
     if env is None:
         env = EnvConfig(game=GameConfig(track=track, **(game or {})))
     elif game:
         env = dataclasses.replace(env, game=dataclasses.replace(env.game, **game))
     env_cfg = dataclasses.replace(
-        env,
-        game=dataclasses.replace(env.game, track=track),
-        cruise_kmh=kmh,
+        _session_env(kind, track, env, config),
         network_input=policy is not None or getattr(instructor, "needs_observation", False),
     )
+    kmh = env_cfg.cruise_kmh
     env = make_env(env_cfg)
     env.set_seed(seed)
     if instructor is None:

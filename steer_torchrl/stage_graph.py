@@ -29,6 +29,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from steer_torchrl.envs.make_env import EnvConfig
+from steer_torchrl.errors import UserError
 from steer_torchrl.stages.training import TrainConfig
 
 __all__ = [
@@ -82,6 +83,106 @@ def recordings(artifact: Path | list[Path]) -> list[Path]:
     return sorted(artifact.glob("*.mcap")) if artifact.is_dir() else [artifact]
 
 
+#: The keyboard instructor's mode for each kind of recording session.
+KEYBOARD_MODES = {"demos": "drive", "reward-labels": "label", "safety": "safety"}
+
+
+def _parts(out: Path, file: str) -> list[Path]:
+    """A session's files in ``out``: ``file`` and the continuations ``<stem>-part<k>.mcap``."""
+    stem = file.removesuffix(".mcap")
+    more = sorted(out.glob(f"{stem}-part*.mcap"), key=lambda f: int(f.stem.rpartition("part")[2]))
+    return ([out / file] if (out / file).exists() else []) + more
+
+
+def _by_a_person(path: Path) -> bool:
+    from steer_torchrl.data import summarize
+
+    return summarize(path)["instructor"] == "keyboard"
+
+
+def _keep_a_persons_file(path: Path, stage: str, from_key: str) -> None:
+    """A person's session is never overwritten or deleted by a stage: refuse instead."""
+    if path.exists() and _by_a_person(path):
+        raise UserError(
+            f"{stage}: {path} was recorded at the keyboard and these settings would replace it; "
+            f"move it out of {path.parent}/ and give it as record.{from_key}=[...] to train on "
+            "it, or set instructor=keyboard and the settings it was recorded with"
+        )
+
+
+def _check_continuation(
+    info: dict[str, Any], want: dict[str, Any], stage: str, from_key: str
+) -> None:
+    """A part of a person's session continues only a session of the same kind, track and game."""
+    have = {"kind": info["kind"], "tracks": info["tracks"]} | {
+        k: info["metadata"].get(k) for k in ("cruise_kmh", "game")
+    }
+    for key, value in want.items():
+        if have[key] != value and info["samples"]:  # an empty part (Esc at once) says nothing
+            raise UserError(
+                f"{stage}: {info['path']} was recorded with other settings ({key}: {have[key]!r}, "
+                f"now {value!r}); move it out of {Path(info['path']).parent}/ (give it as "
+                f"record.{from_key}=[...] to keep training on it) or restore the setting"
+            )
+
+
+def _session(
+    cfg: DictConfig, kind: str, out: Path, file: str, frames: int, *, track: str, seed: int,
+    env: EnvConfig, stage: str, frames_key: str, from_key: str, watched=None, labeller=None,
+    progress: bool = True,
+) -> dict[str, Any]:  # fmt: skip
+    """``frames`` samples of a ``kind`` session on ``track``, into ``out/file``.
+
+    With ``instructor=scripted`` the scripted instructor (or ``labeller``) records the file
+    afresh. With ``instructor=keyboard`` a person does, in a window (``watched`` drives while
+    they label): what is already in ``out`` from earlier sessions of this stage counts, only
+    the remainder is recorded, into the next ``<stem>-part<k>.mcap``, and a session ended early
+    (Esc) keeps its file and fails the stage with a line saying how to go on.
+    """
+    from steer_torchrl.data import summarize
+    from steer_torchrl.record import record
+
+    common = dict(track=track, config=_record_config(cfg), env=env, progress=progress)
+    if cfg.instructor.kind != "keyboard":
+        _keep_a_persons_file(out / file, stage, from_key)
+        return record(kind, out / file, frames=frames, seed=seed, policy=watched,
+                      instructor=labeller, **common)  # fmt: skip
+    from steer_torchrl.instructors.keyboard import KeyboardInstructor
+    from steer_torchrl.record import session_metadata
+
+    parts = _parts(out, file)
+    done = [summarize(f) for f in parts]
+    want = session_metadata(kind, track, env, _record_config(cfg))
+    for info in done:
+        _check_continuation(info, want, stage, from_key)
+    have = sum(i["samples"] for i in done)
+    if have < frames:
+        stem = file.removesuffix(".mcap")
+        path = out / (file if not parts else f"{stem}-part{len(parts) + 1}.mcap")
+        person = KeyboardInstructor(mode=KEYBOARD_MODES[kind], policy=watched, frames=frames,
+                                    scale=cfg.instructor.scale, start=have)  # fmt: skip
+        try:
+            info = record(kind, path, frames=frames - have, seed=seed + len(parts),
+                          instructor=person, policy=watched, **common)  # fmt: skip
+        finally:
+            person.close()
+        done.append(info)
+        have += info["samples"]
+        if have < frames:
+            raise UserError(
+                f"{stage}: the session on {track} ended at {have} of {frames} samples; all of it "
+                f"is kept in {out}/. Rerun the same command to record the remaining "
+                f"{frames - have}, or set record.{frames_key}={have} to go on with what there is"
+            )
+    return {
+        "samples": have,
+        "episodes": sum(i["episodes"] for i in done),
+        "labels": {k: sum(i["labels"][k] for i in done) for k in ("pos", "neg")},
+        "instructor": "keyboard",
+        "parts": [i["path"] for i in done],
+    }
+
+
 def _record(kind: str, frames_key: str, name: str, multi_track: bool, from_key: str):
     """A recording stage: ``record.<frames_key>`` samples of ``kind``, into ``name``.
 
@@ -92,13 +193,13 @@ def _record(kind: str, frames_key: str, name: str, multi_track: bool, from_key: 
     the env's track, where R is used by stage 5 (paper: County for R and RL, all three tracks
     for P and S). The recordings in ``record.<from_key>`` (a person's, say) are copied in
     beside them as ``given-<k>-<file name>``; with ``record.<frames_key>=0`` they are all the
-    stage has.
+    stage has. With ``instructor=keyboard`` each file is a person's session (:func:`_session`):
+    one per track, in order, each resumable.
     """
+    stage = "record_" + frames_key.removesuffix("_frames")  # record_demos, ...
 
     def run(cfg: DictConfig, out: Path, inputs: dict[str, Path], progress: bool) -> dict[str, Any]:
         from steer_torchrl.data import summarize
-        from steer_torchrl.errors import UserError
-        from steer_torchrl.record import record
 
         policy = None
         if "policy" in inputs:
@@ -114,8 +215,12 @@ def _record(kind: str, frames_key: str, name: str, multi_track: bool, from_key: 
         if total == 0:
             files = []
         given = {f"given-{k}-{Path(f).name}": Path(f) for k, f in enumerate(cfg.record[from_key])}
+        keep = {p.name for f in files for p in _parts(out, f)} | set(files) | set(given)
+        if cfg.instructor.kind != "keyboard":  # a scripted stage records its files afresh
+            keep = set(files) | set(given)
         for stale in out.glob("*.mcap"):  # another setting's files must not be read along
-            if stale.name not in files and stale.name not in given:
+            if stale.name not in keep:
+                _keep_a_persons_file(stale, stage, from_key)
                 stale.unlink()
         for copy, source in given.items():
             shutil.copyfile(source, out / copy)
@@ -124,9 +229,9 @@ def _record(kind: str, frames_key: str, name: str, multi_track: bool, from_key: 
         per_file: dict[str, dict[str, Any]] = {}  # a track's recording, or a given file
         for i, (track, file) in enumerate(zip(tracks if files else [], files)):
             frames = total // len(tracks) + (i < total % len(tracks))
-            per_file[track] = record(
-                kind, out / file, track=track, frames=frames, seed=cfg.seed, policy=policy,
-                config=_record_config(cfg), env=env, progress=progress,
+            per_file[track] = _session(
+                cfg, kind, out, file, frames, track=track, seed=cfg.seed, env=env, stage=stage,
+                frames_key=frames_key, from_key=from_key, watched=policy, progress=progress,
             )  # fmt: skip
         per_file |= {copy: summarize(out / copy) for copy in given}
         per_file = {k: {m: v[m] for m in ("samples", "episodes", "labels")}
@@ -355,7 +460,7 @@ def _rl(cfg, out, inputs, progress):
 
 
 STAGES: dict[str, StageDef] = {
-    "record_demos": StageDef(_record("demos", "demos_frames", "demos.mcap", True, "demos_from"), (), ("demos",), ("env", "record", "seed"),
+    "record_demos": StageDef(_record("demos", "demos_frames", "demos.mcap", True, "demos_from"), (), ("demos",), ("env", "record", "instructor.kind", "seed"),
                              "the demonstrator drives; its keys are recorded"),
     "unsupervised": StageDef(_unsupervised, ("demos",), ("encoder",), ("env", "model", "stage.unsupervised", "seed"),
                              "stage 1: a convolutional autoencoder on the recorded frames (F0)"),
@@ -367,13 +472,13 @@ STAGES: dict[str, StageDef] = {
     "evaluate_policy": StageDef(_evaluate, ("policy",), (), ("env", "stage.eval_seconds", "stage.eval_runs", "seed"),
                                 "P drives the track; accidents counted from truth"),
     "record_reward": StageDef(_record("reward-labels", "reward_frames", "reward-labels.mcap", False, "reward_from"), ("policy",), ("reward_labels",),
-                              ("env", "record", "seed"), "the instructor labels states P visits: +1 designated lane, -1 elsewhere"),
+                              ("env", "record", "instructor.kind", "seed"), "the instructor labels states P visits: +1 designated lane, -1 elsewhere"),
     "reward_induction": StageDef(_reward(None, "reward.pt"), ("reward_labels", "policy"), ("reward",),
                                  ("env", "model", "stage.reward", "seed"), "stage 3: R(s) from the labels (MSE)"),
     "reward_ablation": StageDef(_reward("reward_ablation_fraction", "reward_ablation.pt"), ("reward_labels", "policy"), ("reward_ablation",),
                                 ("env", "model", "stage.reward", "stage.reward_ablation_fraction", "seed"),
                                 "stage 3 on a fraction of the labels (paper: 20%)"),
-    "record_safety": StageDef(_record("safety", "safety_frames", "safety.mcap", True, "safety_from"), (), ("safety_labels",), ("env", "record", "seed"),
+    "record_safety": StageDef(_record("safety", "safety_frames", "safety.mcap", True, "safety_from"), (), ("safety_labels",), ("env", "record", "instructor.kind", "seed"),
                               "the safety driver alternates edge conditions and safe driving, labelling them"),
     "safety": StageDef(_safety, ("safety_labels", "policy"), ("safety",),
                        ("env", "model", "stage.safety", "stage.unsafe_recall", "stage.required_accuracy", "seed"),
@@ -523,7 +628,6 @@ def record_watching_agent(
 
     Used by the recipe's rounds and by ``tools/run_rounds.py`` (one round-1 agent per seed).
     """
-    from steer_torchrl.record import record
     from steer_torchrl.stages.artifacts import load_network
     from steer_torchrl.stages.rl import RLConfig
 
@@ -536,11 +640,12 @@ def record_watching_agent(
         threshold = cfg.rl.safety_threshold
         threshold = art["extra"]["threshold"] if threshold is None else threshold
     driver = AgentDriver(q, s, p, threshold, cfg.rl.safety_hold)
-    info = record(
-        "reward-labels", path, track=cfg.env.game.track,
-        frames=cfg.record.reward_frames, seed=seed, policy=driver,
-        instructor=_agent_labeller(driver, who, cfg.record.explore, seed),
-        config=_record_config(cfg), env=_env(cfg), progress=progress,
+    labeller = _agent_labeller(driver, who, cfg.record.explore, seed)
+    info = _session(
+        cfg, "reward-labels", path.parent, path.name, cfg.record.reward_frames,
+        track=cfg.env.game.track, seed=seed, env=_env(cfg), stage=str(path.parent.name),
+        frames_key="reward_frames", from_key="reward_from", watched=driver,
+        labeller=None if cfg.instructor.kind == "keyboard" else labeller, progress=progress,
     )  # fmt: skip
     return {
         "samples": info["samples"], "episodes": info["episodes"], "labels": info["labels"],
@@ -604,7 +709,8 @@ def round_stages(k: int) -> dict[str, StageDef]:
     return {
         "record_reward": StageDef(
             _record_agent(k), ("policy", "safety", "q<"), ("reward_labels",),
-            ("env", "record", "seed", "rounds_arm", "rl.safety_threshold", "rl.safety_hold"),
+            ("env", "record", "instructor.kind", "seed", "rounds_arm", "rl.safety_threshold",
+             "rl.safety_hold"),
             f"round {k}: the instructor labels states round {k - 1}'s agent (rounds_arm) visits",
         ),
         "reward_induction": StageDef(

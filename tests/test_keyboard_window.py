@@ -67,7 +67,7 @@ def display():
 class Session:
     """``steer-torchrl record KIND --instructor keyboard`` on ``display``, and its keys."""
 
-    def __init__(self, display: str, kind: str, out: Path, frames: int = 600):
+    def __init__(self, display: str, kind: str, out: Path, frames: int = 600, args=None):
         self.display, self.out = display, out
         self.env = {
             k: v for k, v in os.environ.items() if k not in ("SDL_VIDEODRIVER", "WAYLAND_DISPLAY")
@@ -75,9 +75,11 @@ class Session:
         self.env["DISPLAY"] = display
         cli = Path(sys.executable).with_name("steer-torchrl")
         cmd = [str(cli)] if cli.exists() else [sys.executable, "-m", "steer_torchrl.cli"]
-        args = [*cmd, "record", kind, "--instructor", "keyboard", "--quiet"]
+        if args is None:  # a recording session; else the CLI's other arguments (a recipe run)
+            args = ["record", kind, "--instructor", "keyboard", "--quiet", "--frames",
+                    str(frames), "--out", str(out)]  # fmt: skip
         self.proc = subprocess.Popen(
-            [*args, "--frames", str(frames), "--out", str(out)],
+            [*cmd, *args],
             env=self.env,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
@@ -89,6 +91,11 @@ class Session:
         return subprocess.run(["xdotool", *args], env=self.env, capture_output=True, text=True,
                               timeout=10)  # fmt: skip
 
+    def window(self) -> bool:
+        # xdotool 3.2016 cannot match SDL's UTF-8 titles; on a bare Xvfb the only window with
+        # a WM_CLASS is ours.
+        return bool(self.x("search", "--class", ".").stdout.strip())
+
     def wait_for_window(self, timeout: float = 180.0) -> None:
         # Generous: the recorder imports torch and TorchRL first, slow on a loaded 2-core box.
         deadline = time.time() + timeout
@@ -97,9 +104,7 @@ class Session:
                 pytest.fail(
                     f"the recorder exited before its window opened:\n{self.proc.stderr.read()}"
                 )
-            # xdotool 3.2016 cannot match SDL's UTF-8 titles; on a bare Xvfb the only window
-            # with a WM_CLASS is ours.
-            if self.x("search", "--class", ".").stdout.strip():
+            if self.window():
                 return
             time.sleep(0.2)
         pytest.fail(f"no window appeared on the X server within {timeout:g} s")
@@ -298,3 +303,81 @@ def test_safety_window_drives_and_labels_in_one_session(display, tmp_path):
         s, [int(v) for v in td["label"].tolist()], lambda held: -1 if "b" in held else 1
     )
     assert checked.get(-1, 0) >= 8 and checked.get(1, 0) >= 15, checked
+
+
+RECIPE = [
+    "stages=[record_demos,imitation,record_reward,reward_induction,record_safety,safety]",
+    "instructor=keyboard",
+    "instructor.scale=1",
+    "record.demos_frames=60",
+    "record.reward_frames=60",
+    "record.safety_frames=60",
+    "stage.imitation.epochs=1",
+    "stage.reward.epochs=1",
+    "stage.safety.epochs=1",
+    "stage.imitation.block_len=20",
+    "stage.reward.block_len=20",
+    "stage.safety.block_len=20",
+    "report=false",
+]
+
+
+def test_a_recipe_trains_p_r_and_s_on_a_persons_sessions(display, tmp_path):
+    """``run quickstart instructor=keyboard``: three windows in the paper's order; Esc in the
+    first keeps its file and fails the run; the rerun records only the remainder, then trains."""
+    run = tmp_path / "run"
+    args = ["run", "quickstart", f"run_dir={run}", "--quiet", *RECIPE]
+    first = Session(display, "", run, args=args)
+    try:
+        first.wait_for_window()
+        time.sleep(0.5)
+        first.hold("Left", 1.0)
+        first.hold("Right", 1.0)
+        first.key("Escape", True)
+        first.key("Escape", False)
+        _, err = first.proc.communicate(timeout=120)
+    finally:
+        first.kill()
+    assert first.proc.returncode != 0
+    assert "record_demos: the session on county ended at" in err and "Traceback" not in err, err
+    demos = run / "record_demos"
+    kept = read_recordings(demos / "demos.mcap")["action"].float().argmax(-1).tolist()
+    assert 10 <= len(kept) < 60 and {1, 2} <= set(kept)  # what was pressed before Esc is kept
+    assert json.loads((demos / "stage.json").read_text())["status"] == "running"
+
+    second = Session(display, "", run, args=args)
+    keys = [("Left", "g"), ("Right", "b"), ()]  # drive, label good/bad, unsafe (B), all at once
+    try:
+        k = 0
+        deadline = time.time() + 600
+        while second.proc.poll() is None and time.time() < deadline:
+            if second.window():
+                for name in keys[k % 3]:
+                    second.key(name, True)
+                time.sleep(0.6)
+                for name in keys[k % 3]:
+                    second.key(name, False)
+                k += 1
+            else:
+                time.sleep(0.2)
+        out, err = second.proc.communicate(timeout=60)
+    finally:
+        second.kill()
+    assert second.proc.returncode == 0, err[-2000:]
+    # Only the remainder was recorded, into a second file of the same stage.
+    part = read_recordings(demos / "demos-part2.mcap")
+    assert len(kept) + part.batch_size[0] == 60
+    for stage in ("record_demos", "record_reward", "record_safety"):
+        info = json.loads((run / stage / "stage.json").read_text())
+        assert info["status"] == "done" and info["metrics"]["samples"] == 60, info
+    labels = read_recordings(run / "record_reward" / "reward-labels.mcap")
+    given = labels["label"][labels["has_label"]].tolist()
+    assert 1 in given and -1 in given  # the person's G and B, while P drove
+    safety = read_recordings(run / "record_safety" / "safety.mcap")
+    assert bool(safety["has_label"].all()) and -1 in safety["label"].tolist()
+    for artifact in ("imitation/policy.pt", "reward_induction/reward.pt", "safety/safety.pt"):
+        assert (run / artifact).exists(), artifact
+    from steer_torchrl.data import summarize
+
+    for mcap in run.glob("record_*/*.mcap"):
+        assert summarize(mcap)["instructor"] == "keyboard", mcap

@@ -8,6 +8,7 @@ import pytest
 
 from steer_torchrl.cli import main
 from steer_torchrl.collectors import BACKENDS
+from steer_torchrl.errors import UserError
 from steer_torchrl.recipes import RecipeError, list_recipes, load_recipe, run_recipe
 from steer_torchrl.stages.rl import ARMS
 
@@ -343,3 +344,78 @@ def test_a_stage_takes_given_recordings_validated_and_hashed_by_content(tmp_path
         load_recipe("quickstart", [f"record.reward_from=[{mine}]"])
     with pytest.raises(RecipeError, match="record.demos_from"):
         load_recipe("quickstart", [f"record.demos_from=[{tmp_path / 'nope.mcap'}]"])
+
+
+def _keyboard_file(path, frames=20, track="county"):
+    """A recording made by the keyboard instructor (headless: no keys held, not paced)."""
+    from steer_torchrl.instructors.keyboard import KeyboardInstructor
+    from steer_torchrl.record import record
+
+    person = KeyboardInstructor(mode="drive", realtime=False, scale=1)
+    try:
+        return record("demos", path, track=track, frames=frames, instructor=person, progress=False)
+    finally:
+        person.close()
+
+
+@pytest.mark.parametrize(
+    "over, message",
+    [
+        (["instructor.kind=mouse"], "bad value for 'instructor.kind': 'mouse'"),
+        (["instructor=keyboard", "stages=[record_demos,imitation,dagger]"],
+         "stage 'dagger' takes its corrections from the scripted instructor"),
+        (["instructor=keyboard", "stages=[record_demos]", "instructor.scale=0"], "instructor.scale"),
+    ],
+)  # fmt: skip
+def test_bad_instructor_settings_fail_at_load(over, message):
+    with pytest.raises(RecipeError, match=message):
+        load_recipe("quickstart", over)
+
+
+def test_keyboard_sessions_are_the_recording_stages_with_a_budget():
+    from steer_torchrl.recipes import keyboard_sessions
+
+    assert keyboard_sessions(load_recipe("quickstart")) == []
+    stages = (
+        "stages=[record_demos,imitation,record_reward,reward_induction,record_safety,safety,rl]"
+    )
+    cfg = load_recipe("rounds", ["instructor=keyboard", stages, "record.safety_frames=0"])
+    assert keyboard_sessions(cfg) == ["record_demos", "record_reward", "round_2/record_reward"]
+
+
+def test_a_keyboard_run_without_a_display_fails_before_stage_1(tmp_path):
+    env = {k: v for k, v in __import__("os").environ.items()
+           if k not in ("DISPLAY", "WAYLAND_DISPLAY", "SDL_VIDEODRIVER")}  # fmt: skip
+    res = subprocess.run(
+        [sys.executable, "-m", "steer_torchrl.cli", "run", "quickstart", "instructor=keyboard",
+         "stages=[record_demos,imitation]", f"run_dir={tmp_path}"],
+        env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert res.returncode == 2 and "needs a display" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and not list(tmp_path.iterdir())
+
+
+def test_a_persons_recording_is_never_replaced_by_a_scripted_stage(tmp_path):
+    over = [f"run_dir={tmp_path}", "stages=[record_demos]", "record.demos_frames=20",
+            "report=false"]  # fmt: skip
+    mine = tmp_path / "record_demos" / "demos.mcap"
+    _keyboard_file(mine)
+    before = mine.read_bytes()
+    with pytest.raises(UserError, match="was recorded at the keyboard"):
+        run_recipe("quickstart", over, progress=False, log=lambda *_: None)
+    assert mine.read_bytes() == before
+    # Nor deleted as another setting's file (here: one file per track now).
+    with pytest.raises(UserError, match="was recorded at the keyboard"):
+        run_recipe("quickstart", [*over, "record.tracks=[county,imola]"], progress=False,
+                   log=lambda *_: None)  # fmt: skip
+    assert mine.read_bytes() == before
+
+
+def test_a_session_continues_only_under_its_own_settings(tmp_path):
+    over = [f"run_dir={tmp_path}", "stages=[record_demos]", "record.demos_frames=20",
+            "report=false", "instructor=keyboard", "env.game.latency_ms=100"]  # fmt: skip
+    mine = tmp_path / "record_demos" / "demos.mcap"
+    _keyboard_file(mine, frames=12)  # recorded at latency 0, 12 of the 20
+    with pytest.raises(UserError, match="recorded with other settings .game"):
+        run_recipe("quickstart", over, progress=False, log=lambda *_: None)
+    assert not (tmp_path / "record_demos" / "demos-part2.mcap").exists()

@@ -73,6 +73,8 @@ class KeyboardInstructor:
         scale: the game's screen size in the window, as a multiple of the screen.
         realtime: pace the session at the decision rate (10 Hz); off for tests.
         frames: the session's budget in samples, shown as ``frame n / frames``.
+        start: samples of this session recorded before (an earlier file of a session that
+            is being continued): the panel counts from there.
 
     Attributes:
         frames_done: samples given so far (the recorder records each of them).
@@ -90,6 +92,7 @@ class KeyboardInstructor:
         scale: int = 2,
         realtime: bool = True,
         frames: int | None = None,
+        start: int = 0,
     ):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {list(MODES)}, got {mode!r}")
@@ -101,6 +104,7 @@ class KeyboardInstructor:
         pygame.display.init()
         pygame.font.init()
         self.mode, self.scale, self.realtime, self.frames = mode, int(scale), realtime, frames
+        self.start = int(start)
         self.policy = policy
         if mode == "label" and policy is None and env is not None:
             from steer_torchrl.instructors.scripted import ScriptedDriver
@@ -181,7 +185,9 @@ class KeyboardInstructor:
         win.blit(left, (x, y))
         budget = f" / {self.frames}" if self.frames else ""
         secs = self.elapsed
-        clock = f"frame {self.frames_done}{budget}   {int(secs // 60)}:{secs % 60:04.1f}"
+        clock = (
+            f"frame {self.start + self.frames_done}{budget}   {int(secs // 60)}:{secs % 60:04.1f}"
+        )
         right = self._font.render(clock, True, _TEXT)
         win.blit(right, (max(x + left.get_width() + 12, width - right.get_width() - 8), y))
         win.blit(self._font.render(_KEYS[self.mode], True, _DIM), (x, y + _LINE))
