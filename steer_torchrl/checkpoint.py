@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import pickle
 import re
 from pathlib import Path
@@ -10,6 +9,7 @@ from typing import Any
 
 import torch
 
+from steer_torchrl.atomic import atomic_path
 from steer_torchrl.errors import UserError
 
 __all__ = ["ArtifactError", "load_artifact", "save_atomic"]
@@ -20,12 +20,14 @@ class ArtifactError(UserError, FileNotFoundError):
 
 
 def save_atomic(obj: Any, path: str | Path) -> Path:
-    """``torch.save`` to a temp file beside ``path``, then rename: a crash never leaves half a file."""
+    """``torch.save`` to a temp file beside ``path``, then rename: a crash never leaves half a file.
+
+    The folder is made if missing; see :func:`steer_torchrl.atomic.atomic_path`.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
     return path
 
 

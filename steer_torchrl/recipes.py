@@ -50,6 +50,7 @@ from typing import Any, Optional
 
 from omegaconf import DictConfig, OmegaConf
 
+from steer_torchrl.atomic import write_json
 from steer_torchrl.collectors import CollectorConfig
 from steer_torchrl.envs.make_env import EnvConfig
 from steer_torchrl.errors import UserError
@@ -59,7 +60,6 @@ from steer_torchrl.stage_graph import (
     STAGE_OF,
     STAGES,
     Node,
-    _write_json,
     expand,
     round_name,
 )
@@ -650,7 +650,7 @@ def run_recipe(
             for ckpt in out.glob("**/checkpoint.pt"):
                 ckpt.unlink()  # new settings (or --from) start over; only an interrupted run resumes
         out.mkdir(parents=True, exist_ok=True)
-        _write_json(info_path, {"stage": node.name, "hash": digest, "status": "running"})
+        write_json(info_path, {"stage": node.name, "hash": digest, "status": "running"})
         log(f"[{node.name}] {sdef.help}")
         t0 = time.time()
         metrics = sdef.fn(cfg, out, inputs, progress)
@@ -662,10 +662,10 @@ def run_recipe(
             "seconds": round(time.time() - t0, 1),
             "metrics": metrics,
         }
-        _write_json(info_path, info)
+        write_json(info_path, info)
         _register(made, node, run_dir)
         summary[node.name] = {"status": "ran", "metrics": metrics}
-    _write_json(run_dir / "summary.json", summary)
+    write_json(run_dir / "summary.json", summary)
     report = run_dir / "report" / "report.md"
     if cfg.report and (not report.exists() or any(v["status"] == "ran" for v in summary.values())):
         from steer_torchrl.report import write_report

@@ -1,8 +1,9 @@
 """Torch's intra-op thread count, set for a block of work.
 
 A driving loop runs the game and batch-1 inference in one process: many small ops, which
-extra threads slow down (on a busy 2-core machine a 2-thread op can cost 15 ms instead of
-33 us). Training on batches is the opposite. So each loop picks its own count.
+extra threads slow down (on a busy 2-core machine a small 2-thread op can take far longer
+than on one thread: BENCHMARKS.md). Training on batches is the opposite. So each loop picks its
+own count.
 """
 
 from __future__ import annotations

@@ -30,7 +30,7 @@ virtual subclasses of TorchRL's bases (``TransformConfig``, ``EnvConfig``, ...) 
 ``abc.ABCMeta.register``: TorchRL's structured configs type some fields with those bases
 (``CollectorConfig.create_env_fn: ConfigBase``) and OmegaConf checks ``issubclass``. Why not
 real subclasses: importing TorchRL's config package registers its ~200 entries in Hydra's
-one, process-wide ConfigStore (and takes 1-2 s), and our transforms are imported by every
+one, process-wide ConfigStore (and is slow to import), and our transforms are imported by every
 stage and worker; a user's own Hydra app with a ``logger/csv.yaml`` would then be validated
 against TorchRL's schema merely because it imported a transform. So nothing happens until
 :func:`register` is called; our recipes compose against their own store either way

@@ -43,7 +43,7 @@ def test_mp4_is_h264_yuv420p_that_browsers_play(tmp_path):
     with Mp4Writer(path, fps=10) as video:
         for f in frames:
             video.write(f)
-    assert not (tmp_path / "out" / "agent.part.mp4").exists()
+    assert [p.name for p in (tmp_path / "out").iterdir()] == ["agent.mp4"]  # no temp file left
     with av.open(str(path)) as container:
         assert "mp4" in container.format.name
         stream = container.streams.video[0]

@@ -25,26 +25,14 @@ topic    schema (schema encoding)                messages written
 
 Frames are stored raw (lossless, byte-identical) in chunks of 5 samples compressed with zstd
 level 1 (with zstd's checksum). Chosen by measurement (``tools/bench_record_io.py``, synthetic
-288x384 road renders, best of 7 x 200 frames, CPU ms per frame on the loaded 2-core machine):
-
-=================================================== ======= ==================
-option                                               ms CPU  MB / 1000 samples
-=================================================== ======= ==================
-mcap Writer, protobuf RawImage, no compression       0.40    331.9
-mcap Writer, protobuf RawImage, lz4                  0.25    10.2
-mcap Writer, protobuf RawImage, zstd (level 3)       0.35    4.5
-mcap Writer, PNG CompressedImage (cv2 level 1 / 3)   2.6/3.3 12.4 / 11.8
-mcap Writer, JSON RawImage base64, lz4 / zstd        1.8/2.1 11.9 / 5.0
-ChunkWriter, hand-encoded RawImage, none             0.32    331.9
-ChunkWriter, hand-encoded RawImage, lz4              0.24    10.2
-ChunkWriter, hand-encoded RawImage, zstd 3           0.22    4.5
-ChunkWriter, hand-encoded RawImage, zstd 1 (ours)    0.17    4.9
-=================================================== ======= ==================
-
-PNG is 15x slower than raw + zstd and bigger; base64 JSON 10x slower. ``mcap``'s Writer
-copies frames through ``BytesIO`` and CRCs whole chunks under the GIL, hence our
-``ChunkWriter`` (same records, read by ``mcap``'s readers). The whole Recorder (all five
-channels) costs 0.18 ms CPU per sample (0.27-0.39 ms between env steps, caches cold).
+288x384 road renders; the figures: ``docs/recording-format.md``, "Cost (measured)") among
+``mcap``'s Writer with a protobuf RawImage (uncompressed, lz4, zstd level 3), a PNG
+CompressedImage or a base64 JSON RawImage, and our ``ChunkWriter`` with a hand-encoded
+RawImage (uncompressed, lz4, zstd level 3 or 1): zstd level 1 through ``ChunkWriter`` costs the
+least CPU per frame, for files close to the smallest. PNG is much slower than raw + zstd and
+bigger; base64 JSON is much slower too. ``mcap``'s Writer copies frames through ``BytesIO`` and
+CRCs whole chunks under the GIL, hence our ``ChunkWriter`` (same records, read by ``mcap``'s
+readers).
 
 Recording-level metadata is an MCAP Metadata record named ``steer_torchrl.recording`` (written
 before the first chunk) and, on a clean close, ``steer_torchrl.summary`` (counts, so that

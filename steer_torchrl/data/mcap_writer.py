@@ -1,6 +1,6 @@
 """ChunkWriter: a lean chunked MCAP writer built on ``mcap``'s record classes.
 
-Why not ``mcap.writer.Writer``: for a 288x384 frame it spends ~0.35 ms CPU (measured, see
+Why not ``mcap.writer.Writer``: for a 288x384 frame it spends its CPU time (measured by
 ``tools/bench_record_io.py``) copying the frame through ``BytesIO`` three times, CRC-ing the
 uncompressed chunk and zstd-compressing it at level 3, mostly while holding the GIL, so a
 writer thread does not help. This writer streams each message straight into the chunk's

@@ -30,7 +30,7 @@ class RecordingWriteError(RuntimeError):
 
 def default_background() -> str:
     """What ``background=None`` picks: ``"process"`` where a process may use 2 or more CPUs
-    (POSIX), else ``"inline"``; measured in ``BENCHMARKS.md`` (issue 3)."""
+    (POSIX), else ``"inline"``; measured in ``BENCHMARKS.md``, "Recording overhead"."""
     usable = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     cpus = len(usable) if usable else os.cpu_count() or 1
     return "process" if os.name == "posix" and cpus >= 2 else "inline"
@@ -62,13 +62,13 @@ class Recorder:
 
     - ``"process"`` (the default where 2 or more CPUs may be used): a writer process
       (:mod:`.writer_process`) compresses and writes; ``add`` copies the frame into a
-      shared-memory slot and sends a small message, ~0.1 ms in the session loop.
-    - ``"inline"`` (``False``): ``add`` compresses and writes itself, 0.4-0.6 ms a sample in
-      the session loop (0.18 ms alone; caches are cold after the game's step), no copy.
+      shared-memory slot and sends a small message: the least time in the session loop.
+    - ``"inline"`` (``False``): ``add`` compresses and writes itself, in the session loop
+      (and slower there than alone: caches are cold after the game's step), no copy.
     - ``"thread"`` (``True``): a thread compresses; on a busy 2-core machine slower than
       inline (GIL hand-offs under preemption).
 
-    Measured in ``BENCHMARKS.md``, "Recording overhead (issue 3)".
+    Measured in ``BENCHMARKS.md``, "Recording overhead".
 
     Args:
         path: the ``.mcap`` file to create (overwritten).

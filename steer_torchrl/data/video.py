@@ -7,12 +7,15 @@ torchvision or torchcodec; PyAV is one wheel with libx264 inside.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from fractions import Fraction
 from pathlib import Path
 
 import av
 import numpy as np
+
+from steer_torchrl.atomic import atomic_path
 
 __all__ = ["Mp4Writer", "h264_encoder"]
 
@@ -60,11 +63,11 @@ class Mp4Writer:
 
     def __init__(self, path: str | os.PathLike, fps: float = 10.0, crf: int = 23) -> None:
         self.path = Path(path)
-        self.tmp = self.path.with_name(self.path.stem + ".part.mp4")
         self.fps = float(fps)
         self.crf = int(crf)
         self._container = None
         self._stream = None
+        self._finish: contextlib.ExitStack | None = None  # closes the file, moves it into place
         self._pad: tuple[int, int] = (0, 0)
 
     def write(self, frame: np.ndarray) -> None:
@@ -85,29 +88,28 @@ class Mp4Writer:
     def _open(self, height: int, width: int) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._pad = (height % 2, width % 2)
-        container = av.open(str(self.tmp), "w", format="mp4", options={"movflags": "+faststart"})
-        try:
+        with contextlib.ExitStack() as stack:  # on an error: the file closed and removed
+            tmp = stack.enter_context(atomic_path(self.path))
+            container = av.open(str(tmp), "w", format="mp4", options={"movflags": "+faststart"})
+            stack.callback(container.close)
             encoder = h264_encoder()
             stream = container.add_stream(encoder, rate=Fraction(self.fps).limit_denominator(1001))
             stream.height, stream.width = height + self._pad[0], width + self._pad[1]
             stream.pix_fmt = "yuv420p"
             if encoder == "libx264":
                 stream.options = {"crf": str(self.crf)}
-        except BaseException:
-            container.close()
-            raise
+            self._finish = stack.pop_all()  # for close()
         self._container, self._stream = container, stream
 
     def close(self) -> None:
         """Flush the encoder, finish the file and move it into place."""
         if self._container is not None:
-            try:
-                for packet in self._stream.encode(None):
-                    self._container.mux(packet)
-            finally:
-                self._container.close()
-                self._container = self._stream = None
-            os.replace(self.tmp, self.path)
+            with self._finish:  # closes the container, then renames the file (removes it on error)
+                try:
+                    for packet in self._stream.encode(None):
+                        self._container.mux(packet)
+                finally:
+                    self._container = self._stream = self._finish = None
 
     def __enter__(self) -> Mp4Writer:
         return self

@@ -1,7 +1,8 @@
 """The writer process of ``Recorder(background="process")``: compresses and writes the chunks.
 
 It runs as a separate Python (``python -c BOOTSTRAP``, see :mod:`.writer_process`) that imports
-only this module and :mod:`.mcap_writer` (no torch, no numpy: it starts in ~70 ms). What it gets:
+only this module, :mod:`.mcap_writer` and :mod:`steer_torchrl.processes` (no torch, no numpy, so
+that it starts quickly). What it gets:
 
 - the recording file, already holding the header, schemas and channels, as an inherited fd,
   with the :meth:`ChunkWriter.state` of the parent's writer, so it goes on writing the same file;
@@ -40,6 +41,7 @@ import struct
 import sys
 import traceback
 
+from ..processes import die_with_parent
 from .mcap_writer import ChunkWriter, raw_image_head
 
 HEAD = struct.Struct("<I")  # the length of each message on the pipe
@@ -165,7 +167,11 @@ def main(argv: list[str]) -> int:
         except OSError:
             pass
     *fds, ppid = map(int, argv)
-    _die_with_parent(ppid)
+    # Linux: killed with the parent, so nothing is written to the file after its death (a reader
+    # of a killed recording's file finds it as it will stay); a parent that died before that
+    # took hold handed nothing over: exit 0. Elsewhere the child notices the parent's death on
+    # the bell pipe and writes what it was handed before it exits.
+    die_with_parent(ppid, exit_code=0)
     try:
         return _Child(fds, ppid).run()
     except BaseException as e:
@@ -173,28 +179,6 @@ def main(argv: list[str]) -> int:
         if fds[6] >= 0:
             os.eventfd_write(fds[6], 1)
         return 1
-
-
-def _die_with_parent(ppid: int) -> None:
-    """Ask Linux to SIGKILL this process when its parent dies (``PR_SET_PDEATHSIG``).
-
-    Then nothing is written to the file after the parent's death: a reader that opens the file
-    of a killed recording finds it as it will stay (a writer flushing after its parent died
-    would append to it under the reader's eyes). Elsewhere the child notices the parent's
-    death on the bell pipe and writes what it was handed before it exits.
-    """
-    if not sys.platform.startswith("linux"):
-        return
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        if libc.prctl(1, signal.SIGKILL, 0, 0, 0) != 0:  # 1: PR_SET_PDEATHSIG
-            return
-    except (OSError, AttributeError):
-        return
-    if os.getppid() != ppid:  # the parent died before the prctl: nothing was handed over
-        os._exit(0)
 
 
 def report(ack_fd: int, e: BaseException) -> None:

@@ -3,31 +3,31 @@
 Used by ``Recorder(background="process")``. In the recording process each sample costs one copy
 of the frame into a slot of a shared-memory ring and one small pickled message on a pipe; the
 writer process (:mod:`.writer_child`) compresses and writes the chunks on another core, with its
-own GIL. Measured on the 2-core machine: ``BENCHMARKS.md``, "Recording overhead (issue 3)".
+own GIL. Measured: ``BENCHMARKS.md``, "Recording overhead".
 
 Design choices (each measured, see BENCHMARKS.md):
 
 - The child is a fresh interpreter started with :class:`subprocess.Popen` (fork + exec, as the
   ``spawn`` start method does, so a parent holding torch's threads is safe), running a bootstrap
-  that imports only :mod:`.writer_child` and :mod:`.mcap_writer`: not ``steer_torchrl`` (whose
-  ``data`` package imports torch) and not the parent's ``__main__`` (which ``multiprocessing``'s
-  spawn would re-import). It starts in ~70 ms CPU; the constructor waits for it, so that a
-  child that cannot start fails there and its start-up does not compete with the recording.
+  that imports only :mod:`.writer_child`, :mod:`.mcap_writer` and :mod:`steer_torchrl.processes`:
+  not ``steer_torchrl`` (whose ``data`` package imports torch) and not the parent's ``__main__``
+  (which ``multiprocessing``'s spawn would re-import), so it starts quickly. The constructor waits
+  for it, so that a child that cannot start fails there and its start-up does not compete with
+  the recording.
 - The shared memory is an anonymous ``memfd`` (an unlinked temporary file where there is none)
   passed to the child as an inherited fd, like the recording file and the three pipes: nothing
   is named (no ``multiprocessing.shared_memory`` resource tracker), so nothing is left behind,
   whoever is killed.
 - Wake-ups: a reader blocked on the message pipe would be woken at every sample and, on a busy
-  machine, run on the caller's core at once (wake-up preemption: 0.1-0.7 ms a sample, measured).
-  So the child sleeps on a bell the caller rings once a chunk, and runs as ``SCHED_BATCH`` (a
-  batch task never preempts on wake-up). The bell is an eventfd, not a pipe: a pipe's wake-up
-  is a "sync" one, which makes Linux queue the woken child on the caller's own CPU (measured:
-  0.74 of the bare frame rate with a pipe, 0.87 with an eventfd, same run). Likewise the
-  caller, when it must wait for a free slot, sleeps on an eventfd (and a pidfd, for the child's
-  exit) rather than on the acknowledgement pipe (0.81 -> 0.85, same run). The child is
-  started in its own session, so that a Ctrl-C or a kill of the caller's process group leaves
-  it to finish the file (and, under Linux's autogroup scheduling, its CPU time is accounted to
-  its own group, not the caller's).
+  machine, run on the caller's core at once (wake-up preemption), taking time from the
+  recording loop at every sample. So the child sleeps on a bell the caller rings once a chunk,
+  and runs as ``SCHED_BATCH`` (a batch task never preempts on wake-up). The bell is an eventfd,
+  not a pipe: a pipe's wake-up is a "sync" one, which makes Linux queue the woken child on the
+  caller's own CPU (the frame rates with each: BENCHMARKS.md). Likewise the caller, when it
+  must wait for a free slot, sleeps on an eventfd (and a pidfd, for the child's exit) rather
+  than on the acknowledgement pipe. The child is started in its own session, so that a Ctrl-C
+  or a kill of the caller's process group leaves it to finish the file (and, under Linux's
+  autogroup scheduling, its CPU time is accounted to its own group, not the caller's).
 - The ring has ``2 * chunk_samples`` slots: the caller fills one chunk while the child writes
   the other. The child acknowledges a chunk's slots only once the chunk is on disk, and the
   caller waits for a free slot, so at most ``2 * chunk_samples`` samples (one second) are ever
@@ -62,7 +62,8 @@ from .writer_child import ACK, DONE, ERROR, HEAD, READY
 
 _DATA_DIR = Path(__file__).resolve().parent
 
-# Runs in the child: stand-in packages, so that only writer_child and mcap_writer are imported.
+# Runs in the child: stand-in packages, so that only writer_child, mcap_writer and processes
+# are imported.
 BOOTSTRAP = """\
 import os, sys, types
 try:

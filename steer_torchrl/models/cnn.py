@@ -66,14 +66,14 @@ class CNNConfig:
         weight_init: ``"glorot"`` (Glorot-uniform weights, zero biases: the defaults of
             Lasagne, the library the paper used) or ``"torch"`` (PyTorch's defaults).
         channels_last: store the conv weights channels-last (NHWC). Same results (to ~1e-6)
-            and, on the 2-core CPU of ``tools/bench_train.py``, a training step about 1.4x
-            faster, because oneDNN's convolutions with so few channels prefer NHWC; inputs
-            may stay NCHW (the first convolution converts them).
+            and, on the 2-core CPU of ``tools/bench_train.py``, a faster training step,
+            because oneDNN's convolutions with so few channels prefer NHWC; inputs may stay
+            NCHW (the first convolution converts them).
         conv_dtype: ``"float32"`` (the default) or ``"bfloat16"``: the convolutions, ReLUs
             and pools run under ``torch.autocast`` in bfloat16 (mixed precision: the weights
             stay float32, FC100, the head and whatever loss follows run in float32 on the
             features cast back). On CPUs with AMX / AVX512-BF16 oneDNN's bf16 convolutions
-            make a batch-32 update ~1.5x faster (``tools/bench_learner.py``); the outputs
+            make a batch-32 update faster (``tools/bench_learner.py``); the outputs
             move by ~1e-3 (bf16 keeps 8 bits of mantissa). Without such a CPU it is slower.
 
     Examples:
@@ -144,7 +144,7 @@ def channels_last_like(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """``x`` (``[B, C, H, W]``) in channels-last where the convolution's ``weight`` is.
 
     oneDNN converts an NCHW input for an NHWC weight itself, at a higher cost than doing it
-    first: conv1 at batch 1 takes 0.87 ms on NCHW input, 0.65 + 0.07 ms converted first.
+    first (measured at conv1, batch 1: ``BENCHMARKS.md``, "Decision latency").
     """
     if x.dim() == 4 and weight.is_contiguous(memory_format=torch.channels_last):
         return x.contiguous(memory_format=torch.channels_last)
@@ -167,9 +167,9 @@ def run_layers(layers: list[nn.Module], x: torch.Tensor, conv=None) -> torch.Ten
     """Apply a conv / ReLU / max-pool stack to ``x``, each ReLU that precedes a max-pool after it.
 
     Max-pooling and ReLU commute exactly (``relu(max(a, b)) == max(relu(a), relu(b))``, and
-    the gradients are the same), so pooling first runs the ReLU on a quarter of the elements:
-    0.2 ms less at conv1, batch 1. ``conv(j, layer, x)``, if given, runs convolution ``layer``
-    (the ``j``-th layer) instead of ``layer(x)`` (see :class:`~steer_torchrl.models.FusedCNNs`).
+    the gradients are the same), so pooling first runs the ReLU on a quarter of the elements.
+    ``conv(j, layer, x)``, if given, runs convolution ``layer`` (the ``j``-th layer) instead of
+    ``layer(x)`` (see :class:`~steer_torchrl.models.FusedCNNs`).
     """
     i = 0
     while i < len(layers):
@@ -250,8 +250,8 @@ class PaperCNN(nn.Module):
     def to_channels_last(self) -> PaperCNN:
         """Convert the conv weights to channels-last in place (see ``CNNConfig.channels_last``).
 
-        Same outputs to ~1e-6; on CPU a batch-32 forward pass is ~2x faster (oneDNN prefers
-        NHWC for so few channels) and batch 1 ~10%. Returns ``self``.
+        Same outputs to ~1e-6; on CPU a batch-32 forward pass is much faster (oneDNN prefers
+        NHWC for so few channels) and batch 1 a little. Returns ``self``.
         """
         self.cfg = replace(self.cfg, channels_last=True)
         self.features.to(memory_format=torch.channels_last)

@@ -2,15 +2,15 @@
 
 At a decision the agent needs S(s) and Q(s) (and P(s) when the safety module takes over), all
 :class:`PaperCNN` of one architecture on the same input. Run one after the other, each network
-reads the 6x144x192 input and pays conv1 (the biggest layer, memory-bound: 0.85 ms at batch 1
-on one core) on its own. Here conv1's weights of all networks are concatenated into one
-convolution with ``k x 6`` output channels, which costs what one does (0.87 ms for 12
-channels), and one pool serves them all. conv2..conv4 then run as one convolution per layer
-too, with a block-diagonal weight (network i's input channels feed only network i's outputs):
-oneDNN's dense kernels for so few channels cost about the same for the zeros, so S and Q's
-conv2..conv4 cost ~0.65x of running them one after the other (a *grouped* convolution, the
-textbook way, was 4x slower than separate ones). FC100 and the heads run per network.
-Measured by ``tools/bench_decision.py``.
+reads the 6x144x192 input and pays conv1 (the biggest layer, memory-bound) on its own. Here
+conv1's weights of all networks are concatenated into one convolution with ``k x 6`` output
+channels, which costs what one does, and one pool serves them all. conv2..conv4 then run as
+one convolution per layer too, with a block-diagonal weight (network i's input channels feed
+only network i's outputs): oneDNN's dense kernels for so few channels cost about the same for
+the zeros, so S and Q's conv2..conv4 cost less than running them one after the other (a
+*grouped* convolution, the textbook way, was slower than separate ones). FC100 and the heads
+run per network. Measured by ``tools/bench_decision.py`` (``BENCHMARKS.md``, "Decision
+latency").
 
 The weights are read from the networks at every call (the concatenation costs microseconds),
 so a network that learns (Q) is always up to date and nothing has to be synchronised.

@@ -1,15 +1,16 @@
-"""A 2x2 / stride-2 max-pool whose inference pass is ~10x faster than ``nn.MaxPool2d`` on CPU.
+"""A 2x2 / stride-2 max-pool whose inference pass is much faster than ``nn.MaxPool2d`` on CPU.
 
-Why (profiled with ``torch.profiler``, 1 thread): PyTorch's CPU ``max_pool2d`` computes an
-argmax index per output and vectorises over channels, of which the paper's CNN has only 6-16.
-Pooling conv1's 6x141x189 output took 0.9 ms of a 2.9 ms forward pass at batch 1 (28 ms at
-batch 32). Without autograd no index is needed, and the same pool as three element-wise
-``maximum`` calls on strided views takes 0.085 ms (4.4 ms at batch 32), with identical output.
+Why (profiled with ``torch.profiler``, 1 thread; the figures: ``BENCHMARKS.md``, "Decision
+latency"): PyTorch's CPU ``max_pool2d`` computes an argmax index per output and vectorises over
+channels, of which the paper's CNN has only 6-16, so pooling conv1's 6x141x189 output was a
+large part of a batch-1 forward pass. Without autograd no index is needed, and the same pool as
+three element-wise ``maximum`` calls on strided views takes a small fraction of that time, with
+identical output.
 
-When a gradient is needed, ``F.max_pool2d`` runs: its indexed backward (4 ms at batch 32) is
-much cheaper than any index-free one tried (30 ms: compare-and-mask over the whole input), so
-training keeps PyTorch's exact semantics. The acting networks (S, Q, P, R at decision time)
-and the DQN loss's no-grad target passes are what gain.
+When a gradient is needed, ``F.max_pool2d`` runs: its indexed backward is much cheaper than any
+index-free one tried (compare-and-mask over the whole input), so training keeps PyTorch's exact
+semantics. The acting networks (S, Q, P, R at decision time) and the DQN loss's no-grad target
+passes are what gain.
 """
 
 from __future__ import annotations

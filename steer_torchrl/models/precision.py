@@ -1,7 +1,7 @@
 """``conv_dtype="auto"``: bfloat16 convolutions only where this CPU runs them faster.
 
-bf16 convolutions pay off on CPUs with bf16 units (Intel AMX, AVX512-BF16: about 1.6x faster
-updates) and cost about 6x on an AVX2-only CPU, where oneDNN emulates them. So ``auto`` first
+bf16 convolutions pay off on CPUs with bf16 units (Intel AMX, AVX512-BF16: faster updates) and
+cost several times float32's on an AVX2-only CPU, where oneDNN emulates them. So ``auto`` first
 reads the CPU's flags: without ``amx_bf16`` or ``avx512_bf16`` it is float32, with no probe.
 With them, a short probe times Q's update pass (forward and backward at batch 32, NHWC) in
 both precisions and picks bf16 only if it is at least 10% faster; the verdict is cached per
@@ -27,6 +27,8 @@ import time
 from pathlib import Path
 
 import torch
+
+from steer_torchrl.atomic import atomic_write
 
 __all__ = ["BF16_FLAGS", "cpu_bf16_flags", "probe_bf16_speedup", "resolve_conv_dtype"]
 
@@ -119,9 +121,7 @@ def resolve_conv_dtype(
         }
         try:
             cache.parent.mkdir(parents=True, exist_ok=True)
-            tmp = cache.with_name(f".{cache.name}.{os.getpid()}")
-            tmp.write_text(json.dumps(known, indent=1))
-            tmp.replace(cache)
+            atomic_write(cache, json.dumps(known, indent=1))
         except OSError:
             pass  # a read-only home: probe again next time
     return known[key]["conv_dtype"]

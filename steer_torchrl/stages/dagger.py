@@ -33,6 +33,7 @@ from typing import Any
 
 import torch
 
+from steer_torchrl.atomic import atomic_path
 from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.envs import EnvConfig
 from steer_torchrl.loggers import LoggerConfig
@@ -48,7 +49,8 @@ __all__ = ["DAggerConfig", "dagger", "policy_accuracy"]
 
 @dataclasses.dataclass
 class DAggerConfig:
-    """The DAgger rounds' settings (measured in BENCHMARKS.md, issue 4).
+    """The DAgger rounds' settings (measured in BENCHMARKS.md, "The supervised stages on the
+    built-in default").
 
     Attributes:
         rounds: correct-and-retrain rounds.
@@ -210,8 +212,7 @@ def dagger(
         if progress:
             print(json.dumps(row), flush=True)
     final = out_dir / "policy.pt"
-    tmp = out_dir / ".policy.pt"
-    shutil.copyfile(current, tmp)
-    tmp.replace(final)
+    with atomic_path(final) as tmp:
+        shutil.copyfile(current, tmp)
     metrics = {k: v for k, v in res.items() if k != "artifact"}
     return {"artifact": str(final), **metrics, "rounds": rows}

@@ -27,6 +27,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
+from steer_torchrl.atomic import atomic_open, atomic_path
 from steer_torchrl.checkpoint import load_artifact, save_atomic
 from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.loggers import LoggerConfig, close_logger, log_row, make_logger
@@ -129,19 +130,16 @@ def plot_curves(
     axes[0].legend()
     fig.suptitle(title)
     fig.tight_layout()
-    tmp = path.with_name("." + path.name)
-    fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+        plt.close(fig)
 
 
 def _write_csv(rows: list[dict[str, Any]], path: Path) -> None:
-    tmp = path.with_name("." + path.name)
-    with open(tmp, "w", newline="") as f:
+    with atomic_open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    tmp.replace(path)
 
 
 def fit(

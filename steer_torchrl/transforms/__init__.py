@@ -51,7 +51,7 @@ __all__ = [
     "pair_indices",
 ]
 
-# RL stage (issue 5): LearnedReward reads ``observation``, writes ``("next", "reward")`` = R(s_t);
+# Stage 5, RL: LearnedReward reads ``observation``, writes ``("next", "reward")`` = R(s_t);
 # SafetyArbiter reads ``observation``, writes ``("safety", "score" | "takeover")``, inv ``action``.
 from steer_torchrl.transforms.learned_reward import LearnedReward, LearnedRewardConfig  # noqa: E402
 from steer_torchrl.transforms.safety_arbiter import SafetyArbiter, SafetyArbiterConfig  # noqa: E402

@@ -102,7 +102,7 @@ class FramePair(ObservationTransform):
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         # The ring is circular: slot t % (gap + 1) takes frame t in place and slot
         # (t + 1) % (gap + 1) still holds frame t - gap. (Shifting the ring with a cat
-        # copied gap + 1 frames a step: 0.6 ms of a 3 ms decision.) Every env of a batch
+        # copied gap + 1 frames a step, a sizeable part of a decision.) Every env of a batch
         # steps together, so one position serves them all; a reset fills every slot.
         self._pos = (self._pos + 1) % (self.gap + 1)
         for i, (in_key, out_key) in enumerate(zip(self.in_keys, self.out_keys)):
