@@ -51,9 +51,9 @@ from typing import Any, Optional
 from omegaconf import DictConfig, OmegaConf
 
 from steer_torchrl.atomic import write_json
-from steer_torchrl.collectors import CollectorConfig
 from steer_torchrl.envs.make_env import EnvConfig
 from steer_torchrl.errors import UserError
+from steer_torchrl.rl.collectors import CollectorConfig
 from steer_torchrl.stage_graph import (
     ARTIFACTS,
     ROUND_STAGES,
@@ -177,7 +177,7 @@ class LoggerSchema:
 
 
 def _rl_schema() -> type:
-    """Stage 5 in a recipe: :class:`~steer_torchrl.stages.rl.RLConfig`'s fields and defaults
+    """Stage 5 in a recipe: :class:`~steer_torchrl.rl.RLConfig`'s fields and defaults
     (the arm, env and seed come from the recipe), plus which arms to run, the arm repeated
     with the 20%-label reward, how long P drives to measure its own average reward, and how
     many arms train side by side (one process each).
@@ -185,16 +185,14 @@ def _rl_schema() -> type:
     Built from ``RLConfig`` so the two cannot drift; OmegaConf needs real types, not the
     string annotations of a ``from __future__ import annotations`` module.
     """
-    from steer_torchrl.stages.rl import RLConfig
+    from steer_torchrl.rl import ARMS, RLConfig
 
     types = {"int": int, "float": float, "str": str, "bool": bool, "float | None": Optional[float]}  # noqa: UP045
     fields: list[tuple[str, Any, Any]] = [
         (
             "arms",
             list[str],
-            dataclasses.field(
-                default_factory=lambda: ["random", "il", "il_safety", "random_safety"]
-            ),
+            dataclasses.field(default_factory=lambda: list(ARMS)),
         ),
         ("ablation_arm", Optional[str], dataclasses.field(default=None)),  # noqa: UP045
         ("p_reward_seconds", float, dataclasses.field(default=60.0)),
@@ -410,7 +408,7 @@ def load_recipe(
 
 
 def rl_configs(cfg: DictConfig) -> dict[str, Any]:
-    """Stage 5's :class:`~steer_torchrl.stages.rl.RLConfig` for each arm a recipe trains
+    """Stage 5's :class:`~steer_torchrl.rl.RLConfig` for each arm a recipe trains
     (``rl.arms``, then ``rl.ablation_arm``), built as the stage builds them."""
     from steer_torchrl.stage_graph import rl_config
 
@@ -429,8 +427,8 @@ def stage_configs(cfg: DictConfig) -> dict[str, Any]:
     the recipe loads rather than days later when its stage starts. Every section is built
     whether or not the recipe runs its stage: a bad value is a mistake either way.
     """
-    from steer_torchrl.collectors import CollectorConfig
     from steer_torchrl.loggers import LoggerConfig
+    from steer_torchrl.rl.collectors import CollectorConfig
     from steer_torchrl.stage_graph import _cnn, _env, _record_config, _train
     from steer_torchrl.stages import ImitationConfig, RewardConfig, SafetyConfig
     from steer_torchrl.stages import UnsupervisedConfig as Unsupervised

@@ -25,17 +25,13 @@ import torch
 
 from steer_torchrl.checkpoint import ArtifactError
 from steer_torchrl.loggers import LoggerConfig, close_logger, log_images, log_video, make_logger
+from steer_torchrl.rl.arms import ARMS
 
 __all__ = ["PAPER_PERIODS", "periods", "rounds_section", "write_report"]
 
 #: The paper's Table 1 periods, in epochs of its 120.
 PAPER_PERIODS = ((0, 3), (3, 12), (12, 39), (39, 120))
-ARM_NAMES = {
-    "random": "Random",
-    "il": "IL",
-    "il_safety": "IL + Safety",
-    "random_safety": "Random + Safety",
-}
+ARM_NAMES = {name: arm.label for name, arm in ARMS.items()}
 
 
 def _rows(path: Path) -> list[dict[str, float]]:
@@ -101,15 +97,15 @@ def _drive_agent(
     The run's own networks (P: DAgger's where the run replaced imitation's with it, as every
     stage after it did) and its own env config (track, latency, physics rate, transforms),
     read from ``config.yaml``. The agent is stage 5's (greedy Q, P taking over where S is
-    below its threshold in a safety arm: :func:`~steer_torchrl.stage_graph.AgentDriver`).
+    below its threshold in a safety arm: :meth:`~steer_torchrl.rl.SafeAgent.deployed`).
     ``keep``: a list the video's frames are appended to, at half size (for the logger).
     """
     from omegaconf import OmegaConf
 
     from steer_torchrl.data.video import Mp4Writer
-    from steer_torchrl.stage_graph import ARTIFACTS, AgentDriver, rl_config
+    from steer_torchrl.rl import SafeAgent, make_rl_env
+    from steer_torchrl.stage_graph import ARTIFACTS, rl_config
     from steer_torchrl.stages.artifacts import load_network
-    from steer_torchrl.stages.rl import make_rl_env
     from steer_torchrl.threads import torch_threads
 
     cfg = OmegaConf.load(run_dir / "config.yaml")
@@ -124,9 +120,9 @@ def _drive_agent(
     threshold = rl_cfg.safety_threshold
     threshold = art["extra"]["threshold"] if threshold is None else threshold
     agent = (
-        AgentDriver(q, s, p, threshold, rl_cfg.safety_hold)
+        SafeAgent.deployed(q, s, p, threshold, rl_cfg.safety_hold)
         if rl_cfg.uses_safety
-        else AgentDriver(q)
+        else SafeAgent.deployed(q)
     )
     env = make_rl_env(rl_cfg, reward_net=r, keep_pixels=True)
     env.set_seed(4242)
@@ -204,7 +200,7 @@ def write_report(run_dir: str | Path, video_steps: int = 300) -> Path:
         _plot(
             main, "avg_action_value", out / "avg_action_value.png", "Average action value (max Q)"
         )
-        safe = {k: v for k, v in arms.items() if k.endswith("safety")}
+        safe = {k: v for k, v in arms.items() if k in ARMS and ARMS[k].safety}
         _plot(
             safe,
             "takeover_fraction",

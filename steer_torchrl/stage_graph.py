@@ -10,7 +10,7 @@ Rounds (paper section 1: "stages three and five can be iteratively repeated"): w
 ``k = 2..N``, by ``round_k/record_reward``, ``round_k/reward_induction`` and ``round_k/rl``
 (:func:`expand`). In round ``k`` the instructor labels the states that round ``k-1``'s agent
 visits (the Q of arm ``rounds_arm``, greedy, with the labeller's exploration bursts and, for a
-safety arm, P taking over while S is below its threshold: :class:`AgentDriver`); R is trained on
+safety arm, P taking over while S is below its threshold: :meth:`~steer_torchrl.rl.SafeAgent.deployed`); R is trained on
 the labels of rounds ``1..k`` together; stage 5 runs again on that R. A round's artifacts are in
 ``<run_dir>/round_k/<stage>/``.
 """
@@ -25,9 +25,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import torch
 from omegaconf import DictConfig, OmegaConf
 
+from steer_torchrl.atomic import write_json
 from steer_torchrl.envs.make_env import EnvConfig
 from steer_torchrl.errors import UserError
 from steer_torchrl.stages.training import TrainConfig
@@ -37,7 +37,6 @@ __all__ = [
     "ROUND_STAGES",
     "STAGES",
     "STAGE_OF",
-    "AgentDriver",
     "Node",
     "StageDef",
     "expand",
@@ -360,32 +359,15 @@ def _safety(cfg, out, inputs, progress):
     return safety(scfg, data, out, inputs["policy"], progress, logger=_logger(cfg))
 
 
-def _die_with_parent() -> None:
-    """In an arm's worker process: exit when the run's process dies (even by SIGKILL).
-
-    Otherwise an orphaned arm keeps training and writing its checkpoint while a rerun of the
-    same command resumes that arm too: two writers of one checkpoint. Linux's
-    ``PR_SET_PDEATHSIG``; elsewhere the pool's own shutdown has to do.
-    """
-    import ctypes
-    import signal
-    import sys
-
-    if sys.platform.startswith("linux"):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-        if os.getppid() == 1:  # the parent died before prctl took effect
-            os._exit(1)
-
-
 #: Settings of ``rl`` that the recipe's stage reads itself; the rest are RLConfig's fields.
 RL_STAGE_ONLY = ("arms", "ablation_arm", "p_reward_seconds", "parallel_arms")
 
 
 def rl_config(cfg: DictConfig, arm: str, seed: int | None = None, **overrides: Any):
-    """Stage 5's :class:`~steer_torchrl.stages.rl.RLConfig` of ``arm`` in a resolved recipe
+    """Stage 5's :class:`~steer_torchrl.rl.RLConfig` of ``arm`` in a resolved recipe
     (``rl``, ``env`` and ``collector``; ``seed`` defaults to the run's), with ``overrides``."""
-    from steer_torchrl.collectors import CollectorConfig
-    from steer_torchrl.stages.rl import RLConfig
+    from steer_torchrl.rl import RLConfig
+    from steer_torchrl.rl.collectors import CollectorConfig
 
     settings = OmegaConf.to_container(cfg.rl, resolve=True)
     for extra in RL_STAGE_ONLY:
@@ -400,11 +382,11 @@ def rl_config(cfg: DictConfig, arm: str, seed: int | None = None, **overrides: A
 def run_arms(
     jobs: list[tuple], parallel: int = 1, progress: bool = True, logger=None
 ) -> list[dict[str, Any]]:
-    """Run :func:`~steer_torchrl.stages.rl.rl` on each ``(cfg, out_dir, policy, reward,
+    """Run :func:`~steer_torchrl.rl.rl` on each ``(cfg, out_dir, policy, reward,
     safety[, judge])``, ``parallel`` at a time, one process each (spawned: no forked torch state), each
     progress bar on its own line. Every job resumes from its own checkpoint. ``logger``: a
     :class:`~steer_torchrl.loggers.LoggerConfig`, from which each job makes its own logger."""
-    from steer_torchrl.stages.rl import rl
+    from steer_torchrl.rl import rl
 
     def kwargs(job: tuple) -> dict[str, Any]:  # a sixth element: the judge reward network
         return {"logger": logger} | ({"judge": job[5]} if len(job) > 5 else {})
@@ -414,8 +396,10 @@ def run_arms(
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
+    from steer_torchrl.processes import die_with_parent  # an orphaned arm must not write on
+
     with ProcessPoolExecutor(
-        min(parallel, len(jobs)), mp_context=mp.get_context("spawn"), initializer=_die_with_parent
+        min(parallel, len(jobs)), mp_context=mp.get_context("spawn"), initializer=die_with_parent
     ) as ex:
         futures = [
             ex.submit(rl, *job[:5], progress, i % parallel, **kwargs(job))
@@ -455,7 +439,7 @@ def _rl(cfg, out, inputs, progress):
         progress,
     )
     results["policy_avg_reward"] = runs[0]["mean_reward"]
-    _write_json(out / "arms.json", results)
+    write_json(out / "arms.json", results)
     return results
 
 
@@ -499,12 +483,6 @@ ARTIFACTS = {
     "safety": "safety/safety.pt",
     "q": "rl",
 }
-
-
-def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name("." + path.name)
-    tmp.write_text(json.dumps(obj, indent=1, default=str))
-    tmp.replace(path)
 
 
 STAGE_OF = {out: name for name, s in STAGES.items() for out in s.outputs}
@@ -558,56 +536,6 @@ class Node:
         return out
 
 
-def _agent_driver_class():
-    from steer_torchrl.models import PaperCNN
-    from steer_torchrl.stages.rl import Driver
-
-    class AgentDriver(Driver):
-        """Stage 5's :class:`~steer_torchrl.stages.rl.Driver` as the deployed agent, counting.
-
-        Who drives while the instructor labels in rounds 2 and later: greedy Q (epsilon 0:
-        the labeller's own exploration bursts do the perturbing, as they did for P) and, for
-        a safety arm, the same safety module as in stage 5, so the labelled states are those
-        the agent visits. Counts its decisions and takeovers for the stage's metrics.
-        """
-
-        def __init__(self, q_net, safety_net=None, safe_policy=None, threshold=0.0, hold=0):
-            # S and P act in Q's precision (q.pt records rl.conv_dtype), as they did beside it
-            # in stage 5; their own artifacts say float32, and the fused pass needs one.
-            for net in (safety_net, safe_policy):
-                if isinstance(net, PaperCNN) and isinstance(q_net, PaperCNN):
-                    net.set_conv_dtype(q_net.cfg.conv_dtype)
-            super().__init__(q_net, 0.0, safe_policy, safety_net, threshold, hold)
-            self.eval()
-            self.decisions = self.takeovers = 0
-
-        def forward(self, td):
-            td = super().forward(td)
-            self.decisions += 1
-            self.takeovers += int(td.get(("safety", "takeover"), torch.zeros(1)).sum())
-            return td
-
-    return AgentDriver
-
-
-def AgentDriver(q_net, safety_net=None, safe_policy=None, threshold=0.0, hold=0):  # noqa: N802
-    """The agent of an RL arm as a policy module: greedy Q, P while S says unsafe (safety arms).
-
-    A :class:`~steer_torchrl.stages.rl.Driver` with epsilon 0 that counts ``decisions`` and
-    ``takeovers`` (built lazily: importing the stage graph must not import the RL stack).
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> from steer_torchrl.models import PaperCNN
-        >>> agent = AgentDriver(PaperCNN(head="q"), PaperCNN(head="safety"), PaperCNN(head="policy"), 2.0)
-        >>> td = agent(TensorDict({"observation": torch.rand(6, 144, 192)}, []))
-        >>> td["action"].shape, agent.takeovers  # S < 2 always: P drove
-        (torch.Size([3]), 1)
-    """
-    return _agent_driver_class()(q_net, safety_net, safe_policy, threshold, hold)
-
-
 def _agent_labeller(driver, who: str, explore: float, seed: int):
     """The scripted reward labeller watching ``driver``; its name (in the MCAP) names the driver."""
     from steer_torchrl.instructors import RewardLabeller
@@ -628,8 +556,8 @@ def record_watching_agent(
 
     Used by the recipe's rounds and by ``tools/run_rounds.py`` (one round-1 agent per seed).
     """
+    from steer_torchrl.rl import RLConfig, SafeAgent
     from steer_torchrl.stages.artifacts import load_network
-    from steer_torchrl.stages.rl import RLConfig
 
     q, _ = load_network(q_path, head="q", what=f"Q of arm {arm!r}")
     s = p = None
@@ -639,7 +567,7 @@ def record_watching_agent(
         p, _ = load_network(policy, head="policy")
         threshold = cfg.rl.safety_threshold
         threshold = art["extra"]["threshold"] if threshold is None else threshold
-    driver = AgentDriver(q, s, p, threshold, cfg.rl.safety_hold)
+    driver = SafeAgent.deployed(q, s, p, threshold, cfg.rl.safety_hold)
     labeller = _agent_labeller(driver, who, cfg.record.explore, seed)
     info = _session(
         cfg, "reward-labels", path.parent, path.name, cfg.record.reward_frames,
@@ -703,7 +631,7 @@ def round_stages(k: int) -> dict[str, StageDef]:
       reward, so its values would be wrong under the new R, and every round then gets the
       same budget from the same start, so rounds are compared on the reward alone.
       Continuing from round ``k-1``'s Q would need a Q-initialisation input in
-      :func:`steer_torchrl.stages.rl.rl`, which it does not have.
+      :func:`steer_torchrl.rl.rl`, which it does not have.
     """
     rl_settings = STAGES["rl"].settings
     return {

@@ -52,13 +52,13 @@ from __future__ import annotations
 import importlib
 
 from steer_torchrl.envs import SteerGameEnvConfig
-from steer_torchrl.stages.dqn_trainer import (
+from steer_torchrl.rl.replay import FramePairReplayConfig
+from steer_torchrl.rl.trainer import (
     PaperQValueConfig,
     PolicyEvaluationConfig,
     ScoreRewardConfig,
     Stage5MetricsConfig,
 )
-from steer_torchrl.stages.replay import FramePairReplayConfig
 from steer_torchrl.transforms import (
     CruiseControlConfig,
     FramePairConfig,

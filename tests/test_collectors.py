@@ -11,7 +11,10 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from steer_torchrl.collectors import (
+from steer_torchrl.models import PaperCNN, make_qvalue_module
+from steer_torchrl.recipes import builtin_conf_dir
+from steer_torchrl.rl import RLConfig, make_rl_env
+from steer_torchrl.rl.collectors import (
     BACKENDS,
     WORKER_ENV_VAR,
     CollectorConfig,
@@ -22,9 +25,6 @@ from steer_torchrl.collectors import (
     worker_batches,
     worker_seed,
 )
-from steer_torchrl.models import PaperCNN, make_qvalue_module
-from steer_torchrl.recipes import builtin_conf_dir
-from steer_torchrl.stages.rl import RLConfig, make_rl_env
 
 CONF = builtin_conf_dir() / "collector"
 SEED = 11

@@ -11,7 +11,7 @@ from omegaconf import OmegaConf
 from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import PaperCNN
 from steer_torchrl.recipes import RecipeError, _hash, graph, list_recipes, load_recipe, run_recipe
-from steer_torchrl.stages.rl import RLConfig, rl
+from steer_torchrl.rl import RLConfig, rl
 
 EventAccumulator = pytest.importorskip(
     "tensorboard.backend.event_processing.event_accumulator"

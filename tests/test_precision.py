@@ -6,7 +6,7 @@ import json
 
 from steer_torchrl.models.precision import BF16_FLAGS, cpu_bf16_flags, resolve_conv_dtype
 from steer_torchrl.recipes import load_recipe
-from steer_torchrl.stages.rl import RLConfig
+from steer_torchrl.rl import RLConfig
 
 
 def test_without_bf16_units_auto_is_float32_and_probes_nothing(tmp_path):

@@ -7,10 +7,10 @@ import sys
 import pytest
 
 from steer_torchrl.cli import main
-from steer_torchrl.collectors import BACKENDS
 from steer_torchrl.errors import UserError
 from steer_torchrl.recipes import RecipeError, list_recipes, load_recipe, run_recipe
-from steer_torchrl.stages.rl import ARMS
+from steer_torchrl.rl import ARMS
+from steer_torchrl.rl.collectors import BACKENDS
 
 TINY = [
     "report=false",  # the report has its own test (test_report.py)
@@ -77,7 +77,7 @@ def test_bad_recipe_or_override_is_one_line_and_exit_2(args, expect):
 BAD_STAGE_SETTINGS = [
     ("collector.backend=rya", f"collector backend must be one of {BACKENDS}, got 'rya'"),
     ("collector.num_collectors=0", "num_collectors must be at least 1, got 0"),
-    ("rl.arms=[bogus]", f"arm must be one of {ARMS}, got 'bogus'"),
+    ("rl.arms=[bogus]", f"arm must be one of {list(ARMS)}, got 'bogus'"),
     ("rl.frames=401", "frames=401 is not a multiple of frames_per_batch=50"),
 ]
 
@@ -193,7 +193,7 @@ def test_rl_schema_mirrors_the_rl_stage_config():
     import dataclasses
 
     from steer_torchrl.recipes import RLSchema
-    from steer_torchrl.stages.rl import RLConfig
+    from steer_torchrl.rl import RLConfig
 
     stage = {f.name: f.default for f in dataclasses.fields(RLConfig)}
     schema = {f.name: f.default for f in dataclasses.fields(RLSchema)}

@@ -16,18 +16,18 @@ from tensordict import TensorDict
 
 from steer_torchrl.checkpoint import load_artifact
 from steer_torchrl.models import PaperCNN
-from steer_torchrl.stages.artifacts import load_network
-from steer_torchrl.stages.rl import (
+from steer_torchrl.rl import (
     ARMS,
-    Driver,
     RLConfig,
+    SafeAgent,
     batch_sums,
-    main,
     make_learner,
     margin_loss,
     rl,
     set_policy_evaluation,
 )
+from steer_torchrl.rl.__main__ import main
+from steer_torchrl.stages.artifacts import load_network
 
 # Tiny budgets: 10-frame batches and epochs, 4-sample minibatches, one update per 2 frames.
 TINY = dict(
@@ -119,7 +119,7 @@ def test_il_initialisation_is_wired_into_the_stage(nets, tmp_path):
 def test_policy_evaluation_gives_gradients_to_the_last_two_fc_layers_only():
     q, p = PaperCNN(head="q", dropout=0.0), PaperCNN(head="policy")
     actor, loss_fn, _, _ = make_learner(RLConfig(), q)
-    driver = Driver(q, 0.05, p)
+    driver = SafeAgent(q, 0.05, p)
     set_policy_evaluation(q, driver, True)
     obs = torch.rand(4, 6, 144, 192)
     batch = TensorDict(
@@ -157,7 +157,7 @@ def test_policy_evaluation_phase_leaves_the_trunk_as_p_made_it(nets, tmp_path):
 
 def test_sigkill_then_rerun_continues_the_run(nets, tmp_path):
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "steer_torchrl.stages.rl", "--out", str(out), "--arm",
+    cmd = [sys.executable, "-m", "steer_torchrl.rl", "--out", str(out), "--arm",
            "il_safety", "--policy", nets["policy"], "--reward", nets["reward"], "--safety",
            nets["safety"], "--no-progress"]  # fmt: skip
     for key, value in {**TINY, "frames": 60, "policy_eval_frames": 20}.items():
@@ -227,7 +227,7 @@ def test_driver_safety_module_decides_as_the_arbiter_and_presses_p_s_key():
     is_init[[0, 7]] = True
     with torch.no_grad():
         threshold = float(s.eval()(obs).median())
-    driver = Driver(q, 0.0, p, s, threshold, hold=2)
+    driver = SafeAgent(q, 0.0, p, s, threshold, hold=2)
     arbiter = SafetyArbiter(s, p, threshold, hold=2)
     got, want = [], []
     for t in range(12):
@@ -260,7 +260,7 @@ def test_compiled_driver_decides_as_the_eager_one_and_still_pickles():
     obs = torch.rand(6, 6, 144, 192)
     with torch.no_grad():
         threshold = float(s.eval()(obs).median())
-    eager, compiled = (Driver(q, 0.0, p, s, threshold, compile=c) for c in (False, True))
+    eager, compiled = (SafeAgent(q, 0.0, p, s, threshold, compile=c) for c in (False, True))
     for t in range(len(obs)):
         a, b = (d(TensorDict(observation=obs[t], is_init=torch.zeros(1, dtype=torch.bool)))
                 for d in (eager, compiled))  # fmt: skip
@@ -343,7 +343,7 @@ def test_rl_stage_with_two_collector_workers(collector, nets, tmp_path):
     # The RL stage end to end with its env stepped in two worker processes (or Ray actors):
     # every worker's frames reach its own replay stream, policy evaluation (P driving, a
     # buffer pushed with the weights) ends on time in the workers too, the run resumes.
-    from steer_torchrl.collectors import CollectorConfig
+    from steer_torchrl.rl.collectors import CollectorConfig
 
     cfg = RLConfig(arm="il", collector=CollectorConfig(**collector), **TINY)
     res = rl(cfg, tmp_path, **nets, progress=False)
@@ -391,7 +391,7 @@ def test_cached_target_loss_is_torchrls_double_dqn_loss_across_target_updates():
     from torchrl.objectives import DQNLoss, HardUpdate
 
     from steer_torchrl.models import make_qvalue_module
-    from steer_torchrl.stages.dqn_loss import CachedTargetDQNLoss
+    from steer_torchrl.rl.loss import CachedTargetDQNLoss
 
     def learner(cls, dropout):
         torch.manual_seed(5)
@@ -462,11 +462,11 @@ def test_bfloat16_convolutions_in_the_stage(nets, tmp_path):
 def test_rounds_agent_acts_in_the_precision_q_was_trained_in():
     # Rounds 2..: Q comes from q.pt (rl.conv_dtype=bfloat16 recorded in it), S and P from
     # their float32 artifacts; the agent runs them in Q's precision, fused, as stage 5 did.
-    from steer_torchrl.stage_graph import AgentDriver
+    from steer_torchrl.rl import SafeAgent
 
     q = PaperCNN(head="q", conv_dtype="bfloat16")
     s, p = PaperCNN(head="safety"), PaperCNN(head="policy")
-    agent = AgentDriver(q, s, p, 2.0)
+    agent = SafeAgent.deployed(q, s, p, 2.0)
     td = agent(TensorDict({"observation": torch.rand(6, 144, 192)}, []))
     assert td["action"].shape == (3,) and agent.takeovers == 1
     assert s.cfg.conv_dtype == p.cfg.conv_dtype == "bfloat16" and agent.fused is not None

@@ -18,11 +18,10 @@ import math
 import os
 from pathlib import Path
 
-from tests.conftest import random_nets
-
 from steer_torchrl.recipes import load_recipe
+from steer_torchrl.rl import rl
 from steer_torchrl.stage_graph import rl_config
-from steer_torchrl.stages.rl import rl
+from tests.conftest import random_nets
 
 REFERENCE = Path(__file__).parent / "data" / "rl_reference_metrics.csv"
 WALL_TIME = {"seconds_per_frame"}

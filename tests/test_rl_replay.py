@@ -6,7 +6,7 @@ import torch
 from steer_torchrl.checkpoint import load_artifact, save_atomic
 from steer_torchrl.envs import EnvConfig, make_env
 from steer_torchrl.game import GameConfig
-from steer_torchrl.stages.replay import FrameReplay
+from steer_torchrl.rl.replay import FrameReplay
 
 STEPS, CAPACITY, CHUNK = 40, 25, 7
 

@@ -9,7 +9,7 @@ from tensordict import TensorDict
 from steer_torchrl.envs import EnvConfig
 from steer_torchrl.game import GameConfig
 from steer_torchrl.models import PaperCNN
-from steer_torchrl.stages.rl import RLConfig, make_learner, make_rl_env, restart_penalty
+from steer_torchrl.rl import RLConfig, make_learner, make_rl_env, restart_penalty
 from steer_torchrl.transforms.restart_detector import RESTART_WRONG_WAY
 
 GAMMA = 0.9

@@ -17,8 +17,8 @@ from torchrl.data import ReplayBuffer
 from steer_torchrl import torchrl_configs
 from steer_torchrl.envs import EnvConfig, SteerGameEnvConfig, game_env, make_env
 from steer_torchrl.game import GameConfig
-from steer_torchrl.stages.artifacts import load_network
-from steer_torchrl.stages.dqn_trainer import (
+from steer_torchrl.rl.replay import FramePairReplayBuffer, FrameReplay
+from steer_torchrl.rl.trainer import (
     PaperQValueConfig,
     PolicyEvaluation,
     PolicyEvaluationConfig,
@@ -29,7 +29,7 @@ from steer_torchrl.stages.dqn_trainer import (
     paper_q_actor,
     q_network,
 )
-from steer_torchrl.stages.replay import FramePairReplayBuffer, FrameReplay
+from steer_torchrl.stages.artifacts import load_network
 from steer_torchrl.transforms import (
     CruiseControl,
     CruiseControlConfig,
@@ -67,7 +67,7 @@ import json, sys
 from omegaconf import OmegaConf
 from hydra.core.config_store import ConfigStore
 from steer_torchrl.recipes import list_recipes, load_recipe
-import steer_torchrl.envs, steer_torchrl.stages.replay, steer_torchrl.stages.dqn_trainer
+import steer_torchrl.envs, steer_torchrl.rl.replay, steer_torchrl.rl.trainer
 import steer_torchrl.torchrl_configs as ours
 from steer_torchrl.envs import SteerGameEnvConfig
 

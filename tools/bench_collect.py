@@ -33,9 +33,9 @@ from functools import partial
 
 import torch
 
-from steer_torchrl.collectors import CollectorConfig, make_collector
 from steer_torchrl.models import PaperCNN, make_qvalue_module
-from steer_torchrl.stages.rl import RLConfig, make_rl_env
+from steer_torchrl.rl import RLConfig, make_rl_env
+from steer_torchrl.rl.collectors import CollectorConfig, make_collector
 
 
 def variants(workers: int, ray: bool) -> dict[str, CollectorConfig]:

@@ -1,7 +1,7 @@
 """Benchmark: decision latency, screen in, key out, at batch 1 (issue 7; run by hand).
 
 One decision of the RL agent on a real screen of the county track: Preprocess, the speed
-mask, FramePair, then the RL stage's :class:`~steer_torchrl.stages.rl.Driver` (S and Q, and
+mask, FramePair, then the RL stage's :class:`~steer_torchrl.rl.SafeAgent` (S and Q, and
 P where the safety module takes over). R is not on this path: the RL stage scores collected
 batches on the learner side (``LearnedReward.forward``), timed here per frame at the
 collector's batch of 50.
@@ -10,12 +10,12 @@ Variants, interleaved in rounds so the machine's noise hits them alike:
 
 * ``naive``: the same transforms, then S and Q one after the other with PyTorch's
   ``nn.MaxPool2d`` (what the stage did before);
-* ``ours``: the Driver as the stage runs it (fast inference pool, S and Q fused: conv1 once,
+* ``ours``: the SafeAgent as the stage runs it (fast inference pool, S and Q fused: conv1 once,
   conv2..conv4 as block-diagonal convolutions);
-* ``ours, conv2-4 per network``: the same Driver with only conv1 fused (the step before);
+* ``ours, conv2-4 per network``: the same SafeAgent with only conv1 fused (the step before);
 * ``ours, takeover``: every state unsafe, so P also runs;
 * ``ours, no safety``: the IL / random arms (Q alone);
-* ``ours, compiled``: the Driver with ``compile=True`` (``rl.compile=true``): the networks'
+* ``ours, compiled``: the SafeAgent with ``compile=True`` (``rl.compile=true``): the networks'
   pass through ``torch.compile``, compiled during the warm-up (not timed; printed);
 * ``ours, bf16``: copies of the networks with ``conv_dtype="bfloat16"``
   (``rl.conv_dtype=bfloat16``: the convolutions in mixed precision), eager and compiled.
@@ -44,7 +44,7 @@ from torch import nn  # noqa: E402
 from steer_torchrl.envs import make_env  # noqa: E402
 from steer_torchrl.instructors import ScriptedDriver  # noqa: E402
 from steer_torchrl.models import PaperCNN  # noqa: E402
-from steer_torchrl.stages.rl import Driver  # noqa: E402
+from steer_torchrl.rl import SafeAgent  # noqa: E402
 from steer_torchrl.transforms import FramePair, LearnedReward, Preprocess, SpeedIndicatorMask  # noqa: E402
 
 
@@ -103,7 +103,7 @@ def main() -> None:
         td["action"] = nn.functional.one_hot(td["action_value"].argmax(-1), 3)
         return td
 
-    per_network = Driver(q, 0.05, p, s, threshold=-2.0)
+    per_network = SafeAgent(q, 0.05, p, s, threshold=-2.0)
     fused = per_network.fused
     fused.forward = lambda x: (lambda z, b: (fused.tail(0, z, b), fused.tail(1, z, b)))(
         *fused.first(x)
@@ -111,15 +111,15 @@ def main() -> None:
     bf16 = [copy.deepcopy(n).set_conv_dtype("bfloat16") for n in (q, s, p)]
     variants = {
         "naive (S then Q, nn.MaxPool2d)": naive,
-        "ours (S+Q fused)": Driver(q, 0.05, p, s, threshold=-2.0),
+        "ours (S+Q fused)": SafeAgent(q, 0.05, p, s, threshold=-2.0),
         "ours, conv2-4 per network": per_network,
-        "ours, takeover (S+Q fused, then P)": Driver(q, 0.05, p, s, threshold=2.0),
-        "ours, no safety (Q)": Driver(q, 0.05, p),
-        "ours, compiled (rl.compile=true)": Driver(q, 0.05, p, s, threshold=-2.0, compile=True),
-        "ours, compiled, no safety (Q)": Driver(q, 0.05, p, compile=True),
-        "ours, bf16 (rl.conv_dtype=bfloat16)": Driver(bf16[0], 0.05, bf16[2], bf16[1], -2.0),
-        "ours, bf16, compiled": Driver(bf16[0], 0.05, bf16[2], bf16[1], -2.0, compile=True),
-        "ours, bf16, takeover (then P)": Driver(bf16[0], 0.05, bf16[2], bf16[1], 2.0),
+        "ours, takeover (S+Q fused, then P)": SafeAgent(q, 0.05, p, s, threshold=2.0),
+        "ours, no safety (Q)": SafeAgent(q, 0.05, p),
+        "ours, compiled (rl.compile=true)": SafeAgent(q, 0.05, p, s, threshold=-2.0, compile=True),
+        "ours, compiled, no safety (Q)": SafeAgent(q, 0.05, p, compile=True),
+        "ours, bf16 (rl.conv_dtype=bfloat16)": SafeAgent(bf16[0], 0.05, bf16[2], bf16[1], -2.0),
+        "ours, bf16, compiled": SafeAgent(bf16[0], 0.05, bf16[2], bf16[1], -2.0, compile=True),
+        "ours, bf16, takeover (then P)": SafeAgent(bf16[0], 0.05, bf16[2], bf16[1], 2.0),
     }
     t = time.perf_counter()
     for name, decide in variants.items():  # compile outside the timed rounds

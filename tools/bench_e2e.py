@@ -67,12 +67,12 @@ import sb3_baseline  # noqa: E402
 import torch  # noqa: E402
 from sb3_baseline import FrameClock  # noqa: E402
 
-from steer_torchrl.collectors import CollectorConfig  # noqa: E402
 from steer_torchrl.envs import EnvConfig  # noqa: E402
 from steer_torchrl.game import SteerGameEnv  # noqa: E402
 from steer_torchrl.models import PaperCNN  # noqa: E402
 from steer_torchrl.models.cnn import CONV_DTYPES  # noqa: E402
-from steer_torchrl.stages.rl import RLConfig, make_rl_env, rl  # noqa: E402
+from steer_torchrl.rl import RLConfig, make_rl_env, rl  # noqa: E402
+from steer_torchrl.rl.collectors import CollectorConfig  # noqa: E402
 from steer_torchrl.threads import torch_threads  # noqa: E402
 
 

@@ -1,6 +1,6 @@
 """Benchmark the RL learner: double-DQN updates per second against SB3's DQN train step.
 
-Ours, one update as stage 5 runs it (``steer_torchrl.stages.rl``): ``FrameReplay.sample(32)``
+Ours, one update as stage 5 runs it (``steer_torchrl.rl``): ``FrameReplay.sample(32)``
 -> ``CachedTargetDQNLoss`` (TorchRL's ``DQNLoss(double_dqn=True)``) forward -> backward -> Adam step -> ``HardUpdate.step()``,
 built by ``make_learner(RLConfig(), PaperCNN(head="q"))``, so speed-ups made there show up
 here. SB3: ``DQN.train(gradient_steps=1, batch_size=32)`` with the same network (an SB3
@@ -54,8 +54,8 @@ from torch.utils.flop_counter import flop_registry  # noqa: E402
 from steer_torchrl.models import CNNConfig, PaperCNN  # noqa: E402
 from steer_torchrl.models.cnn import CONV_DTYPES  # noqa: E402
 from steer_torchrl.models.precision import resolve_conv_dtype  # noqa: E402
-from steer_torchrl.stages.replay import FrameReplay, to_uint8  # noqa: E402
-from steer_torchrl.stages.rl import RLConfig, make_learner, make_rl_env  # noqa: E402
+from steer_torchrl.rl import RLConfig, make_learner, make_rl_env  # noqa: E402
+from steer_torchrl.rl.replay import FrameReplay, to_uint8  # noqa: E402
 from steer_torchrl.threads import torch_threads  # noqa: E402
 
 OBS = sb3_baseline.OBS_SHAPE

@@ -1,6 +1,6 @@
 """Benchmark: resident memory of the RL replay memory, our layout against the naive one.
 
-* ``frame ring`` (``steer_torchrl.stages.replay.FrameReplay``): each screen once, as the masked
+* ``frame ring`` (``steer_torchrl.rl.replay.FrameReplay``): each screen once, as the masked
   3x144x192 uint8 frame; observations rebuilt on sampling. Filled with ``--transitions``
   transitions of a synthetic stream (random frames paired as FramePair pairs them, episodes
   of ``--episode`` steps) written in collector-sized batches, then sampled.
@@ -30,7 +30,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-from steer_torchrl.stages.replay import FrameReplay
+from steer_torchrl.rl.replay import FrameReplay
 
 C, H, W, GAP = 3, 144, 192, 5
 FLOAT_TRANSITION = 2 * 2 * C * H * W * 4  # obs + next obs, 6 channels each, float32

@@ -25,8 +25,8 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
+from steer_torchrl.rl import ARMS
 from steer_torchrl.stage_graph import ARTIFACTS, rl_config, run_arms
-from steer_torchrl.stages.rl import ARMS
 
 
 def artifacts(run_dir: Path) -> dict[str, Path]:

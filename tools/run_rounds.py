@@ -39,6 +39,8 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from anywhere
+from steer_torchrl.atomic import write_json  # noqa: E402
+from steer_torchrl.rl import ARMS  # noqa: E402
 from steer_torchrl.stage_graph import (  # noqa: E402
     ARTIFACTS,
     record_watching_agent,
@@ -46,7 +48,6 @@ from steer_torchrl.stage_graph import (  # noqa: E402
     rl_config,
     run_arms,
 )
-from steer_torchrl.stages.rl import ARMS  # noqa: E402
 from tools.run_arms import artifacts, parse_overrides  # noqa: E402
 
 
@@ -56,9 +57,7 @@ def _done(path: Path) -> dict | None:
 
 
 def _mark(path: Path, metrics: dict) -> None:
-    tmp = path / ".stage.json"
-    tmp.write_text(json.dumps({"status": "done", "metrics": metrics}, indent=1, default=str))
-    tmp.replace(path / "stage.json")
+    write_json(path / "stage.json", {"status": "done", "metrics": metrics})
 
 
 def prepare_round(cfg: DictConfig, run_dir: Path, out: Path, j: int, seed: int, driver: str,

@@ -36,7 +36,7 @@ from torch import nn
 from torchrl.envs.transforms import Transform
 
 from steer_torchrl.models import CNNConfig, PaperCNN, conv_output_shape
-from steer_torchrl.stages.replay import to_uint8
+from steer_torchrl.rl.replay import to_uint8
 
 OBS_SHAPE = (6, 144, 192)
 

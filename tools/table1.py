@@ -29,9 +29,11 @@ import statistics
 import sys
 from pathlib import Path
 
-LABELS = {"random": "Random", "il": "IL", "il_safety": "IL + Safety",
-          "random_safety": "Random + Safety"}  # fmt: skip
-ORDER = ("random", "il", "il_safety", "random_safety")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from anywhere
+from steer_torchrl.rl.arms import ARMS  # noqa: E402
+
+LABELS = {name: arm.label for name, arm in ARMS.items()}
+ORDER = tuple(ARMS)
 #: The paper's periods, in epochs of its 120.
 PAPER_BOUNDS = (0, 3, 12, 39, 120)
 COLUMNS = (

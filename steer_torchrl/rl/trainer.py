@@ -6,7 +6,7 @@ epsilon-greedy and syncs only those weights. Everything else of stage 5 comes in
 
 * the env carries the safety module, as :class:`~steer_torchrl.transforms.SafetyArbiter`
   (``transform/steer_safety_arbiter``), and the replay is
-  :class:`~steer_torchrl.stages.replay.FramePairReplayBuffer` (``replay_buffer/steer_frame_pair``);
+  :class:`~steer_torchrl.rl.replay.FramePairReplayBuffer` (``replay_buffer/steer_frame_pair``);
 * Q is :func:`paper_q_actor` (``model/steer_paper_q``): the paper's CNN, IL-initialised from P;
 * three trainer hooks (``hook/steer_*``), at the stages of TorchRL's hook API that need no
   deprecated one: :class:`ScoreReward` (R(s_t) of each collected batch at once,
@@ -14,10 +14,10 @@ epsilon-greedy and syncs only those weights. Everything else of stage 5 comes in
   ``post_steps``) and :class:`Stage5Metrics` (our stage 5's ``metrics.csv`` columns from the
   truth, ``q.pt`` at the end).
 
-What it cannot do, and our loop (:mod:`steer_torchrl.stages.rl`) does: DQfD's margin in
+What it cannot do, and our loop (:mod:`steer_torchrl.rl`) does: DQfD's margin in
 policy evaluation (the loss is TorchRL's ``DQNLoss``; ``DQNTrainerConfig`` has no field for an
 ``OptimizationStepper`` that would add it), the cached target values
-(:class:`~steer_torchrl.stages.dqn_loss.CachedTargetDQNLoss`), one replay stream per collector
+(:class:`~steer_torchrl.rl.loss.CachedTargetDQNLoss`), one replay stream per collector
 worker (``ReplayBufferTrainer`` flattens the workers' batches into one), and
 ``learning_starts`` (``init_random_frames`` also makes the collector act at random, and the
 frames collected before it never reach the replay: the trainer extends the buffer only in
@@ -49,8 +49,8 @@ from steer_torchrl.models import (
     init_q_from_policy,
     make_qvalue_module,
 )
+from steer_torchrl.rl import batch_sums, epoch_row, plot_rl_curves
 from steer_torchrl.stages.artifacts import learned_reward_from_artifact, load_network, save_network
-from steer_torchrl.stages.rl import batch_sums, epoch_row, plot_rl_curves
 from steer_torchrl.stages.training import _write_csv
 from steer_torchrl.transforms import LearnedReward, SafetyArbiter
 
@@ -274,7 +274,7 @@ class Stage5Metrics(TrainerHookBase):
     ``rl_curves.png`` and, at the end, ``q.pt``; the live figures also go to TorchRL's logger.
 
     The truth (lane, accidents) is read here, for the curves only, as our loop reads it
-    (:func:`~steer_torchrl.stages.rl.batch_sums`). Hook stages: ``batch_process`` (the batch's
+    (:func:`~steer_torchrl.rl.batch_sums`). Hook stages: ``batch_process`` (the batch's
     sums; register it after :class:`ScoreReward`, so ``avg_reward`` is R's), ``post_optim``
     (updates), ``post_optim_complete_log`` (the batch's mean TD loss), ``post_steps`` (a row
     per epoch), ``post_steps_log`` (the live figures) and ``shutdown`` (the files).
@@ -404,7 +404,7 @@ class PaperQValueConfig:
     init_bound: float = 1e-3
     dropout: float = 0.0
     _partial_: bool = False
-    _target_: str = "steer_torchrl.stages.dqn_trainer.paper_q_actor"
+    _target_: str = "steer_torchrl.rl.trainer.paper_q_actor"
 
     def __post_init__(self) -> None:
         """TorchRL's configs all have one (``ConfigBase``); there is nothing to check here."""
@@ -420,12 +420,12 @@ class ScoreRewardConfig:
 
     Examples:
         >>> ScoreRewardConfig(reward="reward.pt")._target_
-        'steer_torchrl.stages.dqn_trainer.ScoreReward'
+        'steer_torchrl.rl.trainer.ScoreReward'
     """
 
     reward: Any = MISSING
     episode_reward_key: str | None = "reward_sum"
-    _target_: str = "steer_torchrl.stages.dqn_trainer.ScoreReward"
+    _target_: str = "steer_torchrl.rl.trainer.ScoreReward"
 
     def __post_init__(self) -> None:
         """TorchRL's configs all have one (``ConfigBase``); there is nothing to check here."""
@@ -446,7 +446,7 @@ class PolicyEvaluationConfig:
 
     frames: int = 5000
     layers: list[str] = field(default_factory=lambda: list(POLICY_EVALUATION_LAYERS))
-    _target_: str = "steer_torchrl.stages.dqn_trainer.PolicyEvaluation"
+    _target_: str = "steer_torchrl.rl.trainer.PolicyEvaluation"
 
     def __post_init__(self) -> None:
         """TorchRL's configs all have one (``ConfigBase``); there is nothing to check here."""
@@ -470,7 +470,7 @@ class Stage5MetricsConfig:
     policy_eval_frames: int = 0
     policy: str | None = None
     arm: str = "il_safety"
-    _target_: str = "steer_torchrl.stages.dqn_trainer.Stage5Metrics"
+    _target_: str = "steer_torchrl.rl.trainer.Stage5Metrics"
 
     def __post_init__(self) -> None:
         """TorchRL's configs all have one (``ConfigBase``); there is nothing to check here."""

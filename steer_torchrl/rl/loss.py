@@ -9,8 +9,8 @@ frames) needs ``Q_theta~(s')`` computed about twice. :class:`CachedTargetDQNLoss
 transition (the sample's ``("index", "stream")``) and runs the target network on the sampled
 transitions it has not seen since theta~ last changed, as one smaller batch.
 
-Whether theta~ changed is checked exactly, against a copy of its parameters (~94 K floats,
-~0.05 ms), whatever changed them: ``HardUpdate``, a ``load_state_dict`` on resume, a
+Whether theta~ changed is checked exactly, against a copy of its parameters (a cheap
+comparison), whatever changed them: ``HardUpdate``, a ``load_state_dict`` on resume, a
 ``SoftUpdate`` (which defeats the cache, correctly). The loss, its gradients and the priority
 it writes are the same as ``DQNLoss``'s (``tests/test_rl.py``); only where the target values
 come from differs. ``forward`` mirrors ``DQNLoss.forward`` of torchrl 0.14 for the double-DQN
@@ -23,18 +23,22 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import dispatch
+from torch import nn
+from torch.optim import Adam
 from torchrl.envs.utils import step_mdp
-from torchrl.objectives import DQNLoss
+from torchrl.objectives import DQNLoss, HardUpdate
 from torchrl.objectives.utils import distance_loss
 
-__all__ = ["CachedTargetDQNLoss"]
+from steer_torchrl.models import PaperCNN, make_qvalue_module
+
+__all__ = ["CachedTargetDQNLoss", "make_learner", "margin_loss", "restart_penalty"]
 
 
 class CachedTargetDQNLoss(DQNLoss):
     """``DQNLoss(double_dqn=True)`` with ``Q_theta~(s')`` cached per sampled transition.
 
     Takes ``DQNLoss``'s arguments (``double_dqn`` must be True). The sample must carry
-    ``index`` (the transition's position, as :class:`~steer_torchrl.stages.replay.FrameReplay`
+    ``index`` (the transition's position, as :class:`~steer_torchrl.rl.replay.FrameReplay`
     writes it) and may carry ``stream`` (which of several replay streams it came from). Counts
     ``target_lookups`` / ``target_hits`` for the record.
 
@@ -164,3 +168,59 @@ class CachedTargetDQNLoss(DQNLoss):
             tensordict, td_out, "value_network_params", "target_value_network_params"
         )
         return td_out
+
+
+def make_learner(cfg, q: PaperCNN) -> tuple[nn.Module, DQNLoss, HardUpdate, Adam]:
+    """Q's actor, the paper's loss, the target updater and Adam, wired as the stage uses them.
+
+    Build it before freezing anything: ``HardUpdate`` only tracks the parameters that require
+    grad when it is made, and the conv layers must follow theta after policy evaluation too.
+    """
+    q_actor = make_qvalue_module(q)
+    # L(theta) = E[(r + gamma Q_theta~(s', argmax_a' Q_theta(s', a')) - Q_theta(s, a))^2];
+    # TorchRL's DQNLoss, Q_theta~(s') kept per transition while theta~ stays (dqn_loss.py).
+    loss_fn = CachedTargetDQNLoss(q_actor, loss_function="l2", delay_value=True, double_dqn=True)
+    loss_fn.make_value_estimator(gamma=cfg.gamma)
+    # theta~ <- theta every target_update_interval updates; TorchRL's HardUpdate copies on
+    # the (interval + 1)-th step, so ask it for one less.
+    target = HardUpdate(loss_fn, value_network_update_interval=cfg.target_update_interval - 1)
+    return q_actor, loss_fn, target, Adam(loss_fn.parameters(), lr=cfg.lr)
+
+
+def restart_penalty(sample, gamma: float):
+    """``rl.restart=penalty``: at a restart (``("next", "terminated")``: the env terminates
+    episodes at restarts in this mode, and nowhere else) the reward becomes
+    ``r + gamma * (-1 / (1 - gamma))``, so the TD target there is the return of standing in the
+    worst state (R = -1) for ever after. Changes ``sample`` in place and returns it.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> s = TensorDict({"next": {"reward": torch.tensor([[-0.5], [0.2]]),
+        ...                          "terminated": torch.tensor([[True], [False]])}}, [2])
+        >>> restart_penalty(s, 0.9)["next", "reward"].squeeze(-1)
+        tensor([-9.5000,  0.2000])
+    """
+    reward = sample.get(("next", "reward"))
+    ended = sample.get(("next", "terminated")).to(reward.dtype)
+    sample.set(("next", "reward"), reward - ended * (gamma / (1.0 - gamma)))
+    return sample
+
+
+def margin_loss(values: torch.Tensor, action: torch.Tensor, margin: float) -> torch.Tensor:
+    """DQfD's supervised large-margin loss (Hester et al. 2018, eq. 2), batch mean.
+
+    ``max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E)`` with ``l = margin`` for ``a != a_E``, 0 for the
+    demonstrator's key ``a_E`` (here P's, one-hot ``action``): zero once Q ranks ``a_E`` first
+    by at least ``margin``.
+
+    Examples:
+        >>> import torch
+        >>> q = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.5, 0.0]])
+        >>> keys = torch.tensor([[1, 0, 0], [1, 0, 0]])
+        >>> margin_loss(q, keys, 0.8)  # first: ranked first by 1 >= 0.8; second: 0.5 + 0.8
+        tensor(0.6500)
+    """
+    index = action.argmax(-1, keepdim=True)
+    penalty = torch.full_like(values, margin).scatter(-1, index, 0.0)
+    return ((values + penalty).max(-1).values - values.gather(-1, index).squeeze(-1)).mean()

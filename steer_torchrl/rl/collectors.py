@@ -1,5 +1,5 @@
 """Where the RL stage's frames come from: TorchRL's ``Collector`` in-process, in local worker
-processes, or on Ray actors (issue 7, "scale beyond one machine").
+processes, or on Ray actors (beyond one machine).
 
 One front door, :func:`make_collector`, turns a :class:`CollectorConfig` (the recipes'
 ``collector`` group, ``steer_torchrl/conf/collector/``) into TorchRL's
@@ -48,9 +48,9 @@ too (TorchRL cloudpickles factories).
 
 Examples:
     >>> from functools import partial
-    >>> from steer_torchrl.collectors import CollectorConfig, make_collector, worker_batches
+    >>> from steer_torchrl.rl.collectors import CollectorConfig, make_collector, worker_batches
     >>> from steer_torchrl.models import PaperCNN, make_qvalue_module
-    >>> from steer_torchrl.stages.rl import RLConfig, make_rl_env
+    >>> from steer_torchrl.rl import RLConfig, make_rl_env
     >>> env_fn = partial(make_rl_env, RLConfig(), PaperCNN(head="reward"))
     >>> policy = make_qvalue_module(PaperCNN(head="q"))
     >>> collector = make_collector(CollectorConfig(), env_fn, policy, 4, 8, seed=0)
@@ -110,7 +110,7 @@ class CollectorConfig:
         num_collectors: workers (envs); ``sync`` has exactly one.
         worker_threads: torch intra-op threads in each worker (1; 0 leaves torch's default).
         learner_threads: torch threads of the learner's updates (batch-32 convolutions,
-            which threads do speed up: 2 threads ~1.9x one on 2 idle cores). With local
+            which threads do speed up on idle cores). With local
             workers, also the learner process's count; ``None``: in-process, the updates
             keep ``RLConfig.threads``; with workers, TorchRL's rule, the current count minus
             the workers (at least 1).

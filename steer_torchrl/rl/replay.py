@@ -135,12 +135,12 @@ class RebuildFramePairs(Transform):
         reuse_buffer: write the floats of every sample into buffers kept between calls: a
             sample's observations are then overwritten by the next sample, so use it only
             where each sample is consumed before the next is drawn (a learner's update). A
-            fresh 42 MB float buffer per batch of 32 costs its page faults: the uint8 -> float
-            conversion takes 20 ms into new memory and 5 ms into the kept buffer.
+            fresh float buffer per batch costs its page faults: the uint8 -> float
+            conversion into new memory is several times slower than into the kept buffer.
         channels_last: lay both observations out NHWC (``[B, 6, h, w]`` with channels-last
             strides) for a network whose convolutions are NHWC. Otherwise each of the DQN
             loss's three passes (online on s and s', target on s') converts its input itself:
-            at batch 32 that is 3 x 21 MB copies, against two 2 ms uint8 transposes here.
+            three float copies per batch, against two uint8 transposes here.
         dtype: the observations' dtype, ``torch.float32`` or, for a network whose
             convolutions run in bfloat16 (``CNNConfig.conv_dtype``), ``torch.bfloat16``:
             the same values as float32's cast (``u8 / 255`` rounds once either way), half
@@ -211,7 +211,7 @@ class FrameReplay:
         gap: FramePair's gap in decisions (paper: 5).
         channels: channels of one frame (the observation's first half).
         reuse_sample_buffer: :class:`RebuildFramePairs`'s ``reuse_buffer``: each sample's
-            observations live until the next :meth:`sample` (4x faster sampling).
+            observations live until the next :meth:`sample` (faster sampling).
         channels_last: :class:`RebuildFramePairs`'s: samples NHWC, for NHWC convolutions.
         dtype: :class:`RebuildFramePairs`'s: the sampled observations' dtype.
 
@@ -364,7 +364,7 @@ class StreamReplay:
     A frame ring rebuilds each transition's frame pairs from the frames around it, so every
     ring must hold one continuous stream: batches of several workers written into one ring
     would break an episode at every batch and pair the first ``gap`` frames after each break
-    with the wrong past. Each worker (``steer_torchrl.collectors.worker_batches``) gets its own
+    with the wrong past. Each worker (``steer_torchrl.rl.collectors.worker_batches``) gets its own
     ring of ``capacity / workers`` screens, so the memory as a whole still holds the
     ``capacity`` most recent screens; :meth:`sample` draws uniformly over all transitions.
 
@@ -565,7 +565,7 @@ class FramePairReplayConfig:
     channels_last: bool = False
     dtype: str = "float32"
     _partial_: bool = False
-    _target_: str = "steer_torchrl.stages.replay.FramePairReplayBuffer"
+    _target_: str = "steer_torchrl.rl.replay.FramePairReplayBuffer"
 
     def __post_init__(self) -> None:
         """TorchRL's configs all have one (``ConfigBase``); there is nothing to check here."""

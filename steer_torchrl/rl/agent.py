@@ -1,0 +1,217 @@
+"""The acting agent of stage 5: one :class:`SafeAgent` for training, rounds and the report."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torchrl.modules import EGreedyModule
+
+from steer_torchrl.models import (
+    POLICY_EVALUATION_LAYERS,
+    FusedCNNs,
+    PaperCNN,
+    action_spec,
+    freeze_all_but,
+)
+from steer_torchrl.transforms.learned_reward import run_frozen
+from steer_torchrl.transforms.safety_arbiter import (
+    SCORE_KEY,
+    TAKEOVER_KEY,
+    greedy_keys,
+    takeover_rule,
+)
+
+__all__ = ["SafeAgent", "set_policy_evaluation"]
+
+
+class SafeAgent(TensorDictModuleBase):
+    """Who presses the keys, one TorchRL policy call per decision: stage 5's agent, wherever
+    it acts (training, the next round's labelling, the report's video).
+
+    * epsilon-greedy Q, or greedy P while ``p_drives`` (policy evaluation);
+    * with ``safety_net`` (the safety arms), the safety module: where ``S(s) < threshold``
+      (and for ``hold`` decisions after S recovers) P's greedy key replaces the agent's.
+
+    Q runs in every case, so every decision records ``action_value`` (the action-value curve).
+    The safety decision is :class:`~steer_torchrl.transforms.SafetyArbiter`'s
+    (:func:`~steer_torchrl.transforms.safety_arbiter.takeover_rule`), taken here in the policy
+    instead of in the env so that S and Q share one pass over the observation
+    (:class:`~steer_torchrl.models.FusedCNNs`: conv1 once) and the key pressed is simply the
+    policy's ``action``. It writes ``("safety", "score")`` and ``("safety", "takeover")`` as
+    the arbiter does; the hold counters restart where ``is_init`` is set.
+
+    With ``compile=True`` the networks' pass (S and Q fused, or Q alone) runs through
+    ``torch.compile`` (Inductor fuses the pools, ReLUs and weight concatenations around
+    oneDNN's convolutions): faster at batch 1 than eager, the same
+    outputs to ~1e-7 (``tools/bench_decision.py``). It compiles at the first decision of each
+    process that acts (seconds; Inductor's disk cache shortens later ones) and for the
+    observation shape it first sees; other shapes run eagerly.
+    """
+
+    def __init__(
+        self,
+        q: PaperCNN,
+        epsilon: float,
+        p_net: nn.Module | None = None,
+        safety_net: PaperCNN | None = None,
+        threshold: float = 0.0,
+        hold: int = 0,
+        compile: bool = False,
+    ):
+        super().__init__()
+        self.compile_networks = bool(compile)  # (nn.Module.compile is a method)
+        self.in_keys = ["observation", "is_init"]
+        self.out_keys = ["action", "action_value"]
+        if safety_net is not None:
+            if p_net is None:
+                raise ValueError("the safety module needs the safe policy P (p_net=)")
+            self.out_keys += [SCORE_KEY, TAKEOVER_KEY]
+        self.q, self.p_net, self.safety_net = q, p_net, safety_net
+        # A buffer, not a bool attribute: collector workers receive buffers with the weights.
+        self.register_buffer("_p_drives", torch.zeros((), dtype=torch.bool))
+        # One pass over the observation for Q and the network it is paired with: S in the
+        # safety arms, else P (FusedCNNs.first: conv1 once; oneDNN's convolution costs the
+        # same up to 16 output channels, so pairs, not triples). The partner's remaining
+        # layers run only when needed (FusedCNNs.tail); P in a safety arm runs on its own,
+        # only on the states it takes over.
+        partner = safety_net if safety_net is not None else p_net
+        pair = [q] + ([partner] if partner is not None else [])
+        self.fused = FusedCNNs(pair) if all(isinstance(n, PaperCNN) for n in pair) else None
+        self.threshold, self.hold = float(threshold), int(hold)
+        self.explore = EGreedyModule(action_spec(), eps_init=epsilon, eps_end=epsilon)
+        self.register_buffer("_hold_left", torch.zeros((), dtype=torch.long))
+        self.counting = False
+        self.decisions = self.takeovers = 0
+        self.train()
+
+    @classmethod
+    def deployed(
+        cls,
+        q: PaperCNN,
+        safety_net: PaperCNN | None = None,
+        p_net: nn.Module | None = None,
+        threshold: float = 0.0,
+        hold: int = 0,
+    ) -> SafeAgent:
+        """The trained agent as it is deployed: greedy Q (epsilon 0) and, with ``safety_net``,
+        the safety module; in eval mode, counting its ``decisions`` and ``takeovers``.
+
+        S and P act in Q's precision (``q.pt`` records ``rl.conv_dtype``), as they did beside
+        it in training; their own artifacts say float32, and the fused pass needs one.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from steer_torchrl.models import PaperCNN
+            >>> agent = SafeAgent.deployed(PaperCNN(head="q"), PaperCNN(head="safety"),
+            ...                            PaperCNN(head="policy"), threshold=2.0)
+            >>> td = agent(TensorDict({"observation": torch.rand(6, 144, 192)}, []))
+            >>> td["action"].shape, agent.takeovers  # S < 2 always: P drove
+            (torch.Size([3]), 1)
+        """
+        for net in (safety_net, p_net):
+            if isinstance(net, PaperCNN):
+                net.set_conv_dtype(q.cfg.conv_dtype)
+        agent = cls(q, 0.0, p_net, safety_net, threshold, hold)
+        agent.eval()
+        agent.counting = True
+        return agent
+
+    @property
+    def p_drives(self) -> bool:
+        """P drives (the policy-evaluation phase of the IL arms)."""
+        return bool(self._p_drives)
+
+    @p_drives.setter
+    def p_drives(self, on: bool) -> None:
+        self._p_drives.fill_(bool(on))
+
+    def train(self, mode: bool = True) -> SafeAgent:
+        super().train(mode)
+        for judge in (self.p_net, self.safety_net):  # frozen judges: never dropout
+            if judge is not None:
+                judge.eval()
+        return self
+
+    def _p_keys(self, obs: torch.Tensor, logits: torch.Tensor | None = None) -> torch.Tensor:
+        """P's greedy one-hot keys on ``obs`` (from its ``logits`` where the pass gave them)."""
+        if logits is None:
+            return greedy_keys(self.p_net, obs, torch.long)
+        return nn.functional.one_hot(logits.argmax(-1), logits.shape[-1])
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Compiled code does not pickle (collectors send the policy to their workers); each
+        # process compiles its own at its first decision.
+        state = self.__dict__.copy()
+        state.pop("_compiled", None)
+        return state
+
+    def _networks(self, fused: bool, obs: torch.Tensor) -> Callable[[torch.Tensor], Any]:
+        """The networks' pass: ``self.fused`` or ``self.q``, compiled once if asked (for the
+        first observation shape seen; others run eagerly)."""
+        net = self.fused if fused else self.q
+        if not self.compile_networks or obs.shape != self.__dict__.setdefault("_shape", obs.shape):
+            return net
+        compiled = self.__dict__.setdefault("_compiled", {})  # not a submodule: no state
+        if fused not in compiled:
+            compiled[fused] = torch.compile(net, dynamic=False)
+        return compiled[fused]
+
+    @torch.no_grad()
+    def forward(self, td):
+        obs = td["observation"]
+        partner = None  # the fused partner's output: S's score, or P's logits (IL arms)
+        fused = self.fused is not None and (self.safety_net is not None or self.p_drives)
+        net = self._networks(fused, obs)
+        if fused:
+            values, partner = net(obs)  # Q and its partner in one pass
+        else:
+            values = net(obs)
+        td.set("action_value", values)
+        if self.p_drives:
+            logits = partner if self.safety_net is None else None
+            td.set("action", self._p_keys(obs, logits).reshape(values.shape))
+        else:
+            td.set("action", nn.functional.one_hot(values.argmax(-1), values.shape[-1]))
+            td = self.explore(td)
+        if self.safety_net is None:
+            if self.counting:
+                self.decisions += values[..., 0].numel()
+            return td
+        score = partner if partner is not None else run_frozen(self.safety_net, obs)
+        left = self._hold_left
+        if left.shape != score.shape[:-1]:
+            left = torch.zeros(score.shape[:-1], dtype=torch.long)
+        is_init = td.get("is_init", None)
+        if is_init is not None:
+            left = torch.where(is_init.reshape(left.shape), torch.zeros_like(left), left)
+        takeover, self._hold_left = takeover_rule(score, left, self.threshold, self.hold)
+        td.set(SCORE_KEY, score)
+        td.set(TAKEOVER_KEY, takeover)
+        if self.counting:
+            self.decisions += takeover.numel()
+            self.takeovers += int(takeover.sum())
+        mask = takeover.squeeze(-1)
+        if mask.any() and not self.p_drives:
+            action = td["action"].clone()
+            flat = mask.reshape(-1)
+            keys = self._p_keys(obs.reshape(-1, *obs.shape[-3:])[flat])
+            action.view(-1, action.shape[-1])[flat] = keys.to(action.dtype)
+            td.set("action", action)
+        return td
+
+
+def set_policy_evaluation(q: PaperCNN, driver: SafeAgent, on: bool) -> None:
+    """Policy evaluation (IL arms first): P drives and only Q's FC100 + head learn.
+
+    Frozen parameters get no gradient, so Adam leaves them be and backward stops at FC100.
+    Off: all of Q learns and epsilon-greedy Q drives.
+    """
+    driver.p_drives = on
+    q.requires_grad_(True)
+    if on:
+        freeze_all_but(q, POLICY_EVALUATION_LAYERS)

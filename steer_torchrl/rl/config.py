@@ -1,0 +1,141 @@
+"""Stage 5's settings: :class:`RLConfig`, the paper's values unless marked.
+
+Choices the paper leaves open (marked "not in the paper"): batch size, learning rate,
+update-to-data ratio, when learning starts, the policy-evaluation length, what an "iteration"
+of the target is, and how a restart enters the TD target. Q has no dropout: the supervised
+stages used it to regularise, but in TD learning it would make Q(s') and the targets noisy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from steer_torchrl.envs import EnvConfig
+from steer_torchrl.models.cnn import CONV_DTYPES
+from steer_torchrl.models.precision import resolve_conv_dtype
+from steer_torchrl.rl.arms import ARMS
+from steer_torchrl.rl.collectors import CollectorConfig
+
+__all__ = ["RESTART_MODES", "RLConfig"]
+
+
+#: How a restart (stuck, wrong way) enters the TD target (:func:`restart_penalty`).
+RESTART_MODES = ("truncate", "terminal", "penalty")
+
+
+@dataclasses.dataclass
+class RLConfig:
+    """Stage 5's settings; defaults are the paper's unless marked otherwise.
+
+    Attributes:
+        arm: ``random``, ``il``, ``il_safety`` or ``random_safety``.
+        frames: total frames (paper: 3.5 M). epoch_frames: frames per metrics row (15 000).
+        gamma: discount (0.9). epsilon: constant epsilon-greedy (0.05).
+        memory_frames: replay memory, the most recent frames, sampled uniformly (5000).
+        target_update_interval: updates per "iteration": the target holds the parameters of
+            the previous iteration, theta~ <- theta every this many updates (not in the paper;
+            Mnih et al. 2015's C, scaled to the small memory).
+        batch_size, lr: minibatch and Adam's step (not in the paper: Mnih's 32, Adam 1e-4).
+        utd: gradient updates per collected frame (not in the paper: Mnih's one per 4).
+        learning_starts: frames collected before the first update (not in the paper).
+        policy_eval_frames: IL arms only: frames in which P drives and only Q's last two FC
+            layers learn, before all of Q does (length not in the paper).
+        pe_margin: IL arms, policy evaluation only: DQfD's large-margin loss (Hester et al.
+            2018), ``max_a [Q(s,a) + m [a != a_P]] - Q(s, a_P)`` on P's transitions, added so
+            that Q ranks P's key first by ``m`` when it takes over (not in the paper: 0.8 is
+            DQfD's; 0 = the paper's loss alone). Without it the TD updates lower the values
+            of P's keys (the learned reward is mostly negative) and leave the keys P never
+            pressed at their initial ~0, so that Q rarely ranks P's key first and the epoch
+            after the hand-off has more accidents (BENCHMARKS.md, "The hand-off from P to Q").
+        frames_per_batch: collector batch; every other frame count must be a multiple.
+        checkpoint_frames: frames between checkpoints (and at every epoch's end).
+        safety_threshold: overrides ``safety.pt``'s threshold. safety_hold: decisions P keeps
+            driving after S recovers (0: the paper's equation).
+        q_dropout: Q's dropout (see the module docstring). init_bound: IL head U[-b, b] (1e-3).
+        restart: how a restart (RestartDetector: stuck, wrong way) enters the TD target (the
+            paper does not say): ``truncate`` (default) ends the episode without terminating
+            it, the target bootstraps from s'; ``terminal`` terminates it, the target is r
+            alone; ``penalty`` terminates it with the target r + gamma * (-1 / (1 - gamma)), as
+            if the car then stood in the worst state (R = -1) for ever. Under a learned reward
+            that is mostly negative, ``terminal`` pays the agent to end episodes (ending one
+            is worth ~+4 at gamma 0.9 against driving on at R ~ -0.4).
+        env: the game and transforms (paper: Black Cat County, our ``county``).
+        collector: who steps the env (:mod:`steer_torchrl.rl.collectors`: in-process, worker
+            processes or Ray actors); the learner here is the only writer of checkpoints.
+        seed: seeds Q's init, exploration, sampling and the game. threads: torch threads
+            (1: the loop is many small ops, which extra threads slow down; 0 = torch's default).
+        channels_last: Q's convolutions in NHWC (same values to ~1e-6; oneDNN's kernels for
+            so few channels prefer it: faster updates, ``tools/bench_train.py``). Off
+            for the networks sent to Ray actors, whose weight transfer needs contiguous
+            tensors.
+        compile: ``torch.compile`` the decision's network pass (:class:`SafeAgent`): S + Q at
+            batch 1 faster than eager, the same keys, after some seconds of compiling in
+            each process that acts (off by default: the quickstart's arms are too short to
+            repay it; ``tools/bench_decision.py``).
+        conv_dtype: ``"auto"`` (default), ``"float32"`` or ``"bfloat16"`` (mixed precision,
+            like AMP): the convolutions of Q, R, S and P run in bfloat16
+            (``CNNConfig.conv_dtype``; weights, FC layers, Q's values and the loss stay
+            float32; the replay samples bf16). It pays only on a CPU with bf16 units (AMX or
+            AVX512-BF16) and is several times slower elsewhere, so ``auto`` picks it only where
+            the CPU has them and a probe measures it faster
+            (:func:`~steer_torchrl.models.precision.resolve_conv_dtype`); the field holds the
+            resolved choice. Values move by ~1e-3, so keys pressed at near-ties may differ
+            from float32's.
+    """
+
+    arm: str = "il_safety"
+    frames: int = 3_500_000
+    epoch_frames: int = 15_000
+    gamma: float = 0.9
+    epsilon: float = 0.05
+    memory_frames: int = 5000
+    target_update_interval: int = 1000
+    batch_size: int = 32
+    lr: float = 1e-4
+    utd: float = 0.25
+    learning_starts: int = 500
+    policy_eval_frames: int = 5000
+    pe_margin: float = 0.8
+    frames_per_batch: int = 50
+    checkpoint_frames: int = 5000
+    safety_threshold: float | None = None
+    safety_hold: int = 0
+    q_dropout: float = 0.0
+    init_bound: float = 1e-3
+    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
+    collector: CollectorConfig = dataclasses.field(default_factory=CollectorConfig)
+    seed: int = 0
+    threads: int = 1
+    channels_last: bool = True
+    compile: bool = False
+    conv_dtype: str = "auto"
+    restart: str = "truncate"
+
+    def __post_init__(self) -> None:
+        if self.arm not in ARMS:
+            raise ValueError(f"arm must be one of {list(ARMS)}, got {self.arm!r}")
+        if self.restart not in RESTART_MODES:
+            raise ValueError(f"rl.restart must be one of {RESTART_MODES}, got {self.restart!r}")
+        # "auto": bf16 only where this CPU has bf16 units and a probe measures it faster
+        # (cached per machine); the resolved choice is what the stage runs and records.
+        if self.conv_dtype not in ("auto", *CONV_DTYPES):
+            raise ValueError(
+                f"conv_dtype must be one of {['auto', *sorted(CONV_DTYPES)]}, got {self.conv_dtype!r}"
+            )
+        self.conv_dtype = resolve_conv_dtype(self.conv_dtype)
+        for name in ("frames", "epoch_frames", "checkpoint_frames", "policy_eval_frames"):
+            if getattr(self, name) % self.frames_per_batch:
+                raise ValueError(
+                    f"{name}={getattr(self, name)} is not a multiple of frames_per_batch="
+                    f"{self.frames_per_batch}; pick values the collector's batches divide"
+                )
+
+    @property
+    def il_init(self) -> bool:
+        """Q starts from P (and P drives first, for policy evaluation)."""
+        return ARMS[self.arm].init == "policy"
+
+    @property
+    def uses_safety(self) -> bool:
+        """The safety module drives beside Q."""
+        return ARMS[self.arm].safety

@@ -1,0 +1,286 @@
+"""Stage 5's loop, RL with double DQN (paper section 5): Q learns from the learned reward R(s).
+
+Read top to bottom, CleanRL-style: load the networks, build Q, the learner, the memory and the
+agent, then one loop of collect, score with R, store, update. TorchRL does the heavy lifting:
+``Collector`` steps the env (:mod:`~steer_torchrl.rl.collectors`), ``EGreedyModule`` explores
+(:class:`~steer_torchrl.rl.agent.SafeAgent`), ``DQNLoss(double_dqn=True)`` is the paper's loss
+(as :class:`~steer_torchrl.rl.loss.CachedTargetDQNLoss`, which keeps the target network's values
+between target updates), ``HardUpdate`` the target. The settings and the arms are in
+:mod:`~steer_torchrl.rl.config` and :mod:`~steer_torchrl.rl.arms`.
+
+Resume: ``checkpoint.pt`` holds Q, target, Adam, the replay memory, counters, the epoch's
+running sums and RNG states; a rerun continues from it. The game's own state cannot be saved,
+so a resumed run restarts the episode (with a new seed), as the paper's game would be restarted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import random
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from steer_torchrl.checkpoint import ArtifactError, load_artifact, save_atomic
+from steer_torchrl.loggers import LoggerConfig, close_logger, log_row, make_logger
+from steer_torchrl.models import (
+    PaperCNN,
+    init_q_from_policy,
+)
+from steer_torchrl.models.cnn import CONV_DTYPES
+from steer_torchrl.rl.agent import SafeAgent, set_policy_evaluation
+from steer_torchrl.rl.collectors import (
+    make_collector,
+    push_policy_weights,
+    worker_batches,
+)
+from steer_torchrl.rl.config import RLConfig
+from steer_torchrl.rl.env import make_rl_env
+from steer_torchrl.rl.loss import make_learner, margin_loss, restart_penalty
+from steer_torchrl.rl.metrics import LIVE, batch_sums, epoch_row, plot_rl_curves
+from steer_torchrl.rl.replay import StreamReplay
+from steer_torchrl.stages.artifacts import load_network, save_network
+from steer_torchrl.stages.training import _write_csv, seed_everything
+from steer_torchrl.threads import torch_threads
+from steer_torchrl.transforms import LearnedReward
+
+__all__ = ["rl"]
+
+
+def _network(x, head: str, what: str) -> PaperCNN | None:
+    if x is None or isinstance(x, nn.Module):
+        return x
+    return load_network(x, head=head, what=what)[0]
+
+
+def rl(
+    cfg: RLConfig,
+    out_dir: str | Path,
+    policy: str | Path | PaperCNN | None = None,
+    reward: str | Path | PaperCNN | None = None,
+    safety: str | Path | PaperCNN | None = None,
+    progress: bool = True,
+    progress_position: int | None = None,
+    judge: str | Path | PaperCNN | None = None,
+    logger: LoggerConfig | None = None,
+) -> dict[str, Any]:
+    """Train Q by double DQN on R(s); writes ``q.pt``, ``metrics.csv``, ``rl_curves.png``.
+
+    Args:
+        cfg: the stage's settings (``cfg.arm`` picks the initialisation and safety module).
+        out_dir: the run's directory; a ``checkpoint.pt`` there is resumed.
+        policy: P (``policy.pt`` or a network): IL initialisation and the safe policy.
+        reward: R (``reward.pt`` or a network): the only reward the agent gets.
+        safety: S (``safety.pt``, whose ``extra["threshold"]`` is used, or a network).
+        progress: show a progress bar with the epoch's live figures.
+        progress_position: the bar's line (tqdm's ``position``), for arms run side by side.
+        judge: another reward network that scores the visited states for the metrics only
+            (``avg_judge_reward``), never for learning: the paper's reward-quality ablation
+            trains on R from 20% of the labels and is judged, as the full arm, by R_lane.
+            Default: R itself (``avg_judge_reward`` = ``avg_reward``).
+        logger: also log each epoch's row there, step = frames (picklable settings: each
+            arm's process makes its own logger; experiment: ``out_dir``'s path in the run).
+
+    Returns:
+        The last epoch's metrics, ``rows`` (one per epoch), ``artifact`` and ``resumed_from``.
+
+    Examples:
+        >>> from steer_torchrl.rl import RLConfig, rl
+        >>> cfg = RLConfig(arm="il_safety", frames=30_000)  # two epochs of 15 000 frames
+        >>> out = rl(cfg, "runs/rl", "policy.pt", "reward.pt", "safety.pt")  # doctest: +SKIP
+        >>> out["avg_reward"], out["takeover_fraction"]  # doctest: +SKIP
+    """
+    with torch_threads(cfg.threads):  # restored after: the caller's other work keeps its own
+        return _train_q(
+            cfg, Path(out_dir), policy, reward, safety, progress, progress_position, judge, logger
+        )
+
+
+def _train_q(
+    cfg: RLConfig, out_dir: Path, policy, reward, safety, progress: bool, position=None, judge=None,
+    logger: LoggerConfig | None = None,
+) -> dict[str, Any]:  # fmt: skip
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for stale in out_dir.glob(".checkpoint.pt.tmp*"):  # a checkpoint write a kill cut short
+        stale.unlink()
+    seed_everything(cfg.seed)
+    r = _network(reward, "reward", "reward network")
+    p = _network(policy, "policy", "policy network")
+    s = _network(safety, "safety", "safety network")
+    judge_net = _network(judge, "reward", "judge reward network")
+    if (
+        r is None
+        or ((cfg.il_init or cfg.uses_safety) and p is None)
+        or (cfg.uses_safety and s is None)
+    ):
+        raise ValueError(
+            f"arm {cfg.arm!r} needs reward=, policy= (IL or safety arms), safety= (safety arms)"
+        )
+    threshold = cfg.safety_threshold
+    if cfg.uses_safety and threshold is None:
+        if isinstance(safety, nn.Module):
+            raise ValueError("give cfg.safety_threshold with a safety network (or pass safety.pt)")
+        threshold = float(load_network(safety, head="safety")[1]["extra"]["threshold"])
+
+    # Q: P's architecture without the softmax; IL initialisation copies P but the last layer.
+    # NHWC convolutions (cfg.channels_last): R scores whole batches, S, P and Q act at batch
+    # 1 and Q learns at batch 32, all faster so. Not for the networks a Ray collector
+    # receives: its weight transfer (gloo) takes contiguous tensors only. Worker processes
+    # (multiprocess, async) share the weights' memory, any layout.
+    nhwc = cfg.channels_last
+    ray = cfg.collector.backend == "ray"
+    for net, sent in ((r, False), (p, True), (s, True), (judge_net, False)):
+        if isinstance(net, PaperCNN) and nhwc and not (sent and ray):
+            net.to_channels_last()
+        if isinstance(net, PaperCNN):
+            net.set_conv_dtype(cfg.conv_dtype)
+    q = PaperCNN(
+        dataclasses.replace(
+            (p or r).cfg,
+            head="q",
+            dropout=cfg.q_dropout,
+            channels_last=nhwc and not ray,
+            conv_dtype=cfg.conv_dtype,
+        )
+    )
+    if cfg.il_init:
+        init_q_from_policy(q, p, bound=cfg.init_bound)
+    q_actor, loss_fn, target, optim = make_learner(cfg, q)
+    # Each sample is consumed by one update before the next is drawn: reuse its float buffer.
+    # Samples come in Q's memory layout, so that the loss's three passes convert nothing.
+    # And in the dtype its convolutions take (bf16 with conv_dtype=bfloat16: no cast per pass).
+    memory = StreamReplay(cfg.memory_frames, cfg.env.frame_gap, cfg.collector.num_collectors,
+                          reuse_sample_buffer=True, channels_last=q.cfg.channels_last,
+                          dtype=CONV_DTYPES[cfg.conv_dtype])  # fmt: skip
+    driver = SafeAgent(q, cfg.epsilon, p, s if cfg.uses_safety else None, threshold or 0.0,
+                    cfg.safety_hold, compile=cfg.compile)  # fmt: skip
+    # R(s_t) of each collected batch at once, on the learner side (LearnedReward.forward):
+    # batched it costs a fraction of a forward pass per decision, and is off the decision path.
+    learned_reward = LearnedReward(r)
+    judge_reward = LearnedReward(judge_net, out_key="judge_reward") if judge_net else None
+
+    frames, updates, credit, rows, epoch = 0, 0, 0.0, [], {}
+    ckpt_path = out_dir / "checkpoint.pt"
+    if ckpt_path.exists():
+        ck = load_artifact(ckpt_path, "stage 5's resume checkpoint")
+        if ck["arm"] != cfg.arm:
+            raise ArtifactError(
+                f"{out_dir} holds a {ck['arm']!r} run; use another --out for {cfg.arm!r}"
+            )
+        loss_fn.load_state_dict(ck["loss"])  # Q (theta) and its target (theta~)
+        optim.load_state_dict(ck["optim"])
+        target.load_state_dict(ck["target"])
+        memory.load_state_dict(ck["memory"])
+        frames, updates, credit, rows = ck["frames"], ck["updates"], ck["credit"], ck["rows"]
+        epoch = ck["epoch"]
+        torch.set_rng_state(ck["rng"]["torch"])  # exploration and replay sampling
+        random.setstate(ck["rng"]["python"])
+    resumed_from = frames
+    if rows:  # a kill between the checkpoint and the CSV must not lose or repeat a row
+        _write_csv(rows, out_dir / "metrics.csv")
+
+    def checkpoint() -> None:
+        save_atomic(
+            {
+                "arm": cfg.arm,
+                "loss": loss_fn.state_dict(),
+                "optim": optim.state_dict(),
+                "target": target.state_dict(),
+                "memory": memory.state_dict(),
+                "frames": frames,
+                "updates": updates,
+                "credit": credit,
+                "rows": rows,
+                "epoch": epoch,
+                "rng": {"torch": torch.get_rng_state(), "python": random.getstate()},
+            },
+            ckpt_path,
+        )
+        if rows:
+            _write_csv(rows, out_dir / "metrics.csv")
+            plot_rl_curves(rows, out_dir / "rl_curves.png", f"RL ({cfg.arm})")
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=cfg.frames, initial=frames, desc=f"rl {cfg.arm}", unit="frame", position=position
+        )
+    if frames < cfg.frames:
+        # Only the safety arms get the module (in the driver): others ignore a safety.pt.
+        evaluating = cfg.il_init and frames < cfg.policy_eval_frames
+        set_policy_evaluation(q, driver, evaluating)
+        # TorchRL's Collector in this process, in worker processes or on Ray actors
+        # (cfg.collector); a resumed run drives on from fresh episodes (seed + frames).
+        collector = make_collector(
+            cfg.collector, functools.partial(make_rl_env, cfg), driver,
+            cfg.frames_per_batch, cfg.frames - frames, seed=cfg.seed + frames,
+        )  # fmt: skip
+        log = make_logger(logger, out_dir, fresh=not rows)
+        t0 = time.perf_counter()
+        for batch in collector:  # frames_per_batch decisions of the driver (and arbiter)
+            for worker, part in worker_batches(batch):  # each worker's frames in time order
+                learned_reward(part)  # ("next", "reward") = R(s_t), the only reward there is
+                memory.extend(part, worker)
+            if judge_reward is not None:  # for the metrics only: nothing learns from it
+                judge_reward(batch)
+            for key, value in batch_sums(batch, evaluating, p).items():
+                epoch[key] = epoch.get(key, 0) + value
+            frames += batch.numel()
+            credit += cfg.utd * batch.numel()
+            # the updates at the learner's thread count; acting (in-process) keeps its own
+            with torch_threads(cfg.collector.learner_threads or 0):
+                while (
+                    credit >= 1 and frames >= cfg.learning_starts and len(memory) >= cfg.batch_size
+                ):
+                    credit -= 1
+                    sample = memory.sample(cfg.batch_size)  # (s, a, r = R(s), s') ~ B, uniformly
+                    if cfg.restart == "penalty":
+                        restart_penalty(sample, cfg.gamma)
+                    loss = td_loss = loss_fn(sample)["loss"]
+                    if evaluating and cfg.pe_margin > 0:  # every stored key is P's (P drove)
+                        loss = loss + margin_loss(q(sample["observation"]), sample["action"],
+                                                  cfg.pe_margin)  # fmt: skip
+                    optim.zero_grad(set_to_none=True)
+                    loss.backward()
+                    optim.step()
+                    target.step()  # theta~ <- theta once per iteration
+                    updates += 1
+                    epoch["loss"] = epoch.get("loss", 0.0) + td_loss.item()
+                    epoch["updates"] = epoch.get("updates", 0) + 1
+            push_policy_weights(collector)  # workers act with the new Q (no-op in-process)
+            epoch["seconds"] = epoch.get("seconds", 0.0) + time.perf_counter() - t0
+            t0 = time.perf_counter()  # the seconds include collecting the batch
+            if frames % cfg.epoch_frames == 0 or frames == cfg.frames:
+                rows.append(epoch_row(epoch, len(rows), frames, updates))
+                epoch = {}
+                log_row(log, rows[-1], by="frames")
+            if (
+                frames % cfg.checkpoint_frames == 0
+                or frames % cfg.epoch_frames == 0
+                or frames == cfg.frames
+            ):
+                checkpoint()
+            evaluating = cfg.il_init and frames < cfg.policy_eval_frames
+            set_policy_evaluation(q, driver, evaluating)
+            if bar is not None:
+                bar.update(batch.numel())
+                live = epoch_row(epoch, len(rows), frames, updates) if epoch else rows[-1]
+                bar.set_postfix({k: live[k] for k in LIVE}, refresh=False)
+        collector.shutdown()
+        close_logger(log)
+    if bar is not None:
+        bar.close()
+    q.requires_grad_(True)
+    metrics = {**(rows[-1] if rows else {}), "arm": cfg.arm, "conv_dtype": cfg.conv_dtype}
+    path = save_network(
+        q, out_dir / "q.pt", "rl", metrics, extra={"arm": cfg.arm, "frames": frames}
+    )
+    hits = loss_fn.target_hits / max(1, loss_fn.target_lookups)  # this process's updates
+    return {**metrics, "rows": rows, "artifact": str(path), "resumed_from": resumed_from,
+            "target_cache_hit_rate": round(hits, 4)}  # fmt: skip
