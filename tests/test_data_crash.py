@@ -51,8 +51,8 @@ def _wait_gone(pid: int, timeout: float = 30) -> None:
 
 @pytest.mark.parametrize(
     "background, kill_writer",
-    [("1", False), ("0", False), ("process", False), ("process", True)],
-    ids=["thread", "inline", "process", "process-and-writer"],
+    [("0", False), ("process", False), ("process", True)],
+    ids=["inline", "process", "process-and-writer"],
 )
 def test_sigkill_loses_at_most_one_second(tmp_path, background, kill_writer):
     """SIGKILL of the recording process; with a writer process, of it too (first: the worst)."""
@@ -93,7 +93,7 @@ def test_sigkill_loses_at_most_one_second(tmp_path, background, kill_writer):
     assert info["truncated"] and info["samples"] == n
 
 
-@pytest.mark.parametrize("background", ["thread", "process"])
+@pytest.mark.parametrize("background", ["inline", "process"])
 def test_forgotten_close_still_completes_the_file(tmp_path, background):
     path = tmp_path / "forgotten.mcap"
     script = (
@@ -109,19 +109,19 @@ def test_forgotten_close_still_completes_the_file(tmp_path, background):
     assert not info["truncated"] and info["samples"] == 12
 
 
-def test_writer_thread_failure_is_reported(tmp_path):
+def test_an_inline_write_failure_is_reported_and_refuses_more(tmp_path):
     from steer_torchrl.data import Recorder
 
-    rec = Recorder(tmp_path / "fail.mcap", background=True)
+    rec = Recorder(tmp_path / "fail.mcap", background=False)
+    rec.add(noise_frame(0), steer=0)
 
     def fail(*args, **kwargs):
         raise OSError("disk full")
 
-    rec._writer.add_message = fail  # what a full disk would do inside the writer thread
-    rec.add(noise_frame(0), steer=0)
-    rec._thread.join(timeout=0.5)  # let the writer reach the sample
+    rec._writer.add_message = fail  # what a full disk would do
     with pytest.raises(RuntimeError, match="disk full"):
-        for i in range(1, 20):
-            rec.add(noise_frame(i), steer=0)
+        rec.add(noise_frame(1), steer=0)
+    with pytest.raises(RuntimeError, match="disk full"):  # a half-written sample: no more
+        rec.add(noise_frame(2), steer=0)
     with pytest.raises(RuntimeError, match="disk full"):
         rec.close()

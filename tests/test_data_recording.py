@@ -174,7 +174,7 @@ def test_summarize_reads_no_chunk_of_a_closed_file(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
-@pytest.mark.parametrize("background", ["thread", "inline", "process"])
+@pytest.mark.parametrize("background", ["inline", "process"])
 def test_caller_may_reuse_its_frame_buffer(tmp_path, compression, background):
     """Games render into one buffer; what is recorded is the frame at add() time."""
     buf = np.empty((48, 64, 3), np.uint8)

@@ -30,11 +30,12 @@ def test_raw_image_head_and_pixels_parse_as_foxglove_raw_image():
 
 def test_background_values(tmp_path):
     assert default_background() in ("process", "inline")
-    for value, mode in [(True, "thread"), (False, "inline"), ("process", "process")]:
-        with Recorder(tmp_path / f"{mode}.mcap", background=value) as rec:
+    for value, mode in [(True, "process"), (False, "inline"), ("process", "process")]:
+        with Recorder(tmp_path / f"{mode}-{value}.mcap", background=value) as rec:
             assert rec.background == mode
-    with pytest.raises(ValueError, match="background"):
-        Recorder(tmp_path / "x.mcap", background="fork")
+    for gone in ("fork", "thread"):  # the writer thread was dropped: slower than inline
+        with pytest.raises(ValueError, match="background"):
+            Recorder(tmp_path / "x.mcap", background=gone)
 
 
 def test_round_trip_and_the_child_is_reaped(tmp_path):

@@ -9,7 +9,7 @@ writes (its ``background`` argument; ``default``: what the Recorder picks), all 
 
 Usage:
     python tools/bench_record.py --frames 1000 --repeats 5 [--json out.json]
-    python tools/bench_record.py --frames 600 --repeats 5 --background process,inline,thread
+    python tools/bench_record.py --frames 600 --repeats 5 --background process,inline
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from steer_torchrl.data import Recorder  # noqa: E402
 from steer_torchrl.data.recorder import default_background  # noqa: E402
 from steer_torchrl.record import record  # noqa: E402
 
-MODES = ("default", "process", "inline", "thread")
+MODES = ("default", "process", "inline")
 
 
 def main() -> None:

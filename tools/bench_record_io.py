@@ -126,7 +126,7 @@ def _busy(ms: float) -> None:
 
 def bench_recorder(frames: list[np.ndarray], step_ms: float, repeat: int) -> None:
     """Frames per second of a fake env step (``step_ms`` of GIL-holding Python + a cv2 road
-    render) bare and recording every step (inline, thread and process Recorder), interleaved
+    render) bare and recording every step (inline and process Recorder), interleaved
     ``repeat`` times, with the CPU time ``add()`` takes in the caller inside that loop (caches
     cold from the env's work, as in real use); then the Recorder alone on ready frames."""
     import os
@@ -151,7 +151,7 @@ def bench_recorder(frames: list[np.ndarray], step_ms: float, repeat: int) -> Non
             rec.close()
         return len(frames) / (time.perf_counter() - t0), cpu / len(frames) * 1e3
 
-    modes = ("inline", "thread", "process")
+    modes = ("inline", "process")
     fps: dict[str, list[tuple[float, float]]] = {"bare": [], **{m: [] for m in modes}}
     alone: dict[str, list[tuple[float, float, float]]] = {m: [] for m in modes}
     with tempfile.TemporaryDirectory() as d:

@@ -5,8 +5,6 @@ from __future__ import annotations
 import atexit
 import json
 import os
-import queue
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -17,7 +15,7 @@ from . import mcap_format as fmt
 from .mcap_writer import ChunkWriter
 from .writer_process import WriterProcess, WriterProcessError
 
-BACKGROUNDS = ("inline", "thread", "process")
+BACKGROUNDS = ("inline", "process")
 
 
 class RecordingWriteError(RuntimeError):
@@ -65,8 +63,9 @@ class Recorder:
       shared-memory slot and sends a small message: the least time in the session loop.
     - ``"inline"`` (``False``): ``add`` compresses and writes itself, in the session loop
       (and slower there than alone: caches are cold after the game's step), no copy.
-    - ``"thread"`` (``True``): a thread compresses; on a busy 2-core machine slower than
-      inline (GIL hand-offs under preemption).
+
+    (A writer thread was a third way; on a busy 2-core machine it was slower than inline, GIL
+    hand-offs under preemption, and it is gone.)
 
     Measured in ``BENCHMARKS.md``, "Recording overhead".
 
@@ -79,8 +78,8 @@ class Recorder:
         metadata: free-form JSON-serializable dict kept with the recording.
         chunk_samples: samples per MCAP chunk (smaller: less lost on a crash, more overhead).
         compression: chunk compression, ``"zstd"`` (default), ``"lz4"`` or ``"none"``.
-        background: where to compress and write: ``"process"``, ``"inline"`` (or False),
-            ``"thread"`` (or True); None (default): :func:`default_background`.
+        background: where to compress and write: ``"process"`` (or True), ``"inline"`` (or
+            False); None (default): :func:`default_background`.
 
     Examples:
         >>> import numpy as np, tempfile
@@ -117,7 +116,7 @@ class Recorder:
         if background is None:
             background = default_background()
         elif type(background) is bool:
-            background = "thread" if background else "inline"
+            background = "process" if background else "inline"
         if background not in BACKGROUNDS:
             raise ValueError(f"background must be one of {BACKGROUNDS}, got {background!r}")
         self.background = background
@@ -165,11 +164,6 @@ class Recorder:
         except BaseException:
             self._file.close()
             raise
-        self._queue: queue.Queue | None = None
-        if background == "thread":
-            self._queue = queue.Queue(maxsize=chunk_samples)
-            self._thread = threading.Thread(target=self._drain, name="Recorder", daemon=True)
-            self._thread.start()
         atexit.register(self.close)  # a forgotten close still leaves a complete file
 
     @property
@@ -259,22 +253,16 @@ class Recorder:
             self._call(self._process.put, frame, item)
             self._samples += 1
             return i
-        if self._queue is None:  # inline: the compressor reads the frame itself, no copy
-            image = fmt.raw_image_parts(frame, t, self._prefix)
-        else:  # background: one copy, as the caller may reuse its frame buffer
-            image = fmt.encode_raw_image(frame, t, self._prefix)
+        image = fmt.raw_image_parts(frame, t, self._prefix)  # the compressor reads it, no copy
         item = (i, t, time.time_ns(), image, int(steer), int(pedal), label, truth, episode)
-        if self._queue is None:
-            try:
-                self._write(item)
-            except OSError as e:  # a half-written sample: refuse further samples
-                self._error = e
-                raise RecordingWriteError(f"{self.path}: writing failed: {e}") from e
-            except BaseException as e:
-                self._error = e
-                raise
-        else:
-            self._queue.put(item)  # blocks when the writer lags: bounds what a crash loses
+        try:
+            self._write(item)
+        except OSError as e:  # a half-written sample: refuse further samples
+            self._error = e
+            raise RecordingWriteError(f"{self.path}: writing failed: {e}") from e
+        except BaseException as e:
+            self._error = e
+            raise
         self._samples += 1
         return i
 
@@ -284,14 +272,6 @@ class Recorder:
         except (WriterProcessError, OSError) as e:
             self._error = e
             raise RecordingWriteError(f"{self.path}: writing failed: {e}") from e
-
-    def _drain(self) -> None:
-        while (item := self._queue.get()) is not None:
-            if self._error is None:  # after a failure keep draining so add() never blocks
-                try:
-                    self._write(item)
-                except BaseException as e:  # reported by the next add() / close()
-                    self._error = e
 
     def _write(self, item: tuple) -> None:
         i, t, pub, image, steer, pedal, label, truth, episode = item
@@ -314,9 +294,6 @@ class Recorder:
             return
         self._closed = True
         atexit.unregister(self.close)
-        if self._queue is not None:
-            self._queue.put(None)
-            self._thread.join()
         if self._process is not None:
             self._close_process()
             return
