@@ -25,9 +25,9 @@ from torchrl.envs import ExcludeTransform, InitTracker  # noqa: E402
 from torchrl.modules import EGreedyModule  # noqa: E402
 from torchrl.objectives import DQNLoss, HardUpdate  # noqa: E402
 
+from steer_torchrl.artifacts import load_network  # noqa: E402
 from steer_torchrl.envs import make_env  # noqa: E402
 from steer_torchrl.models import PaperCNN, make_qvalue_module  # noqa: E402
-from steer_torchrl.stages.artifacts import load_network  # noqa: E402
 from steer_torchrl.transforms import LearnedReward, SafetyArbiter  # noqa: E402
 
 

@@ -61,8 +61,8 @@ def _cmd_drive(args: argparse.Namespace) -> int:
 
 def _load_driving_policy(path: str):
     """A policy that can drive, from a ``policy.pt`` (P) or any ``q.pt`` (greedy on Q)."""
+    from steer_torchrl.artifacts import load_network
     from steer_torchrl.models import make_policy_module, make_qvalue_module
-    from steer_torchrl.stages.artifacts import load_network
 
     net, _ = load_network(path, what="policy or Q network")
     head = net.cfg.head.value if hasattr(net.cfg.head, "value") else str(net.cfg.head)

@@ -63,7 +63,7 @@ from steer_torchrl.stage_graph import (
     expand,
     round_name,
 )
-from steer_torchrl.stages.training import TrainConfig
+from steer_torchrl.training import TrainConfig
 
 #: A user's recipe directories (``os.pathsep``-separated), searched before the built-in ones.
 RECIPES_ENV_VAR = "STEER_TORCHRL_RECIPES"

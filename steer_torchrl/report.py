@@ -102,10 +102,10 @@ def _drive_agent(
     """
     from omegaconf import OmegaConf
 
+    from steer_torchrl.artifacts import load_network
     from steer_torchrl.data.video import Mp4Writer
     from steer_torchrl.rl import SafeAgent, make_rl_env
     from steer_torchrl.stage_graph import ARTIFACTS, rl_config
-    from steer_torchrl.stages.artifacts import load_network
     from steer_torchrl.threads import torch_threads
 
     cfg = OmegaConf.load(run_dir / "config.yaml")

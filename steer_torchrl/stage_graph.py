@@ -30,7 +30,7 @@ from omegaconf import DictConfig, OmegaConf
 from steer_torchrl.atomic import write_json
 from steer_torchrl.envs.make_env import EnvConfig
 from steer_torchrl.errors import UserError
-from steer_torchrl.stages.training import TrainConfig
+from steer_torchrl.training import TrainConfig
 
 __all__ = [
     "ARTIFACTS",
@@ -202,8 +202,8 @@ def _record(kind: str, frames_key: str, name: str, multi_track: bool, from_key: 
 
         policy = None
         if "policy" in inputs:
+            from steer_torchrl.artifacts import load_network
             from steer_torchrl.models import make_policy_module
-            from steer_torchrl.stages.artifacts import load_network
 
             policy = make_policy_module(load_network(inputs["policy"], head="policy")[0])
         env = _env(cfg)
@@ -311,8 +311,8 @@ def _dagger(cfg, out, inputs, progress):
 
 
 def _evaluate(cfg, out, inputs, progress):
+    from steer_torchrl.artifacts import load_network
     from steer_torchrl.models import make_policy_module
-    from steer_torchrl.stages.artifacts import load_network
     from steer_torchrl.stages.evaluate import drive_policy
 
     p, _ = load_network(inputs["policy"], head="policy")
@@ -410,8 +410,8 @@ def run_arms(
 
 def _rl(cfg, out, inputs, progress):
     """Stage 5 once per arm (``rl.arms``), each in ``rl/<arm>/``; plus P's own average reward."""
+    from steer_torchrl.artifacts import load_network
     from steer_torchrl.models import make_policy_module, make_reward_module
-    from steer_torchrl.stages.artifacts import load_network
     from steer_torchrl.stages.evaluate import drive_policy
 
     arms, ablation = list(cfg.rl.arms), cfg.rl.ablation_arm
@@ -556,8 +556,8 @@ def record_watching_agent(
 
     Used by the recipe's rounds and by ``tools/run_rounds.py`` (one round-1 agent per seed).
     """
+    from steer_torchrl.artifacts import load_network
     from steer_torchrl.rl import RLConfig, SafeAgent
-    from steer_torchrl.stages.artifacts import load_network
 
     q, _ = load_network(q_path, head="q", what=f"Q of arm {arm!r}")
     s = p = None

@@ -10,8 +10,8 @@ def random_nets(directory, threshold: float) -> dict[str, str]:
     ``threshold`` (2 makes every state unsafe; 0.05 splits S's random scores)."""
     import torch
 
+    from steer_torchrl.artifacts import save_network
     from steer_torchrl.models import PaperCNN
-    from steer_torchrl.stages.artifacts import save_network
 
     torch.manual_seed(3)
     return {

@@ -155,8 +155,8 @@ def test_a_user_error_stays_one_line_with_exit_2(argv, expect, tmp_path, capsys)
 
 
 def test_record_reward_labels_policy_must_be_one_that_drives(tmp_path, capsys):
+    from steer_torchrl.artifacts import save_network
     from steer_torchrl.models import PaperCNN
-    from steer_torchrl.stages.artifacts import save_network
 
     reward = save_network(PaperCNN(head="reward"), tmp_path / "reward.pt", "reward_induction")
     args = ["record", "reward-labels", "--policy", str(reward), "--out", str(tmp_path / "r.mcap")]
@@ -165,9 +165,9 @@ def test_record_reward_labels_policy_must_be_one_that_drives(tmp_path, capsys):
 
 
 def test_record_reward_labels_with_a_q_network_driving(tmp_path):
+    from steer_torchrl.artifacts import save_network
     from steer_torchrl.data import read_recordings
     from steer_torchrl.models import PaperCNN
-    from steer_torchrl.stages.artifacts import save_network
 
     q = save_network(PaperCNN(head="q"), tmp_path / "q.pt", "rl")
     out = tmp_path / "r.mcap"

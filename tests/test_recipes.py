@@ -299,7 +299,7 @@ def test_record_tracks_make_one_file_per_track_each_split_on_its_own(tmp_path):
     from steer_torchrl.data.frames import FrameDataset
     from steer_torchrl.envs import EnvConfig
     from steer_torchrl.stage_graph import recordings
-    from steer_torchrl.stages.training import TrainConfig, split
+    from steer_torchrl.training import TrainConfig, split
 
     over = [*TINY, f"run_dir={tmp_path}", "stages=[record_demos,imitation]",
             "record.tracks=[county,imola]", "record.demos_frames=201"]  # fmt: skip

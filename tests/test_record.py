@@ -165,8 +165,8 @@ def test_record_cli_runs_and_unknown_kind_exits_2(tmp_path):
 
 
 def test_record_cli_corrections_with_a_policy(tmp_path):
+    from steer_torchrl.artifacts import save_network
     from steer_torchrl.models import PaperCNN
-    from steer_torchrl.stages.artifacts import save_network
 
     policy = save_network(PaperCNN(head="policy"), tmp_path / "policy.pt", "imitation")
     out = tmp_path / "c.mcap"

@@ -14,6 +14,7 @@ import torch
 from conftest import random_nets
 from tensordict import TensorDict
 
+from steer_torchrl.artifacts import load_network
 from steer_torchrl.checkpoint import load_artifact
 from steer_torchrl.models import PaperCNN
 from steer_torchrl.rl import (
@@ -27,7 +28,6 @@ from steer_torchrl.rl import (
     set_policy_evaluation,
 )
 from steer_torchrl.rl.__main__ import main
-from steer_torchrl.stages.artifacts import load_network
 
 # Tiny budgets: 10-frame batches and epochs, 4-sample minibatches, one update per 2 frames.
 TINY = dict(

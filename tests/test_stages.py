@@ -5,6 +5,7 @@ import csv
 import pytest
 import torch
 
+from steer_torchrl.artifacts import load_network
 from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.data.reader import read_recordings
 from steer_torchrl.models import make_policy_module
@@ -20,7 +21,6 @@ from steer_torchrl.stages import (
     safety,
     unsupervised,
 )
-from steer_torchrl.stages.artifacts import load_network
 from steer_torchrl.stages.evaluate import drive_policy
 from steer_torchrl.stages.safety import choose_threshold, classification_report, wilson_interval
 
@@ -172,7 +172,7 @@ def test_missing_artifact_is_a_clear_error(recordings, tmp_path):
 
 
 def test_corrections_join_the_demonstrations_without_moving_their_split(recordings, tmp_path):
-    from steer_torchrl.stages.training import split
+    from steer_torchrl.training import split
 
     demos, extra = recordings["demos"], recordings["safety"]
     both = FrameDataset.concat([demos, extra])

@@ -15,6 +15,7 @@ from tensordict import TensorDict
 from torchrl.data import ReplayBuffer
 
 from steer_torchrl import torchrl_configs
+from steer_torchrl.artifacts import load_network
 from steer_torchrl.envs import EnvConfig, SteerGameEnvConfig, game_env, make_env
 from steer_torchrl.game import GameConfig
 from steer_torchrl.rl.replay import FramePairReplayBuffer, FrameReplay
@@ -29,7 +30,6 @@ from steer_torchrl.rl.trainer import (
     paper_q_actor,
     q_network,
 )
-from steer_torchrl.stages.artifacts import load_network
 from steer_torchrl.transforms import (
     CruiseControl,
     CruiseControlConfig,

@@ -12,8 +12,8 @@ import torch
 from conftest import random_nets
 from omegaconf import OmegaConf
 
+from steer_torchrl.artifacts import load_network
 from steer_torchrl.rl import epoch_row
-from steer_torchrl.stages.artifacts import load_network
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "torchrl_trainer"
 

@@ -25,7 +25,7 @@ from steer_torchrl.models import CNNConfig
 from steer_torchrl.record import RecordConfig
 from steer_torchrl.stages.dagger import DAggerConfig, dagger
 from steer_torchrl.stages.imitation import ImitationConfig
-from steer_torchrl.stages.training import TrainConfig
+from steer_torchrl.training import TrainConfig
 
 
 def _settings(config: str | None) -> tuple[EnvConfig, dict, dict]:

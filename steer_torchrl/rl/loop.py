@@ -25,6 +25,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from steer_torchrl.artifacts import load_network, save_network
 from steer_torchrl.checkpoint import ArtifactError, load_artifact, save_atomic
 from steer_torchrl.loggers import LoggerConfig, close_logger, log_row, make_logger
 from steer_torchrl.models import (
@@ -43,9 +44,8 @@ from steer_torchrl.rl.env import make_rl_env
 from steer_torchrl.rl.loss import make_learner, margin_loss, restart_penalty
 from steer_torchrl.rl.metrics import LIVE, batch_sums, epoch_row, plot_rl_curves
 from steer_torchrl.rl.replay import StreamReplay
-from steer_torchrl.stages.artifacts import load_network, save_network
-from steer_torchrl.stages.training import _write_csv, seed_everything
 from steer_torchrl.threads import torch_threads
+from steer_torchrl.training import _write_csv, seed_everything
 from steer_torchrl.transforms import LearnedReward
 
 __all__ = ["rl"]

@@ -42,6 +42,7 @@ from torchrl.envs import TransformedEnv
 from torchrl.modules import QValueActor
 from torchrl.trainers import TrainerHookBase
 
+from steer_torchrl.artifacts import learned_reward_from_artifact, load_network, save_network
 from steer_torchrl.models import (
     POLICY_EVALUATION_LAYERS,
     PaperCNN,
@@ -50,8 +51,7 @@ from steer_torchrl.models import (
     make_qvalue_module,
 )
 from steer_torchrl.rl import batch_sums, epoch_row, plot_rl_curves
-from steer_torchrl.stages.artifacts import learned_reward_from_artifact, load_network, save_network
-from steer_torchrl.stages.training import _write_csv
+from steer_torchrl.training import _write_csv
 from steer_torchrl.transforms import LearnedReward, SafetyArbiter
 
 __all__ = [

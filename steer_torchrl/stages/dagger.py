@@ -8,7 +8,7 @@ Bagnell 2011). Each round:
    probability ``beta`` a decision is the instructor's) and the scripted instructor's key for
    each visited state is recorded as the demonstration;
 2. the imitation stage retrains P on the demonstrations plus all corrections so far, each
-   recording split 80/20 on its own (:func:`~steer_torchrl.stages.training.split`),
+   recording split 80/20 on its own (:func:`~steer_torchrl.training.split`),
    starting from the previous P (``warm_start``) or from scratch;
 3. optionally, P drives ``eval_runs`` evaluation runs (:func:`drive_policy`).
 
@@ -33,16 +33,16 @@ from typing import Any
 
 import torch
 
+from steer_torchrl.artifacts import load_network
 from steer_torchrl.atomic import atomic_path
 from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.envs import EnvConfig
 from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig, make_policy_module
 from steer_torchrl.record import RecordConfig, record
-from steer_torchrl.stages.artifacts import load_network
 from steer_torchrl.stages.evaluate import drive_policy
 from steer_torchrl.stages.imitation import ImitationConfig, imitation
-from steer_torchrl.stages.training import TrainConfig, split
+from steer_torchrl.training import TrainConfig, split
 
 __all__ = ["DAggerConfig", "dagger", "policy_accuracy"]
 

@@ -16,11 +16,11 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
 
+from steer_torchrl.artifacts import load_network, save_network
 from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig, PaperCNN, init_from
-from steer_torchrl.stages.artifacts import load_network, save_network
-from steer_torchrl.stages.training import TrainConfig, fit, seed_everything, split
+from steer_torchrl.training import TrainConfig, fit, seed_everything, split
 
 __all__ = ["ImitationConfig", "imitation", "policy_loss", "subsample_blocks"]
 

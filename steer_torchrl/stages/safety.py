@@ -17,10 +17,10 @@ from typing import Any
 
 import torch
 
+from steer_torchrl.artifacts import save_network
 from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig
-from steer_torchrl.stages.artifacts import save_network
 from steer_torchrl.stages.reward_induction import RewardConfig, train_label_network
 
 __all__ = ["SafetyConfig", "choose_threshold", "safety", "wilson_interval"]

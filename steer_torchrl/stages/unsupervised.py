@@ -13,11 +13,11 @@ from typing import Any
 import torch
 from tensordict import TensorDict
 
+from steer_torchrl.artifacts import save_network
 from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig, ConvAutoencoder
-from steer_torchrl.stages.artifacts import save_network
-from steer_torchrl.stages.training import TrainConfig, fit, seed_everything, split
+from steer_torchrl.training import TrainConfig, fit, seed_everything, split
 
 __all__ = ["UnsupervisedConfig", "unsupervised"]
 

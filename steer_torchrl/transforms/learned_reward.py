@@ -114,7 +114,7 @@ class LearnedRewardConfig:
     """TorchRL config of :class:`LearnedReward` (``transform/steer_learned_reward``), R from
     ``path``, a ``reward.pt`` that stage 3 wrote.
 
-    Built by :func:`~steer_torchrl.stages.artifacts.learned_reward_from_artifact`. A virtual
+    Built by :func:`~steer_torchrl.artifacts.learned_reward_from_artifact`. A virtual
     subclass of TorchRL's ``TransformConfig`` once :func:`steer_torchrl.torchrl_configs.register`
     has run, so that importing this module leaves TorchRL's config package and Hydra's
     ConfigStore alone.
@@ -123,7 +123,7 @@ class LearnedRewardConfig:
         >>> import tempfile
         >>> from hydra.utils import instantiate
         >>> from steer_torchrl.models import PaperCNN
-        >>> from steer_torchrl.stages.artifacts import save_network
+        >>> from steer_torchrl.artifacts import save_network
         >>> path = save_network(PaperCNN(head="reward"), tempfile.mkdtemp() + "/r.pt", "reward")
         >>> type(instantiate(LearnedRewardConfig(path=str(path)))).__name__
         'LearnedReward'
@@ -132,7 +132,7 @@ class LearnedRewardConfig:
     path: str = MISSING
     in_key: str = "observation"
     out_key: str = "reward"
-    _target_: str = "steer_torchrl.stages.artifacts.learned_reward_from_artifact"
+    _target_: str = "steer_torchrl.artifacts.learned_reward_from_artifact"
 
     def __post_init__(self) -> None:
         """TorchRL's configs all have one (``ConfigBase``); there is nothing to check here."""

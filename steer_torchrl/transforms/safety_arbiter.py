@@ -193,7 +193,7 @@ class SafetyArbiterConfig:
     ``safety`` (a ``safety.pt``), P from ``policy`` (a ``policy.pt``).
 
     ``threshold: null`` takes the one stage 4 chose and stored in ``safety.pt``. Built by
-    :func:`~steer_torchrl.stages.artifacts.safety_arbiter_from_artifacts`. A virtual subclass
+    :func:`~steer_torchrl.artifacts.safety_arbiter_from_artifacts`. A virtual subclass
     of TorchRL's ``TransformConfig`` once :func:`steer_torchrl.torchrl_configs.register` has
     run, so that importing this module leaves TorchRL's config package and Hydra's ConfigStore
     alone.
@@ -202,7 +202,7 @@ class SafetyArbiterConfig:
         >>> import tempfile
         >>> from hydra.utils import instantiate
         >>> from steer_torchrl.models import PaperCNN
-        >>> from steer_torchrl.stages.artifacts import save_network
+        >>> from steer_torchrl.artifacts import save_network
         >>> d = tempfile.mkdtemp()
         >>> s = save_network(PaperCNN(head="safety"), d + "/s.pt", "safety", {}, {"threshold": 0.2})
         >>> p = save_network(PaperCNN(head="policy"), d + "/p.pt", "imitation")
@@ -216,7 +216,7 @@ class SafetyArbiterConfig:
     hold: int = 0
     in_key: str = "observation"
     action_key: str = "action"
-    _target_: str = "steer_torchrl.stages.artifacts.safety_arbiter_from_artifacts"
+    _target_: str = "steer_torchrl.artifacts.safety_arbiter_from_artifacts"
 
     def __post_init__(self) -> None:
         """TorchRL's configs all have one (``ConfigBase``); there is nothing to check here."""
