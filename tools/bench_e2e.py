@@ -21,7 +21,9 @@ torch's intra-op threads, so it runs at each of ``--sb3-threads`` (1 and 2 by de
 round, and the headline ratio is against the fastest of them in that round.
 
 Ours is ``rl(RLConfig(arm="random", ...), reward=PaperCNN(head="reward"), progress=False)``,
-the stage's own loop, so speed-ups made there show up here.
+the stage's own loop, so speed-ups made there show up here. The third side is the same stage
+on TorchRL's ``DQNTrainer`` (``examples/torchrl_trainer``'s YAML, arm random, the same R, at
+each of ``--trainer-threads``): TorchRL's own path against ours, in the same rounds.
 
 The figure is the steady state: a pass-through ``FrameClock`` transform (in both env stacks)
 stamps every step, and the rate is taken between frame ``learning_starts`` and the first
@@ -39,6 +41,7 @@ Examples:
     python tools/bench_e2e.py --collector sync --learner-threads 1  # the serial loop
     python tools/bench_e2e.py --profile 25              # + cProfile of one run of each side
     python tools/bench_e2e.py --conv-dtype bfloat16     # ours with rl.conv_dtype=bfloat16
+    python tools/bench_e2e.py --trainer-threads         # without the DQNTrainer side
 """
 
 from __future__ import annotations
@@ -189,6 +192,70 @@ def run_sb3(
     return res
 
 
+EXAMPLE = os.path.join(
+    os.path.dirname(os.path.abspath(__file__)), "..", "examples", "torchrl_trainer"
+)
+
+
+def run_trainer(args: argparse.Namespace, threads: int = 0) -> dict:
+    """Our stage 5 as TorchRL's ``DQNTrainer`` (``examples/torchrl_trainer``), arm ``random``.
+
+    The example's YAML, composed in this process, with what makes it the same run as ours:
+    Q random (no IL initialisation, no policy evaluation), no safety arbiter, the same R (its
+    ``ScoreReward`` hook scores each batch, as ours does), the FrameClock after FramePair as
+    ``extra_transforms`` puts it in ours, ``--trainer-frames-per-batch`` frames and
+    ``fpb * utd`` updates a batch (``optim_steps_per_batch`` is an integer), torch at
+    ``threads``. Its loop is serial (collect, then train) and learns from the first batch:
+    ``DQNTrainer`` has no ``learning_starts``.
+    """
+    import hydra
+    import torchrl.trainers.algorithms.configs  # noqa: F401  (registers TorchRL's configs)
+    from hydra import compose, initialize_config_dir
+
+    from steer_torchrl.artifacts import save_network
+    from steer_torchrl.torchrl_configs import register
+
+    register()
+    fpb = args.trainer_frames_per_batch
+    frames = args.learning_starts + args.window + fpb
+    frames += -frames % fpb
+    with tempfile.TemporaryDirectory(prefix="bench_e2e_") as out_dir:
+        clock = os.path.join(out_dir, "clock.f64")
+        reward = save_network(
+            reward_net(args.seed), os.path.join(out_dir, "reward.pt"), "reward_induction"
+        )
+        overrides = [
+            f"paths.run={out_dir}", f"paths.reward={reward}",
+            "paths.policy=null", "paths.safety=null",
+            f"training_env.base_env.track={args.track}",
+            "models.qvalue_model.policy=null",
+            "trainer_hooks.policy_evaluation.frames=0", "stage5.policy_eval_frames=0",
+            "stage5.arm=random", f"stage5.frames={frames}", f"stage5.epoch_frames={frames}",
+            "trainer_hooks.metrics.policy=null", f"trainer_hooks.metrics.out_dir={out_dir}",
+            f"collector.frames_per_batch={fpb}",
+            f"trainer.optim_steps_per_batch={round(fpb * args.utd)}",
+            f"replay_buffer.batch_size={args.batch}",
+            "trainer.progress_bar=false", f"trainer.seed={args.seed}",
+            f"logger.log_dir={out_dir}",
+            "+clock._target_=sb3_baseline.FrameClock", f"+clock.path={clock}",
+            "training_env.transform.transforms=[${cruise_control},${restart_detector},"
+            "${preprocess},${speed_indicator_mask},${frame_pair},${clock},${init_tracker},"
+            "${exclude_pixels}]",
+        ]  # fmt: skip
+        with initialize_config_dir(config_dir=os.path.abspath(EXAMPLE), version_base="1.3"):
+            cfg = compose("config", overrides=overrides)
+        with torch_threads(threads or args.threads):
+            t0 = time.perf_counter()
+            trainer = hydra.utils.instantiate(cfg.trainer)
+            trainer.train()
+            wall = time.perf_counter() - t0
+        stamps = FrameClock.read(clock)
+        trainer.collector.shutdown()
+    return {"wall_s": wall, "frames": frames, "fps_run": frames / wall,
+            "updates": frames // fpb * round(fpb * args.utd), "episode_ends": None,
+            "fps": window_fps(args, stamps)}  # fmt: skip
+
+
 def game_fps(args: argparse.Namespace, steps: int) -> float:
     """The game alone: ``SteerGameEnv.step`` (physics + screen + HUD), random steering keys."""
     cfg = EnvConfig()
@@ -265,6 +332,20 @@ def main(argv: list[str] | None = None) -> int:
         help="SB3's torch thread counts, each run every round; the ratio is against the "
         "fastest of them in that round (SB3 at its best on this machine)",
     )
+    parser.add_argument(
+        "--trainer-threads",
+        type=int,
+        nargs="*",
+        default=[cores],
+        help="also time our stage 5 as TorchRL's DQNTrainer (examples/torchrl_trainer) at each "
+        "of these torch thread counts (none: skip it)",
+    )
+    parser.add_argument(
+        "--trainer-frames-per-batch",
+        type=int,
+        default=40,
+        help="the trainer's collector batch (frames_per_batch * utd updates must be whole)",
+    )
     parser.add_argument("--track", default=EnvConfig().game.track, help="game track")
     parser.add_argument(
         "--collector",
@@ -321,7 +402,8 @@ def main(argv: list[str] | None = None) -> int:
     keys = ("game", "rl_env", "rl_env_reward", "ours_nolearn", "sb3_nolearn")
     samples: dict[str, list] = {k: [] for k in keys}
     sb3_keys = [f"sb3_t{t}" for t in args.sb3_threads]
-    runs: dict[str, list] = {k: [] for k in ["ours", *sb3_keys]}
+    trainer_keys = [f"trainer_t{t}" for t in args.trainer_threads]
+    runs: dict[str, list] = {k: [] for k in ["ours", *sb3_keys, *trainer_keys]}
     ratios: list[float] = []  # ours / the fastest SB3 of the round
     per_threads: dict[str, list[float]] = {k: [] for k in sb3_keys}  # ours / SB3 at t threads
     for r in range(args.repeats):
@@ -334,9 +416,17 @@ def main(argv: list[str] | None = None) -> int:
             rng.shuffle(pair)
             for key, fn in pair:
                 samples[key].append(fn(args, learn=False, frames=args.no_learning_runs)["fps"])
-        order = [("ours", run_ours)] + [
-            (k, functools.partial(run_sb3, threads=t)) for k, t in zip(sb3_keys, args.sb3_threads)
-        ]
+        order = (
+            [("ours", run_ours)]
+            + [
+                (k, functools.partial(run_sb3, threads=t))
+                for k, t in zip(sb3_keys, args.sb3_threads)
+            ]
+            + [
+                (k, functools.partial(run_trainer, threads=t))
+                for k, t in zip(trainer_keys, args.trainer_threads)
+            ]
+        )
         rng.shuffle(order)
         got = {}
         for key, fn in order:
@@ -369,6 +459,13 @@ def main(argv: list[str] | None = None) -> int:
         [x["fps"] for x in runs["ours"]])  # fmt: skip
     for k, t in zip(sb3_keys, args.sb3_threads):
         row(f"SB3 DQN.learn at {t} thread(s), steady state", [x["fps"] for x in runs[k]])
+    for k, t in zip(trainer_keys, args.trainer_threads):
+        row(f"ours as TorchRL's DQNTrainer at {t} thread(s), steady state",
+            [x["fps"] for x in runs[k]])  # fmt: skip
+    for k, t in zip(trainer_keys, args.trainer_threads):
+        ratio = [o["fps"] / x["fps"] for o, x in zip(runs["ours"], runs[k])]
+        print(f"{f'ours rl() / DQNTrainer at {t} thread(s)':58} {med(ratio):9.2f}x   rounds: "
+              + ", ".join(f"{x:.2f}" for x in ratio))  # fmt: skip
     for k, t in zip(sb3_keys, args.sb3_threads):
         print(
             f"{f'ours / SB3 at {t} thread(s)':58} {med(per_threads[k]):9.2f}x   rounds: "
