@@ -420,7 +420,7 @@ def stage_configs(cfg: DictConfig) -> dict[str, Any]:
     """Config section -> a call building the configs the stages build from it.
 
     They are the stages' own dataclasses, built with the stage graph's helpers (``_env``,
-    ``_train``, ``_cnn``, ``_record_config``): their ``__post_init__`` checks the values, and fixed choices come from one table each (the
+    ``train_of``, ``cnn_of``, ``record_config_of``): their ``__post_init__`` checks the values, and fixed choices come from one table each (the
     collector's ``BACKENDS``, the RL stage's ``ARMS``, the CNN's ``CONV_DTYPES``, the loggers'
     ``LOGGERS``), so nothing
     here repeats a check. :func:`load_recipe` calls every one, so a bad setting fails when
@@ -429,34 +429,34 @@ def stage_configs(cfg: DictConfig) -> dict[str, Any]:
     """
     from steer_torchrl.loggers import LoggerConfig
     from steer_torchrl.rl.collectors import CollectorConfig
-    from steer_torchrl.stage_graph import _cnn, _env, _record_config, _train
     from steer_torchrl.stages import ImitationConfig, RewardConfig, SafetyConfig
     from steer_torchrl.stages import UnsupervisedConfig as Unsupervised
     from steer_torchrl.stages.dagger import DAggerConfig
+    from steer_torchrl.stages.node import cnn_of, env_of, record_config_of, train_of
 
     def train(key: str):
-        return _train(cfg.stage[key], cfg.seed)
+        return train_of(cfg.stage[key], cfg.seed)
 
     def dagger():
         d = cfg.dagger
-        imitation = ImitationConfig(train=train("imitation"), cnn=_cnn(cfg, "policy"))
+        imitation = ImitationConfig(train=train("imitation"), cnn=cnn_of(cfg, "policy"))
         return DAggerConfig(
             rounds=d.rounds, frames=d.frames, beta=d.beta, warm_start=d.warm_start,
-            imitation=imitation, record=_record_config(cfg), seed=cfg.seed,
+            imitation=imitation, record=record_config_of(cfg), seed=cfg.seed,
         )  # fmt: skip
 
     return {
-        "'env'": lambda: _env(cfg),
-        "'record'": lambda: _record_config(cfg),
-        "'model'": lambda: [_cnn(cfg, head) for head in ("policy", "reward", "safety")],
-        "'stage.unsupervised'": lambda: Unsupervised(train("unsupervised"), _cnn(cfg, "policy")),
-        "'stage.imitation'": lambda: ImitationConfig(train("imitation"), _cnn(cfg, "policy")),
+        "'env'": lambda: env_of(cfg),
+        "'record'": lambda: record_config_of(cfg),
+        "'model'": lambda: [cnn_of(cfg, head) for head in ("policy", "reward", "safety")],
+        "'stage.unsupervised'": lambda: Unsupervised(train("unsupervised"), cnn_of(cfg, "policy")),
+        "'stage.imitation'": lambda: ImitationConfig(train("imitation"), cnn_of(cfg, "policy")),
         "'stage.reward'": lambda: RewardConfig(
-            train("reward"), _cnn(cfg, "reward"), data_fraction=cfg.stage.reward_ablation_fraction
+            train("reward"), cnn_of(cfg, "reward"), data_fraction=cfg.stage.reward_ablation_fraction
         ),
         "'stage.safety'": lambda: SafetyConfig(
             train("safety"),
-            _cnn(cfg, "safety"),
+            cnn_of(cfg, "safety"),
             unsafe_recall=cfg.stage.unsafe_recall,
             required_accuracy=cfg.stage.required_accuracy,
         ),

@@ -31,6 +31,13 @@ METRICS = (
     ("reward_lane_balanced", "R balanced agreement", 3),
     ("takeover_fraction", "takeover fraction", 3),
 )
+#: More columns ``--metrics`` can name (any metrics.csv column works, titled by its name).
+MORE = {
+    "reward_recall_in_lane": ("R's recall in lane", 3),
+    "reward_recall_out_of_lane": ("R's recall out of lane", 3),
+    "avg_judge_reward": ("avg reward, round-1 R", 3),
+    "reward_lane_agreement": ("R agreement", 3),
+}
 
 
 def _epochs(text: str) -> tuple[int, int]:
@@ -74,7 +81,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=4500, help="compare the first N frames")
     parser.add_argument("--epochs", type=_epochs, default=(1, 5), help="epochs averaged, e.g. 1-5")
     parser.add_argument("--out", type=Path, help="write the table here (default: print)")
+    parser.add_argument("--metrics", nargs="+", metavar="COLUMN",
+                        help="metrics.csv columns to compare (default: accidents, restarts, "
+                        f"lane, R, R's balanced agreement, takeovers); e.g. {', '.join(MORE)}")  # fmt: skip
     args = parser.parse_args(argv)
+    metrics = METRICS
+    if args.metrics:
+        known = {k: (title, digits) for k, title, digits in METRICS} | MORE
+        metrics = tuple((k, *known.get(k, (k.replace("_", " "), 3))) for k in args.metrics)
     variants = {}
     for v in args.variants:
         name, sep, path = v.rpartition("=")  # names may hold "=", paths rarely do
@@ -84,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     text = (
         f"Epochs {args.epochs[0]}–{args.epochs[1]} of each run's first {args.frames} frames; "
         "per seed the mean over those epochs, then the mean over seeds ± the 95% Student-t "
-        "half-width.\n\n" + compare(variants, args.arms, args.frames, args.epochs)
+        "half-width.\n\n" + compare(variants, args.arms, args.frames, args.epochs, metrics)
     )
     if args.out is None:
         print(text)

@@ -42,6 +42,14 @@ from steer_torchrl.models import CNNConfig, make_policy_module
 from steer_torchrl.record import RecordConfig, record
 from steer_torchrl.stages.evaluate import drive_policy
 from steer_torchrl.stages.imitation import ImitationConfig, imitation
+from steer_torchrl.stages.node import (
+    StageDef,
+    env_of,
+    frames_of,
+    logger_of,
+    record_config_of,
+    train_of,
+)
 from steer_torchrl.training import TrainConfig, split
 
 __all__ = ["DAggerConfig", "dagger", "policy_accuracy"]
@@ -216,3 +224,24 @@ def dagger(
         shutil.copyfile(current, tmp)
     metrics = {k: v for k, v in res.items() if k != "artifact"}
     return {"artifact": str(final), **metrics, "rounds": rows}
+
+
+def _dagger(cfg, out, inputs, progress):
+    from steer_torchrl.models import CNNConfig
+    from steer_torchrl.stages import ImitationConfig
+
+    d = cfg.dagger
+    train = dataclasses.replace(train_of(cfg.stage.imitation, cfg.seed), epochs=d.epochs, threads=1)
+    cnn = CNNConfig(head="policy", dropout=cfg.model.dropout, channels_last=True)
+    dcfg = DAggerConfig(
+        rounds=d.rounds, frames=d.frames, beta=d.beta, warm_start=d.warm_start,
+        imitation=ImitationConfig(train=train, cnn=cnn), record=record_config_of(cfg), seed=cfg.seed,
+    )  # fmt: skip
+    data = frames_of(cfg, inputs["demos"], progress)
+    res = dagger(dcfg, data, inputs["policy"], out, env_of(cfg), progress, logger=logger_of(cfg))
+    return {k: v for k, v in res.items() if k != "rounds"} | {"rounds": len(res["rounds"])}
+
+
+NODE = StageDef(_dagger, ("demos", "policy"), ("corrected_policy",),
+                ("env", "model", "stage.imitation", "record", "dagger", "seed"),
+                "DAgger: P drives, the instructor's keys correct it, P retrains (replaces P downstream)")  # fmt: skip
