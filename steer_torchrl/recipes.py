@@ -164,7 +164,7 @@ class InstructorSchema:
     """
 
     kind: str = "scripted"
-    scale: int = 3
+    scale: int = 2
 
 
 @dataclasses.dataclass

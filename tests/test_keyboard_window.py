@@ -92,9 +92,16 @@ class Session:
                               timeout=10)  # fmt: skip
 
     def window(self) -> bool:
+        """Whether our window is up; a new one gets the keyboard focus and the pointer (a bare
+        Xvfb has no window manager to give it either)."""
         # xdotool 3.2016 cannot match SDL's UTF-8 titles; on a bare Xvfb the only window with
         # a WM_CLASS is ours.
-        return bool(self.x("search", "--class", ".").stdout.strip())
+        ids = self.x("search", "--class", ".").stdout.split()
+        if ids and ids[-1] != getattr(self, "_focused", None):
+            self.x("windowfocus", ids[-1])
+            self.x("mousemove", "--window", ids[-1], "20", "20")
+            self._focused = ids[-1]
+        return bool(ids)
 
     def wait_for_window(self, timeout: float = 180.0) -> None:
         # Generous: the recorder imports torch and TorchRL first, slow on a loaded 2-core box.
@@ -308,15 +315,14 @@ def test_safety_window_drives_and_labels_in_one_session(display, tmp_path):
 RECIPE = [
     "stages=[record_demos,imitation,record_reward,reward_induction,record_safety,safety]",
     "instructor=keyboard",
-    "instructor.scale=1",
     "record.demos_frames=60",
-    "record.reward_frames=60",
+    "record.reward_frames=100",  # 10 blocks of 10: labelled ones on both sides of the split
     "record.safety_frames=60",
     "stage.imitation.epochs=1",
     "stage.reward.epochs=1",
     "stage.safety.epochs=1",
     "stage.imitation.block_len=20",
-    "stage.reward.block_len=20",
+    "stage.reward.block_len=10",
     "stage.safety.block_len=20",
     "report=false",
 ]
@@ -367,9 +373,9 @@ def test_a_recipe_trains_p_r_and_s_on_a_persons_sessions(display, tmp_path):
     # Only the remainder was recorded, into a second file of the same stage.
     part = read_recordings(demos / "demos-part2.mcap")
     assert len(kept) + part.batch_size[0] == 60
-    for stage in ("record_demos", "record_reward", "record_safety"):
+    for stage, budget in (("record_demos", 60), ("record_reward", 100), ("record_safety", 60)):
         info = json.loads((run / stage / "stage.json").read_text())
-        assert info["status"] == "done" and info["metrics"]["samples"] == 60, info
+        assert info["status"] == "done" and info["metrics"]["samples"] == budget, info
     labels = read_recordings(run / "record_reward" / "reward-labels.mcap")
     given = labels["label"][labels["has_label"]].tolist()
     assert 1 in given and -1 in given  # the person's G and B, while P drove

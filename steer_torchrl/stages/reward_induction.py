@@ -19,6 +19,7 @@ from tensordict import TensorDict
 
 from steer_torchrl.artifacts import load_network, save_network
 from steer_torchrl.data.frames import FrameDataset
+from steer_torchrl.errors import UserError
 from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig, PaperCNN, init_from
 from steer_torchrl.stages.imitation import subsample_blocks
@@ -62,6 +63,10 @@ def label_loss(model: torch.nn.Module, batch: TensorDict) -> tuple[torch.Tensor,
     return loss, {"accuracy": float(acc)}
 
 
+class LabelError(UserError, ValueError):
+    """The recordings hold too few labels for a training and a validation split."""
+
+
 def labelled_split(data: FrameDataset, cfg: RewardConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """Block split of the samples, keeping the labelled ones."""
     train_idx, val_idx = split(data, cfg.train)
@@ -69,7 +74,11 @@ def labelled_split(data: FrameDataset, cfg: RewardConfig) -> tuple[torch.Tensor,
     has = data.meta["has_label"]
     train_idx, val_idx = train_idx[has[train_idx]], val_idx[has[val_idx]]
     if len(train_idx) == 0 or len(val_idx) == 0:
-        raise ValueError("no labelled samples to train on: record reward or safety labels first")
+        raise LabelError(
+            f"{int(has.sum())} of {len(has)} samples are labelled, too few to train and validate "
+            "on: record more reward or safety labels (at the keyboard: hold G or B while "
+            "labelling)"
+        )
     return train_idx, val_idx
 
 

@@ -5,4 +5,4 @@
 # P pauses, Esc ends a session early: its file is kept, and rerunning the recipe records only
 # the rest of the stage's record.*_frames budget, into a second file of the same stage.
 kind: keyboard
-scale: 3
+scale: 2
