@@ -47,12 +47,14 @@ def test_each_seed_labels_its_own_agents_states_and_resumes(tmp_path, capsys):
     # A rerun finds everything done: no recording, no training (stage 5 resumes at its end).
     import torch
 
+    from steer_torchrl.checkpoint import load_artifact
+
     here = out / "round_2" / "seed0"
     files = here / "record_reward" / "reward-labels.mcap", here / "reward_induction" / "reward.pt"
     stamps = [f.stat().st_mtime_ns for f in files]
     q = out / "round_2" / "il_safety" / "seed0" / "q.pt"
-    before = torch.load(q, weights_only=False)["state_dict"]
+    before = load_artifact(q, "Q")["state_dict"]
     assert main(argv) == 0
     assert [f.stat().st_mtime_ns for f in files] == stamps
-    after = torch.load(q, weights_only=False)["state_dict"]
+    after = load_artifact(q, "Q")["state_dict"]
     assert all(torch.equal(before[k], after[k]) for k in before)
