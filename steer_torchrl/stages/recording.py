@@ -151,9 +151,9 @@ def _record(kind: str, frames_key: str, name: str, multi_track: bool, from_key: 
         if total == 0:
             files = []
         given = {f"given-{k}-{Path(f).name}": Path(f) for k, f in enumerate(cfg.record[from_key])}
-        keep = {p.name for f in files for p in _parts(out, f)} | set(files) | set(given)
-        if cfg.instructor.kind != "keyboard":  # a scripted stage records its files afresh
-            keep = set(files) | set(given)
+        keep = set(files) | set(given)
+        if cfg.instructor.kind == "keyboard":  # a person's continuations are the stage's too
+            keep |= {p.name for f in files for p in _parts(out, f)}
         for stale in out.glob("*.mcap"):  # another setting's files must not be read along
             if stale.name not in keep:
                 _keep_a_persons_file(stale, stage, from_key)
