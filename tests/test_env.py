@@ -22,6 +22,8 @@ def test_check_env_specs(network_input):
     assert env.observation_spec["pixels"].shape == (288, 384, 3)
     if network_input:
         assert env.observation_spec["observation"].shape == (6, 144, 192)
+        assert env.observation_spec["observation"].dtype == torch.uint8  # the network divides
+        assert env.observation_spec["frame"].shape == (3, 144, 192)
 
 
 def test_truth_comes_from_info_through_the_info_dict_reader():
@@ -36,6 +38,7 @@ def test_truth_comes_from_info_through_the_info_dict_reader():
         "pixels",
         ("hud", "speed"),
         "restart_reason",
+        "frame",
         "observation",
         *truth_keys,
     }
@@ -145,7 +148,7 @@ def test_frame_pair_halves_are_exactly_5_decisions_apart():
     obs = torch.cat([rollout["observation"][:1], rollout["next", "observation"]])  # t = 0..30
     now, before = obs[:, :3], obs[:, 3:]
     # The frames can be told apart: no two of the first 30 are equal.
-    flat = now.reshape(now.shape[0], -1)
+    flat = now.reshape(now.shape[0], -1).float()
     assert (torch.cdist(flat[:30], flat[:30]) + torch.eye(30) * 1e9).min() > 0
     for t in range(obs.shape[0]):
         assert torch.equal(before[t], now[max(0, t - 5)]), t

@@ -103,7 +103,7 @@ def test_memory_of_5000_frames_fits_half_a_gigabyte(rollout):
 
 def test_reused_sample_buffer_gives_the_same_transitions_and_is_overwritten(rollout):
     plain, _ = _fill(rollout)
-    reused = FrameReplay(capacity=CAPACITY, reuse_sample_buffer=True)
+    reused = FrameReplay(capacity=CAPACITY, reuse_sample_buffer=True, channels_last=True)
     for i in range(0, len(rollout), CHUNK):
         reused.extend(rollout[i : i + CHUNK])
     torch.manual_seed(3)
@@ -114,9 +114,22 @@ def test_reused_sample_buffer_gives_the_same_transitions_and_is_overwritten(roll
     assert torch.equal(a["observation"], b["observation"])
     assert torch.equal(a["next", "observation"], b["next", "observation"])
     kept = b["observation"].clone()
-    c = reused.sample(16)  # the next sample writes into the same floats, as documented
+    c = reused.sample(16)  # the next sample writes into the same buffer, as documented
     assert c["observation"].data_ptr() == b["observation"].data_ptr()
     assert not torch.equal(kept, b["observation"]) or torch.equal(kept, c["observation"])
+
+
+def test_samples_are_uint8_as_the_live_observation(rollout):
+    memory, _ = _fill(rollout)
+    sample = memory.sample(8)
+    for key in ("observation", ("next", "observation")):
+        assert sample[key].dtype == torch.uint8 and sample[key].shape == (8, 6, 144, 192)
+    assert sample["next", "reward"].dtype == torch.float32  # only the observations are frames
+
+
+def test_a_batch_without_frames_is_refused_with_what_to_do(rollout):
+    with pytest.raises(KeyError, match="network_input=True"):
+        FrameReplay(capacity=CAPACITY).extend(rollout.exclude("frame", ("next", "frame")))
 
 
 @pytest.mark.parametrize("reuse", [False, True])
@@ -137,24 +150,3 @@ def test_channels_last_samples_are_the_same_transitions_laid_out_nhwc(rollout, r
             assert b[key].is_contiguous(memory_format=torch.channels_last)
             assert not a[key].is_contiguous(memory_format=torch.channels_last)
             assert torch.equal(a[key], b[key])
-
-
-@pytest.mark.parametrize("channels_last", [False, True])
-def test_bfloat16_samples_are_the_float32_ones_cast(rollout, channels_last):
-    plain, _ = _fill(rollout)
-    bf16 = FrameReplay(capacity=CAPACITY, reuse_sample_buffer=True, channels_last=channels_last,
-                       dtype=torch.bfloat16)  # fmt: skip
-    for i in range(0, len(rollout), CHUNK):
-        bf16.extend(rollout[i : i + CHUNK])
-    seed = torch.seed()
-    torch.manual_seed(seed)
-    a = plain.sample(8)
-    torch.manual_seed(seed)
-    b = bf16.sample(8)
-    for key in ("observation", ("next", "observation")):
-        assert b[key].dtype == torch.bfloat16
-        assert b[key].is_contiguous(memory_format=torch.channels_last) == channels_last
-        assert torch.equal(a[key].to(torch.bfloat16), b[key])  # u8 / 255 rounded once
-    assert b["next", "reward"].dtype == torch.float32  # only the observations change
-    with pytest.raises(ValueError, match="floating dtype"):
-        FrameReplay(dtype=torch.uint8)

@@ -208,11 +208,12 @@ def test_the_game_env_config_is_game_env(registered):
 
 def _transition_batch(n=6, seed=0):
     g = torch.Generator().manual_seed(seed)
-    obs = torch.randint(0, 256, (n, 6, 144, 192), generator=g, dtype=torch.uint8) / 255.0
+    obs = torch.randint(0, 256, (n, 6, 144, 192), generator=g, dtype=torch.uint8)
     is_init = torch.zeros(n, 1, dtype=torch.bool)
     is_init[0] = True
     return TensorDict(
         observation=obs,
+        frame=obs[:, :3].clone(),
         pixels=torch.randint(0, 256, (n, 288, 384, 3), generator=g, dtype=torch.uint8),
         is_init=is_init.squeeze(-1),
         action=torch.nn.functional.one_hot(torch.arange(n) % 3, 3),
@@ -257,7 +258,7 @@ def test_each_transform_config_gives_its_constructors_output(registered, nets):
             a, b = theirs._inv_call(a), ours._inv_call(b)
         else:
             if how == "pixels":
-                a, b = a.exclude("observation"), b.exclude("observation")
+                a, b = a.exclude("observation", "frame"), b.exclude("observation", "frame")
             a, b = theirs(a), ours(b)
         assert (a == b).all(), cfg
         assert set(a.keys(True)) == set(b.keys(True)), cfg
@@ -270,7 +271,7 @@ def test_each_transform_config_gives_its_constructors_output(registered, nets):
 def _steps(n=12, seed=1):
     """One env's steps in time order, FramePair-paired (t, t-5), an episode ending at 6."""
     g = torch.Generator().manual_seed(seed)
-    frames = torch.randint(0, 256, (n + 1, 3, 144, 192), generator=g, dtype=torch.uint8) / 255.0
+    frames = torch.randint(0, 256, (n + 1, 3, 144, 192), generator=g, dtype=torch.uint8)
     prev = torch.tensor([0, 0, 0, 0, 0, 0, 1, 7, 7, 7, 7, 7, 7])[: n + 1]
     obs = torch.cat([frames, frames[prev]], 1)
     done = torch.zeros(n, 1, dtype=torch.bool)
@@ -278,10 +279,12 @@ def _steps(n=12, seed=1):
     nxt = obs[1:].clone()
     return TensorDict(
         {
+            "frame": frames[:n],
             "observation": obs[:n],
             "action": torch.nn.functional.one_hot(torch.arange(n) % 3, 3),
             "collector": {"traj_ids": (torch.arange(n) > 6).long()},
-            "next": {"observation": nxt, "reward": torch.rand(n, 1, generator=g),
+            "next": {"frame": frames[1 : n + 1], "observation": nxt,
+                     "reward": torch.rand(n, 1, generator=g),
                      "done": done, "terminated": done.clone()},
         },
         batch_size=[n],

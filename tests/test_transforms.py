@@ -27,22 +27,20 @@ def _frame(speed: float) -> np.ndarray:
 
 def test_preprocess_shape_range_and_colour():
     frame = torch.from_numpy(_frame(50))
-    obs = Preprocess()(TensorDict(pixels=frame))["observation"]
-    assert obs.shape == (3, 144, 192) and obs.dtype == torch.float32
-    assert 0 <= obs.min() and obs.max() <= 1
-    assert (obs[1] - obs[0]).abs().max() > 0.1  # RGB kept: grass is greener than it is red
+    obs = Preprocess()(TensorDict(pixels=frame))["frame"]
+    assert obs.shape == (3, 144, 192) and obs.dtype == torch.uint8  # the network divides
+    assert obs.max() > 200 and obs.min() < 50  # the full range, not rescaled
+    rg = obs[1].int() - obs[0].int()
+    assert rg.abs().max() > 25  # RGB kept: grass is greener than it is red
 
 
 def test_speed_mask_hides_the_speed_and_nothing_else():
     a, b = torch.from_numpy(_frame(37)), torch.from_numpy(_frame(128))
     assert not torch.equal(a, b)
     pre, mask = Preprocess(), SpeedIndicatorMask(screen_size=(288, 384))
-    oa, ob = pre(TensorDict(pixels=a))["observation"], pre(TensorDict(pixels=b))["observation"]
+    oa, ob = pre(TensorDict(pixels=a))["frame"], pre(TensorDict(pixels=b))["frame"]
     assert not torch.equal(oa, ob)  # the digits survive the resize...
-    ma, mb = (
-        mask(TensorDict(observation=oa))["observation"],
-        mask(TensorDict(observation=ob))["observation"],
-    )
+    ma, mb = mask(TensorDict(frame=oa))["frame"], mask(TensorDict(frame=ob))["frame"]
     assert torch.equal(ma, mb)  # ...and not the mask
     x0, y0, x1, y1 = mask.box(144, 192)
     changed = (ma != oa).any(dim=0)
@@ -78,7 +76,7 @@ def test_frame_pair_offline_matches_online_across_a_reset():
     frames = torch.arange(12.0).view(12, 1, 1, 1).expand(12, 3, 2, 2).clone()
     is_init = torch.zeros(12, dtype=torch.bool)
     is_init[[0, 8]] = True
-    out = FramePair(gap=5)(TensorDict(observation=frames, is_init=is_init, batch_size=[12]))
+    out = FramePair(gap=5)(TensorDict(frame=frames, is_init=is_init, batch_size=[12]))
     assert out["observation"][:, 0, 0, 0].tolist() == list(range(12))
     assert out["observation"][:, 3, 0, 0].tolist() == [0, 0, 0, 0, 0, 0, 1, 2, 8, 8, 8, 8]
 
@@ -91,22 +89,22 @@ def test_frame_pair_online_ring_matches_offline_with_a_partial_reset():
     is_init = torch.zeros(T, 2, dtype=torch.bool)
     is_init[0] = True
     is_init[8, 1] = True
-    online = [fp._reset(None, TensorDict(observation=frames[0].clone(), batch_size=[2]))]
+    online = [fp._reset(None, TensorDict(frame=frames[0].clone(), batch_size=[2]))]
     for t in range(1, T):
-        td = TensorDict(observation=frames[t].clone(), batch_size=[2])
+        td = TensorDict(frame=frames[t].clone(), batch_size=[2])
         if not is_init[t].any():
             online.append(fp._call(td))
             continue
         # As TorchRL does it: every env steps (env 1 to a terminal frame, -1), then env 1
         # alone is reset and env 0's observation is passed through unchanged.
         terminal = td.clone()
-        terminal["observation"][1] = -1.0
+        terminal["frame"][1] = -1.0
         stepped = fp._call(terminal)["observation"]
         out = fp._reset(TensorDict(_reset=is_init[t], batch_size=[2]), td)
         assert torch.equal(out["observation"][0], stepped[0])
         online.append(out)
     online = torch.stack([o["observation"] for o in online])
     for env in range(2):
-        td = TensorDict(observation=frames[:, env], is_init=is_init[:, env], batch_size=[T])
+        td = TensorDict(frame=frames[:, env], is_init=is_init[:, env], batch_size=[T])
         offline = FramePair(gap=gap)(td)["observation"]
         assert torch.equal(online[:, env], offline), env

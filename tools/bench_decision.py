@@ -142,7 +142,8 @@ def main() -> None:
     r_net = PaperCNN(head="reward").to_channels_last()
     rewards = {"float32": LearnedReward(r_net),
                "bfloat16": LearnedReward(copy.deepcopy(r_net).set_conv_dtype("bfloat16"))}  # fmt: skip
-    batch = TensorDict(observation=torch.rand(50, 6, 144, 192), batch_size=[50])
+    batch = TensorDict(observation=torch.randint(0, 256, (50, 6, 144, 192), dtype=torch.uint8),
+                       batch_size=[50])  # fmt: skip
     r_runs: dict[str, list[float]] = {k: [] for k in rewards}
     for _ in range(args.repeats):
         for k, reward in rewards.items():

@@ -7,7 +7,12 @@ here. SB3: ``DQN.train(gradient_steps=1, batch_size=32)`` with the same network 
 features extractor reproducing ``PaperCNN``: parameter counts checked, weights copied,
 outputs compared), the same batch, a replay memory of the same 5000 transitions of
 6x144x192 uint8 observations (SB3 ``optimize_memory_usage``: it divides uint8 images by 255,
-as our memory rebuilds ``u8 / 255``), the same torch thread count.
+as our network does), the same torch thread count.
+
+Two SB3 sides, in the same rounds: ``sb3`` is stock SB3 (NCHW convolutions), ``sb3_fair``
+the same DQN with its network's convolutions NHWC (``sb3_baseline.make_dqn(fair=True)``: the
+extractor's weights channels-last, its input converted in ``forward``), the memory layout
+ours uses. It shares ``sb3``'s replay memory. The goal is against the fair one.
 
 Not the same work (all of it in SB3's favour): SB3's DQN is vanilla DQN (target = max of
 the target network on s'), ours is double DQN (one more forward on s', no grad); SB3 uses
@@ -55,7 +60,7 @@ from steer_torchrl.models import CNNConfig, PaperCNN  # noqa: E402
 from steer_torchrl.models.cnn import CONV_DTYPES  # noqa: E402
 from steer_torchrl.models.precision import resolve_conv_dtype  # noqa: E402
 from steer_torchrl.rl import RLConfig, make_learner, make_rl_env  # noqa: E402
-from steer_torchrl.rl.replay import FrameReplay, to_uint8  # noqa: E402
+from steer_torchrl.rl.replay import FrameReplay  # noqa: E402
 from steer_torchrl.threads import torch_threads  # noqa: E402
 
 OBS = sb3_baseline.OBS_SHAPE
@@ -88,14 +93,16 @@ def fill_synthetic(memory: FrameReplay, model, n: int, seed: int, chunk: int = 5
         t1 = min(n, t0 + chunk)
         idx = torch.arange(t0, t1 + 1)
         pairs = torch.cat([frames[idx], frames[earlier[idx]]], 1)  # [T + 1, 6, h, w] uint8
-        obs = pairs.float().div_(255.0)
+        obs = pairs  # uint8, as the env's observation is (the network divides by 255)
         T = t1 - t0
         false = torch.zeros(T, 1, dtype=torch.bool)
         batch = TensorDict(
             {
+                "frame": frames[idx][:-1],
                 "observation": obs[:-1],
                 "action": torch.nn.functional.one_hot(actions[t0:t1], 3),
                 "next": {
+                    "frame": frames[idx][1:],
                     "observation": obs[1:],
                     "reward": rewards[t0:t1, None],
                     "done": false,
@@ -125,8 +132,8 @@ def fill_env(memory: FrameReplay, model, n: int, seed: int, chunk: int = 50) -> 
         memory.extend(batch)
         _add_sb3(
             model,
-            to_uint8(batch["observation"]).numpy(),
-            to_uint8(batch["next", "observation"]).numpy(),
+            batch["observation"].numpy(),
+            batch["next", "observation"].numpy(),
             batch["action"].argmax(-1).numpy(),
             batch["next", "reward"].reshape(-1).numpy(),
             batch["next", "done"].reshape(-1).numpy(),
@@ -152,7 +159,6 @@ def build(args: argparse.Namespace):
         gap=cfg.env.frame_gap,
         reuse_sample_buffer=True,
         channels_last=cfg.channels_last,
-        dtype=CONV_DTYPES[args.conv_dtype],
     )  # as stage 5 builds it
     model = sb3_baseline.make_dqn(
         sb3_baseline.BoxEnv(),
@@ -162,7 +168,17 @@ def build(args: argparse.Namespace):
         learning_rate=cfg.lr,
         seed=args.seed,
     )
+    fair = sb3_baseline.make_dqn(
+        sb3_baseline.BoxEnv(),
+        fair=True,
+        buffer_size=cfg.memory_frames,
+        batch_size=args.batch,
+        gamma=cfg.gamma,
+        learning_rate=cfg.lr,
+        seed=args.seed,
+    )
     same = sb3_baseline.check_same_network(model, q)  # also copies q's weights into SB3's
+    same_fair = sb3_baseline.check_same_network(fair, q)
     q.set_conv_dtype(args.conv_dtype)  # after the check: bf16 moves the outputs by ~1e-3
     t0 = time.perf_counter()
     # One thread, as stage 5 runs: on a busy 2-core machine a 2-thread uint8 torch.stack of
@@ -170,6 +186,7 @@ def build(args: argparse.Namespace):
     with torch_threads(1):
         (fill_env if args.fill == "env" else fill_synthetic)(memory, model, args.memory, args.seed)
     fill_s = time.perf_counter() - t0
+    fair.replay_buffer = model.replay_buffer  # the same transitions, held once
 
     def ours() -> float:
         sample = memory.sample(cfg.batch_size)  # (s, a, r, s') ~ B, uniformly
@@ -183,12 +200,17 @@ def build(args: argparse.Namespace):
     def sb3() -> None:
         model.train(gradient_steps=1, batch_size=args.batch)
 
+    def sb3_fair() -> None:
+        fair.train(gradient_steps=1, batch_size=args.batch)
+
     samplers = {
         "ours": lambda: memory.sample(cfg.batch_size),
         "sb3": lambda: model.replay_buffer.sample(args.batch),
+        "sb3_fair": lambda: model.replay_buffer.sample(args.batch),
     }
     info = {
         **same,
+        "max_abs_output_diff_fair": same_fair["max_abs_output_diff"],
         "fill": args.fill,
         "fill_s": fill_s,
         "ours_replay_bytes": memory.nbytes,
@@ -196,7 +218,7 @@ def build(args: argparse.Namespace):
         "ours_len": len(memory),
         "sb3_len": model.replay_buffer.size(),
     }
-    return {"ours": ours, "sb3": sb3}, samplers, info, loss_fn
+    return {"ours": ours, "sb3": sb3, "sb3_fair": sb3_fair}, samplers, info, loss_fn
 
 
 class CountFlops(TorchDispatchMode):
@@ -234,34 +256,32 @@ def measure(steps_fns, samplers, threads: int, args: argparse.Namespace, rng) ->
     torch.set_num_threads(threads)
     for fn in steps_fns.values():  # warm-up: oneDNN primitives, Adam state, allocator
         block_s(fn, args.warmup)
-    per = {"ours": [], "sb3": []}
-    ratio, sample = [], {"ours": [], "sb3": []}
+    sides = list(steps_fns)
+    per: dict[str, list[float]] = {k: [] for k in sides}
+    sample: dict[str, list[float]] = {k: [] for k in sides}
+    ratio: dict[str, list[float]] = {k: [] for k in sides if k != "ours"}
     for r in range(args.repeats):
         print(f"  threads={threads} round {r + 1}/{args.repeats}", file=sys.stderr, flush=True)
-        order = ["ours", "sb3"]
+        order = sides[:]
         rng.shuffle(order)
         t = {k: block_s(steps_fns[k], args.steps) / args.steps for k in order}
         for k in order:
             sample[k].append(block_s(samplers[k], 3) / 3)
-        per["ours"].append(t["ours"])
-        per["sb3"].append(t["sb3"])
-        ratio.append(t["sb3"] / t["ours"])  # ours' updates/s over SB3's
-    return {
-        "ours_s": per["ours"],
-        "sb3_s": per["sb3"],
-        "ratio": ratio,
-        "ours_updates_per_s": 1 / statistics.median(per["ours"]),
-        "sb3_updates_per_s": 1 / statistics.median(per["sb3"]),
-        "speedup": statistics.median(ratio),
-        "ours_sample_ms": 1e3 * statistics.median(sample["ours"]),
-        "sb3_sample_ms": 1e3 * statistics.median(sample["sb3"]),
-    }
+            per[k].append(t[k])
+        for k in ratio:
+            ratio[k].append(t[k] / t["ours"])  # ours' updates/s over theirs
+    out = {f"{k}_s": per[k] for k in sides}
+    out |= {f"{k}_updates_per_s": 1 / statistics.median(per[k]) for k in sides}
+    out |= {f"{k}_sample_ms": 1e3 * statistics.median(sample[k]) for k in sides}
+    out["ratio"], out["speedup"] = ratio["sb3"], statistics.median(ratio["sb3"])
+    out["ratio_fair"], out["speedup_fair"] = ratio["sb3_fair"], statistics.median(ratio["sb3_fair"])
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0],
-        epilog="Goal (issue 7): ours >= 1.5x SB3 updates per second.",
+        epilog="Goal: ours >= 2x the fair SB3's updates per second, >= 50% of its FLOP bound.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("--repeats", type=int, default=5, help="paired rounds per thread count")
@@ -331,8 +351,8 @@ def main(argv: list[str] | None = None) -> int:
 
     print()
     header = (
-        f"{'threads':>7} {'ours upd/s':>10} {'SB3 upd/s':>9} {'ours/SB3':>8} {'ours ms':>8} "
-        f"{'SB3 ms':>7} {'GFLOP/s':>7} {'bound ms':>8} {'ours %bnd':>9} {'SB3 %bnd':>8} "
+        f"{'threads':>7} {'ours upd/s':>10} {'SB3 upd/s':>9} {'fair upd/s':>10} {'ours/SB3':>8} "
+        f"{'ours/fair':>9} {'ours ms':>8} {'GFLOP/s':>7} {'bound ms':>8} {'ours %bnd':>9} "
         f"{'sample ms ours/SB3':>18}"
     )
     print(header)
@@ -340,23 +360,26 @@ def main(argv: list[str] | None = None) -> int:
     for th, r in results.items():
         rate = max(rates[th]) * 1e9  # the highest measured: what the hardware can do
         bound = {k: flops[k] / rate for k in flops}
-        ours_ms, sb3_ms = 1e3 / r["ours_updates_per_s"], 1e3 / r["sb3_updates_per_s"]
+        ms = {k: 1e3 / r[f"{k}_updates_per_s"] for k in flops}
         r.update(
             matmul_gflops=rates[th],
             flop_bound_ms={k: 1e3 * v for k, v in bound.items()},
-            bound_pct={"ours": 1e5 * bound["ours"] / ours_ms, "sb3": 1e5 * bound["sb3"] / sb3_ms},
+            bound_pct={k: 1e5 * bound[k] / ms[k] for k in flops},
         )
         print(
             f"{th:>7} {r['ours_updates_per_s']:10.2f} {r['sb3_updates_per_s']:9.2f} "
-            f"{r['speedup']:7.2f}x {ours_ms:8.1f} {sb3_ms:7.1f} {max(rates[th]):7.1f} "
+            f"{r['sb3_fair_updates_per_s']:10.2f} {r['speedup']:7.2f}x "
+            f"{r['speedup_fair']:8.2f}x {ms['ours']:8.1f} {max(rates[th]):7.1f} "
             f"{1e3 * bound['ours']:8.1f} {r['bound_pct']['ours']:8.1f}% "
-            f"{r['bound_pct']['sb3']:7.1f}% {r['ours_sample_ms']:9.1f} / {r['sb3_sample_ms']:.1f}"
+            f"{r['ours_sample_ms']:9.1f} / {r['sb3_sample_ms']:.1f}"
         )
-        spread = ", ".join(f"{x:.2f}" for x in sorted(r["ratio"]))
+        for name, key in (("stock SB3", "ratio"), ("fair SB3", "ratio_fair")):
+            spread = ", ".join(f"{x:.2f}" for x in sorted(r[key]))
+            print(f"{'':>7} ours / {name} per round (sorted): {spread}")
         r["speedup_per_flop"] = r["speedup"] * flops["ours"] / flops["sb3"]
         print(
-            f"{'':>7} ratio per round (sorted): {spread}; per FLOP executed (ours does "
-            f"{flops['ours'] / flops['sb3']:.2f}x SB3's FLOPs): {r['speedup_per_flop']:.2f}x"
+            f"{'':>7} per FLOP executed (ours does {flops['ours'] / flops['sb3']:.2f}x SB3's "
+            f"FLOPs): {r['speedup_per_flop']:.2f}x stock SB3"
         )
     hit_rate = loss_fn.target_hits / max(1, loss_fn.target_lookups)
     print(
@@ -365,12 +388,18 @@ def main(argv: list[str] | None = None) -> int:
         "sample most transitions once; stage 5 samples each ~8 times in its life"
     )
     load1 = os.getloadavg()
-    goal = all(r["speedup"] >= 1.5 for r in results.values())
+    best = max(results.values(), key=lambda r: r["ours_updates_per_s"])
+    fair_best = max(r["sb3_fair_updates_per_s"] for r in results.values())
+    vs_fair = best["ours_updates_per_s"] / fair_best
+    goal = vs_fair >= 2.0 and best["bound_pct"]["ours"] >= 50.0
     print(
         f"\nours/SB3 = median over {args.repeats} rounds of (SB3 s/update / ours s/update), "
-        f"{args.steps} updates per side per round, random order. Goal >= 1.5x: "
-        f"{'met' if goal else 'NOT met'}. bound ms = ours' counted FLOPs / best matmul rate "
-        "(SB3's own bound is lower: it does one forward less)."
+        f"{args.steps} updates per side per round, random order; 'fair' = SB3 with NHWC "
+        "convolutions. bound ms = ours' counted FLOPs / best matmul rate (SB3's own bound is "
+        "lower: it does one forward less).\n"
+        f"Goal: ours at its best thread count >= 2x the fair SB3 at its best "
+        f"({vs_fair:.2f}x) and >= 50% of its FLOP bound ({best['bound_pct']['ours']:.0f}%): "
+        f"{'met' if goal else 'NOT met'}."
     )
     if others is not None:
         noisy = " (noisy: rerun when the machine is quieter)" if others > 0.1 else ""
@@ -391,6 +420,8 @@ def main(argv: list[str] | None = None) -> int:
             "flops_per_update": flops,
             "forward_flops_analytic": fwd,
             "results": {str(k): v for k, v in results.items()},
+            "ours_best_vs_fair_sb3_best": vs_fair,
+            "goal_met": goal,
             "target_cache_hit_rate": hit_rate,
         }
         with open(args.json, "w") as f:

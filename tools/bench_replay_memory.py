@@ -4,9 +4,10 @@
   3x144x192 uint8 frame; observations rebuilt on sampling. Filled with ``--transitions``
   transitions of a synthetic stream (random frames paired as FramePair pairs them, episodes
   of ``--episode`` steps) written in collector-sized batches, then sampled.
-* ``naive``: TorchRL's ``ReplayBuffer(LazyTensorStorage)`` of whole transitions, float32
-  ``observation`` + ``("next", "observation")`` (6x144x192 each). At 5000 transitions that is
-  6.6 GB, too much to allocate on a shared machine by default: it is filled with
+* ``naive``: TorchRL's ``ReplayBuffer(LazyTensorStorage)`` of whole transitions as the env
+  gives them, uint8 ``observation`` + ``("next", "observation")`` (6x144x192 each). At 5000
+  transitions that is 1.7 GB (6.6 GB as float32, the observation's dtype before the uint8
+  path), more than a shared machine should allocate by default: it is filled with
   ``--naive-transitions`` (default 500) and scaled linearly (storage is per transition), and
   its analytic size is printed beside it. ``--naive-transitions 5000`` measures it whole.
 
@@ -33,7 +34,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from steer_torchrl.rl.replay import FrameReplay
 
 C, H, W, GAP = 3, 144, 192, 5
-FLOAT_TRANSITION = 2 * 2 * C * H * W * 4  # obs + next obs, 6 channels each, float32
+UINT8_TRANSITION = 2 * 2 * C * H * W  # obs + next obs, 6 channels each, uint8
 
 
 def rss_bytes() -> int:
@@ -71,12 +72,15 @@ def synthetic_batches(n: int, batch: int, episode: int, seed: int = 0):
             frame = fresh if done else nxt
             step += 1
         t = len(rows)
+        obs, next_obs = torch.stack([r[0] for r in rows]), torch.stack([r[1] for r in rows])
         yield TensorDict(
             {
-                "observation": torch.stack([r[0] for r in rows]).float().div_(255.0),
+                "frame": obs[:, :C],
+                "observation": obs,
                 "action": torch.eye(3, dtype=torch.long)[torch.randint(3, (t,), generator=g)],
                 "next": {
-                    "observation": torch.stack([r[1] for r in rows]).float().div_(255.0),
+                    "frame": next_obs[:, :C],
+                    "observation": next_obs,
                     "reward": torch.rand(t, 1, generator=g) * 2 - 1,
                     "done": torch.tensor([[r[2]] for r in rows]),
                     "terminated": torch.tensor([[r[2]] for r in rows]),
@@ -117,7 +121,8 @@ def main() -> None:
     sample_ms = (time.perf_counter() - t0) / 20 * 1e3
     m = args.naive_transitions
     naive = ReplayBuffer(storage=LazyTensorStorage(m))
-    naive_rss, _ = fill(naive.extend, m, args.batch, args.episode)
+    naive_rss, _ = fill(lambda b: naive.extend(b.exclude("frame", ("next", "frame"))), m,
+                        args.batch, args.episode)  # fmt: skip
     out = {
         "transitions": n,
         "sampleable": len(memory),
@@ -128,11 +133,11 @@ def main() -> None:
         "naive_measured_transitions": m,
         "naive_rss_mb_measured": round(naive_rss / 1e6, 1),
         "naive_rss_mb_scaled": round(naive_rss * n / m / 1e6, 1),
-        "naive_analytic_mb": round(FLOAT_TRANSITION * n / 1e6, 1),
+        "naive_analytic_mb": round(UINT8_TRANSITION * n / 1e6, 1),
     }
     print(json.dumps(out, indent=1))
     print(
-        f"{n} transitions: frame ring {out['ring_rss_mb']} MB resident vs naive float32 "
+        f"{n} transitions: frame ring {out['ring_rss_mb']} MB resident vs naive uint8 "
         f"{out['naive_rss_mb_scaled']} MB (measured at {m}, scaled; analytic "
         f"{out['naive_analytic_mb']} MB): {naive_rss * n / m / max(ring_rss, 1):.1f}x smaller"
     )

@@ -9,11 +9,18 @@ or this module. What is here:
   layer (100 -> 3): the same parameters as ``PaperCNN(head="q")``; :func:`copy_paper_weights`
   loads a ``PaperCNN``'s weights into it and :func:`check_same_network` proves the match.
 * :func:`make_dqn`: SB3's ``DQN`` with that network and the settings of our RL stage.
+* The *fair* SB3 (``make_dqn(..., fair=True)``): SB3 given the two advantages our stage has,
+  written as an SB3 user would write them. Its network's convolutions are NHWC
+  (``PaperCNNExtractor(channels_last=True)``: the weights channels-last, the input converted
+  in ``forward``), and R(s) is scored on the collected batch instead of per step inside the
+  env: :class:`BatchedRewardReplayBuffer`, a ``ReplayBuffer`` that scores every transition
+  added since its last ``sample`` in one batch before sampling (SB3 samples once per
+  ``train_freq`` steps, so a batch of 4 at our update ratio).
 * :class:`TorchRLGymEnv`: a ``gymnasium.Env`` over our TorchRL env (``make_rl_env``), so SB3
   steps exactly the same env work (game, preprocessing, mask, frame pair, learned R(s)).
-  Observations are handed to SB3 as uint8 ``[6, 144, 192]`` (``round(255 x)``, exact for the
-  env's ``u8 / 255`` floats): SB3 treats a uint8 Box as an image and divides by 255 again,
-  so both sides' networks see the same [0, 1] floats, and SB3's replay memory holds uint8.
+  Observations are handed to SB3 as the env's uint8 ``[6, 144, 192]``: SB3 treats a uint8
+  Box as an image and divides by 255 (``normalize_images``), as our network does, so both
+  sides' networks see the same [0, 1] floats, and SB3's replay memory holds uint8.
 * :class:`FrameClock`: a pass-through TorchRL transform that stamps every env step, used to
   time the steady state of both sides from the same place in the env.
 """
@@ -29,6 +36,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 from stable_baselines3 import DQN
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from tensordict import TensorDictBase
@@ -36,7 +44,6 @@ from torch import nn
 from torchrl.envs.transforms import Transform
 
 from steer_torchrl.models import CNNConfig, PaperCNN, conv_output_shape
-from steer_torchrl.rl.replay import to_uint8
 
 OBS_SHAPE = (6, 144, 192)
 
@@ -47,9 +54,16 @@ class PaperCNNExtractor(BaseFeaturesExtractor):
     Args:
         observation_space: SB3's (a uint8 Box ``[6, 144, 192]``; SB3 divides it by 255).
         cfg: the sizes; the paper's (``CNNConfig()``) by default.
+        channels_last: NHWC convolutions: the conv weights channels-last and the input
+            converted first (oneDNN's convolutions with so few channels prefer NHWC).
     """
 
-    def __init__(self, observation_space: gym.spaces.Box, cfg: CNNConfig | None = None) -> None:
+    def __init__(
+        self,
+        observation_space: gym.spaces.Box,
+        cfg: CNNConfig | None = None,
+        channels_last: bool = False,
+    ) -> None:
         cfg = cfg or CNNConfig()
         super().__init__(observation_space, features_dim=cfg.fc_units)
         layers: list[nn.Module] = []
@@ -61,16 +75,21 @@ class PaperCNNExtractor(BaseFeaturesExtractor):
         self.cnn = nn.Sequential(*layers, nn.Flatten())
         c, h, w = conv_output_shape(cfg)
         self.linear = nn.Sequential(nn.Linear(c * h * w, cfg.fc_units), nn.ReLU())
+        self.channels_last = channels_last
+        if channels_last:
+            self.cnn.to(memory_format=torch.channels_last)
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
+        if self.channels_last:
+            observations = observations.contiguous(memory_format=torch.channels_last)
         return self.linear(self.cnn(observations))
 
 
-def policy_kwargs(cfg: CNNConfig | None = None) -> dict[str, Any]:
+def policy_kwargs(cfg: CNNConfig | None = None, channels_last: bool = False) -> dict[str, Any]:
     """SB3 ``policy_kwargs`` giving ``QNetwork`` = extractor + ``Linear(100, 3)``."""
     return {
         "features_extractor_class": PaperCNNExtractor,
-        "features_extractor_kwargs": {"cfg": cfg or CNNConfig()},
+        "features_extractor_kwargs": {"cfg": cfg or CNNConfig(), "channels_last": channels_last},
         "net_arch": [],
         "normalize_images": True,
     }
@@ -119,13 +138,60 @@ def check_same_network(model: DQN, q: PaperCNN, batch: int = 4) -> dict[str, flo
     }
 
 
-def make_dqn(env: gym.Env, **overrides: Any) -> DQN:
+class BatchedRewardReplayBuffer(ReplayBuffer):
+    """SB3's ``ReplayBuffer`` that pays R(s) per collected batch rather than per env step.
+
+    ``add`` stores the transition with the env's reward and remembers its slot; ``sample``
+    first scores every slot added since the last sample with ``reward_net`` on its
+    observation s_t, in one batch, and writes R(s_t) as the reward. The values are those of
+    an env that computes R(s_t) each step (the paper's reward of the state acted in). Needs
+    ``optimize_memory_usage=True`` or not, either way (it reads ``observations[slot]``, s_t).
+
+    Args:
+        reward_net: R, from uint8 observations ``[n, 6, 144, 192]`` to ``[n, 1]``.
+        The rest: SB3's ``ReplayBuffer``'s.
+    """
+
+    def __init__(self, *args: Any, reward_net: nn.Module, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.reward_net = reward_net
+        self._unscored: list[int] = []
+
+    def add(self, obs, next_obs, action, reward, done, infos) -> None:
+        self._unscored.append(self.pos)
+        super().add(obs, next_obs, action, reward, done, infos)
+
+    def score(self) -> None:
+        """R(s) of every transition added since the last call, as one batch."""
+        if not self._unscored:
+            return
+        slots = np.asarray(self._unscored)
+        self._unscored = []
+        with torch.no_grad():
+            r = self.reward_net(torch.from_numpy(self.observations[slots, 0]))
+        self.rewards[slots, 0] = r.reshape(-1).numpy()
+
+    def sample(self, batch_size: int, env=None):
+        self.score()
+        return super().sample(batch_size, env)
+
+
+def make_dqn(
+    env: gym.Env,
+    fair: bool = False,
+    reward_net: nn.Module | None = None,
+    **overrides: Any,
+) -> DQN:
     """SB3 DQN with the paper's network and our RL stage's settings (override any of them).
 
     Defaults: buffer 5000, batch 32, gamma 0.9, Adam lr 1e-4, epsilon 0.05 constant, one
     update per 4 env steps, ``optimize_memory_usage`` (one uint8 copy of each observation).
     SB3's own choices stay: vanilla DQN target (max of the target network, not double DQN),
     Huber loss, gradient-norm clipping at 10.
+
+    ``fair``: NHWC convolutions (``PaperCNNExtractor(channels_last=True)``), and, with
+    ``reward_net``, R scored per collected batch (:class:`BatchedRewardReplayBuffer`; the env
+    then pays no R itself: build it without one).
     """
     kwargs: dict[str, Any] = {
         "policy": "CnnPolicy",
@@ -142,11 +208,17 @@ def make_dqn(env: gym.Env, **overrides: Any) -> DQN:
         "exploration_final_eps": 0.05,
         "optimize_memory_usage": True,
         "replay_buffer_kwargs": {"handle_timeout_termination": False},
-        "policy_kwargs": policy_kwargs(),
+        "policy_kwargs": policy_kwargs(channels_last=fair),
         "device": "cpu",
         "verbose": 0,
         "seed": 0,
     }
+    if reward_net is not None:
+        kwargs["replay_buffer_class"] = BatchedRewardReplayBuffer
+        kwargs["replay_buffer_kwargs"] = {
+            **kwargs["replay_buffer_kwargs"],
+            "reward_net": reward_net,
+        }
     kwargs.update(overrides)
     model = DQN(**kwargs)
     model.set_logger(configure(None, [""]))  # train() logs; learn() would set this up too
@@ -175,8 +247,8 @@ class TorchRLGymEnv(gym.Env):
     episode's end then returns the already-reset observation instead of resetting twice.
 
     Args:
-        env: e.g. ``make_rl_env(cfg, reward_net)``; ``observation`` floats in [0, 1] that
-            are ``u8 / 255``, reward ``[1]``, ``terminated`` and ``truncated`` flags.
+        env: e.g. ``make_rl_env(cfg, reward_net)``; uint8 ``observation``, reward ``[1]``,
+            ``terminated`` and ``truncated`` flags.
         n_actions: size of the one-hot action.
     """
 
@@ -194,7 +266,7 @@ class TorchRLGymEnv(gym.Env):
 
     @staticmethod
     def _obs(td: TensorDictBase) -> np.ndarray:
-        return to_uint8(td.get("observation")).numpy()
+        return td.get("observation").numpy()
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)

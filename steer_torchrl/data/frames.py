@@ -1,10 +1,12 @@
 """FrameDataset: recordings as the network sees them, built with the live env's transforms.
 
 Each recorded screen goes once through the live env's own :class:`Preprocess` and
-:class:`SpeedIndicatorMask` (so a recorded sample and the live one give identical tensors),
-and is kept as uint8 (``k / 255`` round-trips exactly), 3x144x192: 83 KB a frame instead of
-the 663 KB of a float pair. :class:`FramePair`'s offline rule (``pair_indices``) gives each
-sample the index of its frame 0.5 s earlier within its episode; a batch is assembled on demand.
+:class:`SpeedIndicatorMask` and is kept as the env's uint8 ``frame``, 3x144x192: 83 KB a frame
+instead of the 663 KB of a float pair. :class:`FramePair`'s rule (``pair_indices``) gives each
+sample the index of its frame 0.5 s earlier within its episode; a batch is assembled on demand,
+uint8 like the live ``observation``, then the recipe's own observation transforms
+(:func:`~steer_torchrl.envs.observation_transforms`, ``env.extra_transforms``) run on it, as
+they do in the live env. So a recorded sample and the live one give identical tensors.
 
 Examples:
     >>> import torch
@@ -15,8 +17,9 @@ Examples:
     ...                 action=torch.eye(3, dtype=torch.bool)[torch.zeros(8, dtype=torch.long)],
     ...                 batch_size=[8])
     >>> ds = FrameDataset(td)
-    >>> ds.batch(torch.tensor([0, 7]))["observation"].shape
-    torch.Size([2, 6, 144, 192])
+    >>> obs = ds.batch(torch.tensor([0, 7]))["observation"]
+    >>> obs.shape, obs.dtype
+    (torch.Size([2, 6, 144, 192]), torch.uint8)
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from steer_torchrl.envs.make_env import EnvConfig
+from steer_torchrl.envs.make_env import EnvConfig, observation_transforms
 from steer_torchrl.transforms import Preprocess, SpeedIndicatorMask, pair_indices
 
 __all__ = ["FrameDataset"]
@@ -42,7 +45,7 @@ class FrameDataset:
         td: a TensorDict from :func:`steer_torchrl.data.read_recordings` (``pixels``,
             ``is_init``, ``action`` and whatever labels / truth it has).
         env: the env settings whose transforms the live agent uses (screen size, input size,
-            frame gap). Defaults to :class:`EnvConfig`'s.
+            frame gap, ``extra_transforms``). Defaults to :class:`EnvConfig`'s.
         chunk: frames preprocessed at a time.
         memmap_dir: keep the frames memory-mapped there (for data larger than RAM).
         progress: show a progress bar.
@@ -65,6 +68,7 @@ class FrameDataset:
                 f"{env.game.height}x{env.game.width}; set env.game.height/width to match"
             )
         self.env = env
+        self.transform = observation_transforms(env)
         pre = Preprocess(height=env.input_height, width=env.input_width)
         mask = SpeedIndicatorMask(screen_size=(h, w))
         frames = torch.empty(n, 3, env.input_height, env.input_width, dtype=torch.uint8)
@@ -79,10 +83,10 @@ class FrameDataset:
             bar = tqdm(total=n, desc="preprocessing frames", unit="frame")
         for start in range(0, n, chunk):
             part = TensorDict(pixels=td["pixels"][start : start + chunk], batch_size=[])
-            obs = mask(pre(part))["observation"]
-            frames[start : start + chunk] = obs.mul(255).round_().to(torch.uint8)
+            frame = mask(pre(part))["frame"]
+            frames[start : start + chunk] = frame
             if bar is not None:
-                bar.update(obs.shape[0])
+                bar.update(frame.shape[0])
         if bar is not None:
             bar.close()
         self.frames = frames
@@ -143,6 +147,7 @@ class FrameDataset:
             raise ValueError("FrameDataset.concat needs at least one dataset")
         out = cls.__new__(cls)
         out.env = datasets[0].env
+        out.transform = datasets[0].transform
         out.frames = torch.cat([d.frames for d in datasets])
         offsets = [0]
         for d in datasets:
@@ -177,13 +182,13 @@ class FrameDataset:
         return self.frames.shape[0]
 
     def observation(self, idx: torch.Tensor) -> torch.Tensor:
-        """The network input ``[B, 6, h, w]`` of samples ``idx``: frames t and t - gap."""
-        now, before = self.frames[idx], self.frames[self.prev[idx]]
-        return torch.cat([now, before], dim=1).to(torch.float32).div_(255.0)
+        """The network input ``[B, 6, h, w]`` of samples ``idx``: frames t and t - gap, after
+        the recipe's observation transforms (uint8 when it adds none)."""
+        return self.batch(idx).get("observation")
 
     def batch(self, idx: torch.Tensor) -> TensorDict:
         """Samples ``idx`` as a TensorDict: ``observation`` plus the recorded keys and labels."""
         idx = torch.as_tensor(idx, dtype=torch.long)
         out = self.meta[idx]
-        out.set("observation", self.observation(idx))
-        return out
+        out.set("observation", torch.cat([self.frames[idx], self.frames[self.prev[idx]]], 1))
+        return self.transform(out) if len(self.transform) else out

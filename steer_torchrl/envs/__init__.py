@@ -7,6 +7,7 @@ from steer_torchrl.envs.make_env import (
     game_env,
     make_env,
     network_input_transforms,
+    observation_transforms,
     steer_game_env,
 )
 
@@ -17,5 +18,6 @@ __all__ = [
     "game_env",
     "make_env",
     "network_input_transforms",
+    "observation_transforms",
     "steer_game_env",
 ]

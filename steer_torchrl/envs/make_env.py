@@ -31,6 +31,7 @@ __all__ = [
     "game_env",
     "make_env",
     "network_input_transforms",
+    "observation_transforms",
     "steer_game_env",
 ]
 
@@ -45,12 +46,15 @@ class EnvConfig:
         restart: end episodes with RestartDetector (stuck or wrong way).
         stuck_seconds, wrong_way_seconds: RestartDetector's patience.
         network_input: also build the network's ``observation`` (Preprocess,
-            SpeedIndicatorMask, FramePair): 6x144x192 floats in [0, 1].
+            SpeedIndicatorMask, FramePair): uint8 6x144x192, and ``frame``, the masked
+            uint8 3x144x192 screen it pairs.
         frame_gap: FramePair's gap in decisions (paper: 0.5 s = 5 decisions at 10 Hz).
         input_height, input_width: the network's input size (paper: 144 x 192).
         extra_transforms: more transforms appended after these, each a Hydra-instantiable
             mapping (``{"_target_": "my_pkg.MyTransform", ...kwargs}``): how a recipe adds
-            a transform through config alone.
+            a transform through config alone. With ``network_input`` they are the
+            observation's transforms (:func:`observation_transforms`): they run on the live
+            env's ``observation``, on every recorded dataset's and on every replayed one's.
     """
 
     game: GameConfig = field(default_factory=GameConfig)
@@ -145,10 +149,13 @@ def game_env(game: GameConfig | None = None) -> GymWrapper:
 
 
 def network_input_transforms(cfg: EnvConfig | None = None) -> Compose:
-    """The screen-to-network chain: Preprocess, SpeedIndicatorMask, FramePair.
+    """The screen-to-network chain: Preprocess, SpeedIndicatorMask, FramePair (uint8 out).
 
-    The same chain runs on recorded datasets, so a recorded sample and the live sample give
-    identical tensors.
+    ``pixels`` -> ``frame`` (masked, uint8 3x144x192) -> ``observation`` (uint8 6x144x192).
+    Recorded datasets (:class:`~steer_torchrl.data.frames.FrameDataset`) and the replay
+    memory keep ``frame`` and pair by the same rule
+    (:func:`~steer_torchrl.transforms.earlier_frame`), so a recorded or replayed sample and
+    the live one give identical tensors.
     """
     cfg = cfg or EnvConfig()
     return Compose(
@@ -156,6 +163,32 @@ def network_input_transforms(cfg: EnvConfig | None = None) -> Compose:
         SpeedIndicatorMask(screen_size=(cfg.game.height, cfg.game.width)),
         FramePair(gap=cfg.frame_gap),
     )
+
+
+def observation_transforms(cfg: EnvConfig | None = None) -> Compose:
+    """The recipe's transforms of the observation, ``env.extra_transforms``, built in order.
+
+    One chain for the three paths a network's input takes, so that a transform a recipe adds
+    reaches them all alike, float output included (the network divides only uint8 by 255):
+
+    * the live env: :func:`make_env` appends it after :func:`network_input_transforms`;
+    * recorded data: :class:`~steer_torchrl.data.frames.FrameDataset` runs it on each batch's
+      paired ``observation``;
+    * replayed data: the RL stage's replay memory runs it on each sample's ``observation``
+      and ``("next", "observation")`` (:class:`~steer_torchrl.rl.replay.RebuildFramePairs`).
+
+    Offline it runs on tensordicts that hold ``observation`` (and ``is_init``), batch
+    ``[B]``: a transform for this chain reads and writes the observation and keeps no state
+    between steps. An empty ``Compose`` (the identity) when the recipe adds none.
+
+    Examples:
+        >>> cfg = EnvConfig(extra_transforms=[{"_target_": "torchrl.envs.transforms.ObservationNorm",
+        ...     "loc": 0.0, "scale": 1 / 255, "in_keys": ["observation"]}])
+        >>> type(observation_transforms(cfg)[0]).__name__
+        'ObservationNorm'
+    """
+    cfg = cfg or EnvConfig()
+    return Compose(*[_instantiate(spec) for spec in cfg.extra_transforms])
 
 
 def make_env(cfg: EnvConfig | Mapping[str, Any] | None = None, **overrides: Any) -> TransformedEnv:
@@ -170,7 +203,8 @@ def make_env(cfg: EnvConfig | Mapping[str, Any] | None = None, **overrides: Any)
         A ``TransformedEnv`` over TorchRL's ``GymWrapper`` of the game, with CruiseControl
         (so the action is a one-hot over none/left/right) and RestartDetector. Its
         observation holds ``pixels`` (uint8 HxWx3), ``("hud", "speed")``, ``restart_reason``
-        and the ``("truth", ...)`` entries, plus ``observation`` when ``network_input``.
+        and the ``("truth", ...)`` entries, plus ``frame`` and ``observation`` when
+        ``network_input``.
 
     Examples:
         >>> from torchrl.envs.utils import check_env_specs
@@ -198,8 +232,8 @@ def make_env(cfg: EnvConfig | Mapping[str, Any] | None = None, **overrides: Any)
     if cfg.network_input:
         for t in network_input_transforms(cfg):
             env.append_transform(t)
-    for spec in cfg.extra_transforms:
-        env.append_transform(_instantiate(spec))
+    for t in observation_transforms(cfg):
+        env.append_transform(t)
     return env
 
 

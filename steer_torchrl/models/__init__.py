@@ -9,7 +9,7 @@ Examples:
 """
 
 from steer_torchrl.models.autoencoder import ConvAutoencoder
-from steer_torchrl.models.cnn import CNNConfig, Head, PaperCNN, conv_output_shape
+from steer_torchrl.models.cnn import CNNConfig, Head, PaperCNN, conv_output_shape, network_input
 from steer_torchrl.models.fused import FusedCNNs
 from steer_torchrl.models.init import (
     POLICY_EVALUATION_LAYERS,
@@ -48,5 +48,6 @@ __all__ = [
     "make_qvalue_module",
     "make_reward_module",
     "make_safety_module",
+    "network_input",
     "policy_evaluation_parameters",
 ]

@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from steer_torchrl.models.cnn import CNNConfig, glorot_init_, make_features
+from steer_torchrl.models.cnn import CNNConfig, glorot_init_, make_features, network_input
 
 __all__ = ["ConvAutoencoder"]
 
@@ -75,17 +75,18 @@ class ConvAutoencoder(nn.Module):
         return y.reshape(*batch, *y.shape[-3:])
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
-        """F0(x): ``[..., 6, 144, 192]`` -> ``[..., 16, 6, 9]``."""
-        return self._fold(self.features, x)
+        """F0(x): ``[..., 6, 144, 192]`` (uint8 or floats in [0, 1]) -> ``[..., 16, 6, 9]``."""
+        return self._fold(self.features, network_input(x, self.cfg))
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """Reconstruction in [0, 1] from a code of :meth:`encode`'s shape."""
         return self._fold(self.decoder, z)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Reconstruct ``x`` (same shape)."""
+        """Reconstruct ``x`` (same shape; floats in [0, 1] whatever ``x``'s dtype)."""
         return self.decode(self.encode(x))
 
     def loss(self, x: torch.Tensor) -> torch.Tensor:
-        """Mean squared reconstruction error, the stage-1 objective."""
+        """Mean squared reconstruction error (of ``x`` in [0, 1]), the stage-1 objective."""
+        x = network_input(x, self.cfg)
         return F.mse_loss(self(x), x)

@@ -23,7 +23,14 @@ from torch import nn
 
 from steer_torchrl.models.pool import MaxPool2x2
 
-__all__ = ["CNNConfig", "Head", "PaperCNN", "conv_autocast", "conv_output_shape"]
+__all__ = [
+    "CNNConfig",
+    "Head",
+    "PaperCNN",
+    "conv_autocast",
+    "conv_output_shape",
+    "network_input",
+]
 
 CONV_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
@@ -151,6 +158,26 @@ def channels_last_like(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     return x
 
 
+def network_input(x: torch.Tensor, cfg: CNNConfig) -> torch.Tensor:
+    """The network's first operation: uint8 images to floats in [0, 1]; floats pass as they are.
+
+    Frames stay uint8 from the screen to the network (the env's ``observation``, the datasets,
+    the replay memory), as in SB3, whose ``preprocess_obs`` divides image observations by 255
+    (``normalize_images``). Here the rule is the tensor's dtype: uint8 is divided by 255, in
+    the dtype the convolutions run in (``cfg.conv_dtype``: ``u8 / 255`` rounds once either
+    way); a floating observation (from a transform a recipe added, say) is taken as it is.
+    The memory format is kept (an NHWC uint8 batch stays NHWC).
+
+    Examples:
+        >>> import torch
+        >>> network_input(torch.tensor([0, 51, 255], dtype=torch.uint8), CNNConfig()).tolist()
+        [0.0, 0.20000000298023224, 1.0]
+    """
+    if x.dtype == torch.uint8:
+        return x.to(CONV_DTYPES[cfg.conv_dtype]).div_(255.0)
+    return x
+
+
 def conv_autocast(cfg: CNNConfig, x: torch.Tensor) -> contextlib.AbstractContextManager:
     """The context the convolution stack of a ``cfg`` network runs in, for input ``x``.
 
@@ -213,8 +240,8 @@ def glorot_init_(module: nn.Module) -> None:
 class PaperCNN(nn.Module):
     """The paper's CNN: 4 x (conv 4x4 + ReLU + max-pool 2x2), FC 100 + ReLU, dropout, head.
 
-    Input: ``[..., 6, 144, 192]`` floats in [0, 1], any number of leading batch dimensions
-    (none, ``[B]``, ``[T, B]``, ...). Output: ``[..., k]`` with ``k`` the head's units:
+    Input: ``[..., 6, 144, 192]``, uint8 (divided by 255 first: :func:`network_input`) or
+    floats in [0, 1], any number of leading batch dimensions (none, ``[B]``, ``[T, B]``, ...). Output: ``[..., k]`` with ``k`` the head's units:
 
     * ``policy``: logits (the softmax is left to the loss / distribution for stability);
     * ``reward``, ``safety``: ``tanh`` of the head, in [-1, 1];
@@ -278,6 +305,7 @@ class PaperCNN(nn.Module):
         return x.reshape(-1, *x.shape[-3:]), batch
 
     def _trunk_flat(self, x: torch.Tensor) -> torch.Tensor:
+        x = network_input(x, self.cfg)
         with conv_autocast(self.cfg, x):
             z = run_layers(list(self.features), channels_last_like(x, self.features.conv1.weight))
         return torch.relu(self.fc(z.flatten(1).to(self.fc.weight.dtype)))

@@ -27,7 +27,14 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from steer_torchrl.models.cnn import Head, PaperCNN, channels_last_like, conv_autocast, run_layers
+from steer_torchrl.models.cnn import (
+    Head,
+    PaperCNN,
+    channels_last_like,
+    conv_autocast,
+    network_input,
+    run_layers,
+)
 
 __all__ = ["FusedCNNs"]
 
@@ -80,7 +87,7 @@ class FusedCNNs(nn.Module):
         first = convs[0].weight
         weight = channels_last_like(torch.cat([c.weight for c in convs]), first)
         bias = torch.cat([c.bias for c in convs])
-        flat = channels_last_like(flat, first)
+        flat = channels_last_like(network_input(flat, self.nets[0].cfg), first)
         with conv_autocast(self.nets[0].cfg, flat):
             z = run_layers(
                 list(self.nets[0].features)[:3], flat, lambda j, c, h: F.conv2d(h, weight, bias)

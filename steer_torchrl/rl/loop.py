@@ -27,12 +27,12 @@ from torch import nn
 
 from steer_torchrl.artifacts import load_network, save_network
 from steer_torchrl.checkpoint import ArtifactError, load_artifact, save_atomic
+from steer_torchrl.envs import observation_transforms
 from steer_torchrl.loggers import LoggerConfig, close_logger, log_row, make_logger
 from steer_torchrl.models import (
     PaperCNN,
     init_q_from_policy,
 )
-from steer_torchrl.models.cnn import CONV_DTYPES
 from steer_torchrl.rl.agent import SafeAgent, set_policy_evaluation
 from steer_torchrl.rl.collectors import (
     make_collector,
@@ -150,12 +150,12 @@ def _train_q(
     if cfg.il_init:
         init_q_from_policy(q, p, bound=cfg.init_bound)
     q_actor, loss_fn, target, optim = make_learner(cfg, q)
-    # Each sample is consumed by one update before the next is drawn: reuse its float buffer.
-    # Samples come in Q's memory layout, so that the loss's three passes convert nothing.
-    # And in the dtype its convolutions take (bf16 with conv_dtype=bfloat16: no cast per pass).
+    # Each sample is consumed by one update before the next is drawn: reuse its buffers.
+    # Samples come uint8 in Q's memory layout; the recipe's observation transforms run on
+    # them as on the live env's observation (env.extra_transforms).
     memory = StreamReplay(cfg.memory_frames, cfg.env.frame_gap, cfg.collector.num_collectors,
                           reuse_sample_buffer=True, channels_last=q.cfg.channels_last,
-                          dtype=CONV_DTYPES[cfg.conv_dtype])  # fmt: skip
+                          transform=observation_transforms(cfg.env))  # fmt: skip
     driver = SafeAgent(q, cfg.epsilon, p, s if cfg.uses_safety else None, threshold or 0.0,
                     cfg.safety_hold, compile=cfg.compile)  # fmt: skip
     # R(s_t) of each collected batch at once, on the learner side (LearnedReward.forward):

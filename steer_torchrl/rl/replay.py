@@ -1,12 +1,12 @@
 """The RL stage's replay memory: the 5000 most recent frames, each screen stored once, as uint8.
 
 The paper's DDQN samples uniformly from "a replay memory of the 5,000 most recent frames". A
-transition's two observations are 6x144x192 floats (frames t and t-5, then t+1 and t-4): the
-naive float32 layout of ``observation`` + ``("next", "observation")`` is 2 x 663 KB a
-transition, 6.6 GB for 5000. But every one of those channels is a preprocessed screen the
-memory already holds, so each slot of the ring keeps one masked 3x144x192 uint8 frame (81 KB;
-415 MB for 5000), the key pressed in it and what followed (reward, done, terminated), and
-the pairs are rebuilt when sampled, exactly (``u8 / 255`` is Preprocess's own arithmetic).
+transition's two observations are 6x144x192 (frames t and t-5, then t+1 and t-4): even as
+uint8, ``observation`` + ``("next", "observation")`` stored whole is 332 KB a transition. But
+each of those channels is a screen the memory already holds, so each slot of the ring keeps
+the env's ``frame`` once (the masked uint8 3x144x192 screen, 81 KB; 415 MB for 5000), the key
+pressed in it and what followed (reward, done, terminated), and the pairs are rebuilt when
+sampled, uint8 as the live ``observation`` is (the network divides by 255).
 
 Layout (TorchRL's parts, one slot per screen, in time order around the ring):
 
@@ -17,11 +17,14 @@ Layout (TorchRL's parts, one slot per screen, in time order around the ring):
   ``episode_start`` (``pos`` of the episode's first screen).
 * :class:`FramePairSampler` (extends ``Sampler``): TorchRL's samplers draw slots; ours draws
   *transitions whose four frames are still in the ring* and returns, per draw, the four slots
-  ``t, max(t-5, start), t+1, max(t-4, start)`` (``pair_indices``' rule). It excludes a slot
-  whose successor is not written yet, an episode's last screen, and the oldest slots whose
-  earlier frame the ring already overwrote.
+  ``t, max(t-5, start), t+1, max(t-4, start)`` (the pairing rule,
+  :func:`~steer_torchrl.transforms.earlier_frame`). It excludes a slot whose successor is not
+  written yet, an episode's last screen, and the oldest slots whose earlier frame the ring
+  already overwrote.
 * :class:`RebuildFramePairs` (extends ``Transform``, the buffer's sample transform): stacks
-  the four frames into float ``observation`` / ``("next", "observation")``.
+  the four frames into ``observation`` / ``("next", "observation")``, then runs the recipe's
+  observation transforms on both (:func:`~steer_torchrl.envs.observation_transforms`), as
+  the live env runs them.
 
 An episode's last screen takes a slot of its own (so a few fewer than 5000 transitions are
 sampleable: the paper counts frames). :meth:`FrameReplay.extend` takes a collector's batch
@@ -39,7 +42,9 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
-from torchrl.envs.transforms import Transform
+from torchrl.envs.transforms import Compose, Transform
+
+from steer_torchrl.transforms.frame_pair import earlier_frame
 
 __all__ = [
     "FramePairReplayBuffer",
@@ -48,13 +53,9 @@ __all__ = [
     "FrameReplay",
     "RebuildFramePairs",
     "StreamReplay",
-    "to_uint8",
 ]
 
-
-def to_uint8(obs: torch.Tensor) -> torch.Tensor:
-    """[0, 1] floats that are ``u8 / 255`` back to the exact uint8 values."""
-    return obs.mul(255.0).round_().to(torch.uint8)
+FRAME_KEY = "frame"
 
 
 class FramePairSampler(Sampler):
@@ -79,7 +80,7 @@ class FramePairSampler(Sampler):
             return torch.zeros(0, dtype=torch.bool)
         pos, start, has = self._meta(storage)
         newest, oldest = pos.max(), pos.max() - len(storage) + 1
-        earlier = torch.maximum(pos - self.gap, start)
+        earlier = earlier_frame(pos, start, self.gap)
         return has & (pos < newest) & (earlier >= oldest)
 
     def ring_index(self, storage, positions: torch.Tensor) -> torch.Tensor:
@@ -92,9 +93,8 @@ class FramePairSampler(Sampler):
         """Ring indices ``[B, 4]`` of frames t, t-gap, t+1, t+1-gap for transition slots."""
         pos, start, _ = self._meta(storage)
         p, s = pos[slots], start[slots]
-        absolute = torch.stack(
-            [p, torch.maximum(p - self.gap, s), p + 1, torch.maximum(p + 1 - self.gap, s)], -1
-        )
+        g = self.gap
+        absolute = torch.stack([p, earlier_frame(p, s, g), p + 1, earlier_frame(p + 1, s, g)], -1)
         return self.ring_index(storage, absolute)
 
     def sample(self, storage, batch_size: int) -> tuple[torch.Tensor, dict]:
@@ -127,67 +127,58 @@ class FramePairSampler(Sampler):
 class RebuildFramePairs(Transform):
     """Sample transform: slots ``[B, 4]`` (t, t-gap, t+1, t+1-gap) to transitions ``[B]``.
 
-    Writes ``observation`` and ``("next", "observation")`` (``[B, 6, 144, 192]`` floats),
-    ``action``, ``("next", "reward" | "done" | "terminated")`` and ``index`` (the
-    transition's absolute position in the stream).
+    Writes ``observation`` and ``("next", "observation")`` (``[B, 6, 144, 192]``, uint8 like
+    the live env's, or what the recipe's observation transforms make of them), ``action``,
+    ``("next", "reward" | "done" | "terminated")`` and ``index`` (the transition's absolute
+    position in the stream).
 
     Args:
-        reuse_buffer: write the floats of every sample into buffers kept between calls: a
+        reuse_buffer: write every sample's observations into buffers kept between calls: a
             sample's observations are then overwritten by the next sample, so use it only
-            where each sample is consumed before the next is drawn (a learner's update). A
-            fresh float buffer per batch costs its page faults: the uint8 -> float
-            conversion into new memory is several times slower than into the kept buffer.
+            where each sample is consumed before the next is drawn (a learner's update). (A
+            fresh buffer per batch pays its page faults.) Only with ``channels_last``:
+            otherwise the observations are views of the gathered frames, no copy.
         channels_last: lay both observations out NHWC (``[B, 6, h, w]`` with channels-last
-            strides) for a network whose convolutions are NHWC. Otherwise each of the DQN
-            loss's three passes (online on s and s', target on s') converts its input itself:
-            three float copies per batch, against two uint8 transposes here.
-        dtype: the observations' dtype, ``torch.float32`` or, for a network whose
-            convolutions run in bfloat16 (``CNNConfig.conv_dtype``), ``torch.bfloat16``:
-            the same values as float32's cast (``u8 / 255`` rounds once either way), half
-            the bytes, and no cast in each of the loss's passes.
+            strides) for a network whose convolutions are NHWC: two uint8 transposes here,
+            instead of three float conversions in the DQN loss's three passes (online on s
+            and s', target on s').
+        transform: the recipe's observation transforms
+            (:func:`~steer_torchrl.envs.observation_transforms`), run on ``observation`` and
+            on ``("next", "observation")``; ``None`` for none.
     """
 
     def __init__(
         self,
         reuse_buffer: bool = False,
         channels_last: bool = False,
-        dtype: torch.dtype = torch.float32,
+        transform: Transform | None = None,
     ) -> None:
-        super().__init__(in_keys=["frame"], out_keys=["observation"])
-        if not dtype.is_floating_point:
-            raise ValueError(f"RebuildFramePairs needs a floating dtype, got {dtype}")
+        super().__init__(in_keys=[FRAME_KEY], out_keys=["observation"])
         self.reuse_buffer = reuse_buffer
         self.channels_last = channels_last
-        self.dtype = dtype
+        self.observation_transform = transform if transform is not None else Compose()
         self._buffers: dict[str, torch.Tensor] = {}
 
-    def _empty(self, name: str, like: torch.Tensor, dtype: torch.dtype, nhwc: bool) -> torch.Tensor:
-        """A tensor shaped as ``like`` (kept under ``name`` with ``reuse_buffer``)."""
+    def _nhwc(self, name: str, u8: torch.Tensor) -> torch.Tensor:
+        """``u8`` copied NHWC (into the buffer kept under ``name`` with ``reuse_buffer``)."""
         kept = self._buffers.get(name)
-        if kept is not None and kept.shape == like.shape:
-            return kept
-        fmt = torch.channels_last if nhwc else torch.contiguous_format
-        out = torch.empty(like.shape, dtype=dtype, memory_format=fmt)
-        if self.reuse_buffer:
-            self._buffers[name] = out
-        return out
+        if kept is None or kept.shape != u8.shape:
+            kept = torch.empty(u8.shape, dtype=u8.dtype, memory_format=torch.channels_last)
+            if self.reuse_buffer:
+                self._buffers[name] = kept
+        return kept.copy_(u8)
 
     def _pairs(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``[B, 4, 3, h, w]`` uint8 frames to the float pairs (t, t-gap) and (t+1, t+1-gap)."""
-        if not self.channels_last:  # two [B, 6, h, w] views of one buffer, no copy
-            f = self._empty("floats", frames, self.dtype, False).copy_(frames).div_(255.0)
-            return f[:, :2].flatten(1, 2), f[:, 2:].flatten(1, 2)
-        pairs = []
-        for name, half in (("observation", frames[:, :2]), ("next", frames[:, 2:])):
-            u8 = half.flatten(1, 2)  # [B, 6, h, w]: transposed to NHWC as bytes, the cheap way
-            nhwc = self._empty(name + "_u8", u8, torch.uint8, True).copy_(u8)
-            pairs.append(self._empty(name, u8, self.dtype, True).copy_(nhwc).div_(255.0))
-        return pairs[0], pairs[1]
+        """``[B, 4, 3, h, w]`` frames to the pairs (t, t-gap) and (t+1, t+1-gap), ``[B, 6, h, w]``."""
+        obs, nxt = frames[:, :2].flatten(1, 2), frames[:, 2:].flatten(1, 2)  # views, no copy
+        if not self.channels_last:
+            return obs, nxt
+        return self._nhwc("observation", obs), self._nhwc("next", nxt)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        obs, nxt = self._pairs(tensordict.get("frame"))  # (t, t-gap), (t+1, t+1-gap)
-        first = tensordict.exclude("frame")[:, 0].contiguous()
-        return TensorDict(
+        obs, nxt = self._pairs(tensordict.get(FRAME_KEY))  # (t, t-gap), (t+1, t+1-gap)
+        first = tensordict.exclude(FRAME_KEY)[:, 0].contiguous()
+        out = TensorDict(
             {
                 "observation": obs,
                 "action": first.get("action"),
@@ -201,6 +192,10 @@ class RebuildFramePairs(Transform):
             },
             batch_size=tensordict.shape[:1],
         )
+        if len(self.observation_transform):
+            out = self.observation_transform(out)
+            out.set("next", self.observation_transform(out.get("next")))
+        return out
 
 
 class FrameReplay:
@@ -209,19 +204,19 @@ class FrameReplay:
     Args:
         capacity: screens kept (paper: 5000 frames).
         gap: FramePair's gap in decisions (paper: 5).
-        channels: channels of one frame (the observation's first half).
         reuse_sample_buffer: :class:`RebuildFramePairs`'s ``reuse_buffer``: each sample's
             observations live until the next :meth:`sample` (faster sampling).
         channels_last: :class:`RebuildFramePairs`'s: samples NHWC, for NHWC convolutions.
-        dtype: :class:`RebuildFramePairs`'s: the sampled observations' dtype.
+        transform: :class:`RebuildFramePairs`'s: the recipe's observation transforms.
 
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> frames = torch.randint(0, 256, (9, 3, 144, 192), dtype=torch.uint8) / 255.0
+        >>> frames = torch.randint(0, 256, (9, 3, 144, 192), dtype=torch.uint8)
         >>> obs = torch.cat([frames, frames[[0, 0, 0, 0, 0, 0, 1, 2, 3]]], 1)  # t and t-5
-        >>> step = TensorDict({"observation": obs[:8], "action": torch.zeros(8, 3).long(),
-        ...     "next": {"observation": obs[1:], "reward": torch.zeros(8, 1),
+        >>> step = TensorDict({"frame": frames[:8], "observation": obs[:8],
+        ...     "action": torch.zeros(8, 3).long(),
+        ...     "next": {"frame": frames[1:], "observation": obs[1:], "reward": torch.zeros(8, 1),
         ...              "done": torch.zeros(8, 1).bool(), "terminated": torch.zeros(8, 1).bool()}},
         ...     batch_size=[8])
         >>> memory = FrameReplay(capacity=100)
@@ -237,17 +232,16 @@ class FrameReplay:
         self,
         capacity: int = 5000,
         gap: int = 5,
-        channels: int = 3,
         reuse_sample_buffer: bool = False,
         channels_last: bool = False,
-        dtype: torch.dtype = torch.float32,
+        transform: Transform | None = None,
     ) -> None:
-        self.capacity, self.gap, self.channels = int(capacity), int(gap), int(channels)
+        self.capacity, self.gap = int(capacity), int(gap)
         self.sampler = FramePairSampler(gap)
         self.buffer = ReplayBuffer(
             storage=LazyTensorStorage(self.capacity),
             sampler=self.sampler,
-            transform=RebuildFramePairs(reuse_sample_buffer, channels_last, dtype),
+            transform=RebuildFramePairs(reuse_sample_buffer, channels_last, transform),
         )
         self.written = 0  # screens written since the start (absolute position of the next)
         self._episode_start = 0
@@ -271,9 +265,14 @@ class FrameReplay:
                 f"FrameReplay.extend takes one env's steps [T], got {tuple(batch.shape)}; "
                 "use a single-env collector or write each env's slice in turn."
             )
-        c = self.channels
-        root = to_uint8(batch.get("observation")[:, :c])
-        nxt = to_uint8(batch.get(("next", "observation"))[:, :c])
+        if FRAME_KEY not in batch.keys() or (FRAME_KEY,) not in batch.get("next").keys(True):
+            raise KeyError(
+                "the replay memory stores each step's 'frame' and ('next', 'frame') (the "
+                "masked uint8 screen that FramePair pairs): collect from an env built with "
+                "network_input=True (make_rl_env), or keep 'frame' where you exclude keys"
+            )
+        root = batch.get(FRAME_KEY)
+        nxt = batch.get(("next", FRAME_KEY))
         done = batch.get(("next", "done")).reshape(-1)
         ends = done.clone()  # an episode (or a contiguous stretch of the stream) ends here
         ends[:-1] |= (nxt[:-1] != root[1:]).flatten(1).any(1)
@@ -381,10 +380,10 @@ class StreamReplay:
         workers: int = 1,
         reuse_sample_buffer: bool = False,
         channels_last: bool = False,
-        dtype: torch.dtype = torch.float32,
+        transform: Transform | None = None,
     ) -> None:
         self.streams = [
-            FrameReplay(capacity // workers, gap, 3, reuse_sample_buffer, channels_last, dtype)
+            FrameReplay(capacity // workers, gap, reuse_sample_buffer, channels_last, transform)
             for _ in range(workers)
         ]
 
@@ -454,16 +453,14 @@ class FramePairReplayBuffer(ReplayBuffer):
         capacity: screens kept (paper: 5000 frames).
         gap: FramePair's gap in decisions (paper: 5).
         batch_size: transitions per :meth:`sample` (and per step of ``iter(buffer)``).
-        reuse_sample_buffer, channels_last, dtype: :class:`FrameReplay`'s (``dtype`` also as
-            a name, ``"float32"`` or ``"bfloat16"``, as a config gives it).
+        reuse_sample_buffer, channels_last, transform: :class:`FrameReplay`'s.
 
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> frames = torch.randint(0, 256, (9, 3, 144, 192), dtype=torch.uint8) / 255.0
-        >>> obs = torch.cat([frames, frames[[0, 0, 0, 0, 0, 0, 1, 2, 3]]], 1)  # t and t-5
-        >>> steps = TensorDict({"observation": obs[:8], "action": torch.zeros(8, 3).long(),
-        ...     "next": {"observation": obs[1:], "reward": torch.zeros(8, 1),
+        >>> frames = torch.randint(0, 256, (9, 3, 144, 192), dtype=torch.uint8)
+        >>> steps = TensorDict({"frame": frames[:8], "action": torch.zeros(8, 3).long(),
+        ...     "next": {"frame": frames[1:], "reward": torch.zeros(8, 1),
         ...              "done": torch.zeros(8, 1).bool(), "terminated": torch.zeros(8, 1).bool()}},
         ...     batch_size=[8])
         >>> buffer = FramePairReplayBuffer(capacity=100, batch_size=4)
@@ -479,11 +476,9 @@ class FramePairReplayBuffer(ReplayBuffer):
         batch_size: int | None = 32,
         reuse_sample_buffer: bool = False,
         channels_last: bool = False,
-        dtype: torch.dtype | str = torch.float32,
+        transform: Transform | None = None,
     ) -> None:
-        if isinstance(dtype, str):
-            dtype = getattr(torch, dtype)
-        frames = FrameReplay(capacity, gap, 3, reuse_sample_buffer, channels_last, dtype)
+        frames = FrameReplay(capacity, gap, reuse_sample_buffer, channels_last, transform)
         super().__init__(
             storage=frames.buffer.storage, sampler=frames.sampler, batch_size=batch_size
         )
@@ -563,7 +558,6 @@ class FramePairReplayConfig:
     batch_size: int | None = 32
     reuse_sample_buffer: bool = False
     channels_last: bool = False
-    dtype: str = "float32"
     _partial_: bool = False
     _target_: str = "steer_torchrl.rl.replay.FramePairReplayBuffer"
 

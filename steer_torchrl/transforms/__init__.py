@@ -19,7 +19,12 @@ from steer_torchrl.transforms.cruise_control import (
     CruiseControl,
     CruiseControlConfig,
 )
-from steer_torchrl.transforms.frame_pair import FramePair, FramePairConfig, pair_indices
+from steer_torchrl.transforms.frame_pair import (
+    FramePair,
+    FramePairConfig,
+    earlier_frame,
+    pair_indices,
+)
 from steer_torchrl.transforms.preprocess import Preprocess, PreprocessConfig
 from steer_torchrl.transforms.restart_detector import (
     RESTART_NONE,
@@ -48,6 +53,7 @@ __all__ = [
     "RestartDetectorConfig",
     "SpeedIndicatorMask",
     "SpeedIndicatorMaskConfig",
+    "earlier_frame",
     "pair_indices",
 ]
 

@@ -13,7 +13,23 @@ from torchrl.envs.transforms import ObservationTransform
 
 from steer_torchrl.transforms._common import reset_mask
 
-__all__ = ["FramePair", "FramePairConfig", "pair_indices"]
+__all__ = ["FramePair", "FramePairConfig", "earlier_frame", "pair_indices"]
+
+
+def earlier_frame(t: torch.Tensor, episode_start: torch.Tensor, gap: int) -> torch.Tensor:
+    """The pairing rule: frame ``t``'s partner is ``max(t - gap, start of t's episode)``.
+
+    The one rule every path pairs by: :class:`FramePair` online (its ring, filled with an
+    episode's first frame at a reset, holds exactly this frame), :func:`pair_indices` for a
+    recorded dataset, and the replay memory's sampler
+    (:class:`~steer_torchrl.rl.replay.FramePairSampler`) for the stored stream.
+
+    Examples:
+        >>> import torch
+        >>> earlier_frame(torch.tensor([3, 7, 9]), torch.tensor([0, 5, 5]), gap=5).tolist()
+        [0, 5, 5]
+    """
+    return torch.maximum(t - gap, episode_start)
 
 
 def pair_indices(is_init: torch.Tensor, gap: int) -> torch.Tensor:
@@ -35,7 +51,7 @@ def pair_indices(is_init: torch.Tensor, gap: int) -> torch.Tensor:
     t = torch.arange(is_init.shape[0], device=is_init.device)
     starts = torch.where(is_init, t, torch.zeros_like(t))
     starts = torch.cummax(starts, dim=0).values
-    return torch.maximum(t - gap, starts)
+    return earlier_frame(t, starts, gap)
 
 
 class FramePair(ObservationTransform):
@@ -51,22 +67,24 @@ class FramePair(ObservationTransform):
     (a dataset or a replay-buffer sample ordered in time, ``forward``), it looks the earlier
     frame up within each episode, using ``is_init``.
 
-    Keys: reads ``observation`` (``[..., C, h, w]``), writes ``observation``
-    (``[..., 2C, h, w]``).
+    Keys: reads ``frame`` (``[..., C, h, w]``), writes ``observation``
+    (``[..., 2C, h, w]``, the frame's dtype: uint8 from :class:`Preprocess`). ``frame`` is
+    kept: the replay memory stores it, once a screen.
 
     Args:
         gap: steps between the two frames.
-        in_keys, out_keys: default ``["observation"]``.
+        in_keys: default ``["frame"]``.
+        out_keys: default ``["observation"]``.
 
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from steer_torchrl.transforms import FramePair
-        >>> frames = torch.arange(8.0).view(8, 1, 1, 1).expand(8, 3, 2, 2)
+        >>> frames = torch.arange(8, dtype=torch.uint8).view(8, 1, 1, 1).expand(8, 3, 2, 2)
         >>> is_init = torch.zeros(8, dtype=torch.bool); is_init[0] = True
-        >>> out = FramePair(gap=5)(TensorDict(observation=frames, is_init=is_init, batch_size=[8]))
+        >>> out = FramePair(gap=5)(TensorDict(frame=frames, is_init=is_init, batch_size=[8]))
         >>> out["observation"][:, 3, 0, 0].tolist()  # the earlier frame of each pair
-        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 2.0]
+        [0, 0, 0, 0, 0, 0, 1, 2]
     """
 
     def __init__(
@@ -75,8 +93,8 @@ class FramePair(ObservationTransform):
         in_keys: Sequence[NestedKey] | None = None,
         out_keys: Sequence[NestedKey] | None = None,
     ) -> None:
-        in_keys = ["observation"] if in_keys is None else list(in_keys)
-        out_keys = in_keys if out_keys is None else list(out_keys)
+        in_keys = ["frame"] if in_keys is None else list(in_keys)
+        out_keys = ["observation"] if out_keys is None else list(out_keys)
         super().__init__(in_keys=in_keys, out_keys=out_keys)
         self.gap = int(gap)
         self._buffers: dict[int, torch.Tensor] = {}

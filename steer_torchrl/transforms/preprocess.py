@@ -18,19 +18,21 @@ __all__ = ["Preprocess", "PreprocessConfig"]
 
 
 class Preprocess(ResetCallsCall, ObservationTransform):
-    """Resize the RGB screen to 192x144, keep colour, scale to [0, 1], channels first.
+    """Resize the RGB screen to 192x144, keep colour, channels first; still uint8.
 
     The paper resized 1024x768 screens to 192x144 "and did not convert to gray scale", with
     pixel values in [0, 1]. TorchRL's ``Resize`` needs torchvision; this transform resizes with
-    OpenCV's area interpolation (the right filter for a downscale) on the uint8 frame, then
-    converts, so it works wherever OpenCV does.
+    OpenCV's area interpolation (the right filter for a downscale) on the uint8 frame, so it
+    works wherever OpenCV does. The frame stays uint8 (a quarter of float32's bytes) all the
+    way to the network, whose first operation divides by 255
+    (:func:`steer_torchrl.models.cnn.network_input`): the [0, 1] scaling happens there.
 
-    Keys: reads ``pixels`` (uint8 ``[..., H, W, 3]``), writes ``observation``
-    (float32 ``[..., 3, 144, 192]``). ``pixels`` is kept.
+    Keys: reads ``pixels`` (uint8 ``[..., H, W, 3]``), writes ``frame``
+    (uint8 ``[..., 3, 144, 192]``). ``pixels`` is kept.
 
     Args:
         in_keys: the screen key(s). Defaults to ``["pixels"]``.
-        out_keys: the output key(s). Defaults to ``["observation"]``.
+        out_keys: the output key(s). Defaults to ``["frame"]``.
         height, width: the output size. Defaults to the paper's 144 x 192.
 
     Examples:
@@ -38,8 +40,9 @@ class Preprocess(ResetCallsCall, ObservationTransform):
         >>> from tensordict import TensorDict
         >>> from steer_torchrl.transforms import Preprocess
         >>> td = TensorDict(pixels=torch.zeros(288, 384, 3, dtype=torch.uint8))
-        >>> Preprocess()(td)["observation"].shape
-        torch.Size([3, 144, 192])
+        >>> frame = Preprocess()(td)["frame"]
+        >>> frame.shape, frame.dtype
+        (torch.Size([3, 144, 192]), torch.uint8)
     """
 
     def __init__(
@@ -50,7 +53,7 @@ class Preprocess(ResetCallsCall, ObservationTransform):
         width: int = 192,
     ) -> None:
         in_keys = ["pixels"] if in_keys is None else list(in_keys)
-        out_keys = ["observation"] if out_keys is None else list(out_keys)
+        out_keys = ["frame"] if out_keys is None else list(out_keys)
         super().__init__(in_keys=in_keys, out_keys=out_keys)
         self.height, self.width = int(height), int(width)
 
@@ -71,7 +74,7 @@ class Preprocess(ResetCallsCall, ObservationTransform):
                     for f in frames
                 ]
             )
-        out = torch.from_numpy(small).permute(0, 3, 1, 2).to(torch.float32).div_(255.0)
+        out = torch.from_numpy(small).permute(0, 3, 1, 2).contiguous()
         return out.reshape(*lead, 3, self.height, self.width).to(pixels.device)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
@@ -79,7 +82,7 @@ class Preprocess(ResetCallsCall, ObservationTransform):
             spec = observation_spec[in_key]
             shape = (*spec.shape[:-3], 3, self.height, self.width)
             observation_spec[out_key] = Bounded(
-                0.0, 1.0, shape=shape, dtype=torch.float32, device=spec.device
+                0, 255, shape=shape, dtype=torch.uint8, device=spec.device
             )
         return observation_spec
 

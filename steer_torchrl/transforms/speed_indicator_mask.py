@@ -26,11 +26,11 @@ class SpeedIndicatorMask(ResetCallsCall, ObservationTransform):
     one-pixel margin, so that no pixel a resize blended from the digits survives. Nothing
     outside that box changes.
 
-    Keys: reads and writes ``observation`` (``[..., C, h, w]``, channels first).
+    Keys: reads and writes ``frame`` (``[..., C, h, w]``, channels first, any dtype).
 
     Args:
         screen_size: the native screen's (height, width), where the HUD was drawn.
-        in_keys, out_keys: defaults to ``["observation"]``.
+        in_keys, out_keys: defaults to ``["frame"]``.
         margin: extra pixels around the mapped box.
 
     Examples:
@@ -38,9 +38,10 @@ class SpeedIndicatorMask(ResetCallsCall, ObservationTransform):
         >>> from tensordict import TensorDict
         >>> from steer_torchrl.transforms import SpeedIndicatorMask
         >>> mask = SpeedIndicatorMask(screen_size=(288, 384))
-        >>> obs = mask(TensorDict(observation=torch.ones(3, 144, 192)))["observation"]
-        >>> obs[:, 5, 5].tolist(), obs[:, 100, 100].tolist()
-        ([0.0, 0.0, 0.0], [1.0, 1.0, 1.0])
+        >>> frame = torch.full((3, 144, 192), 200, dtype=torch.uint8)
+        >>> frame = mask(TensorDict(frame=frame))["frame"]
+        >>> frame[:, 5, 5].tolist(), frame[:, 100, 100].tolist()
+        ([0, 0, 0], [200, 200, 200])
     """
 
     def __init__(
@@ -50,7 +51,7 @@ class SpeedIndicatorMask(ResetCallsCall, ObservationTransform):
         out_keys: Sequence[NestedKey] | None = None,
         margin: int = 1,
     ) -> None:
-        in_keys = ["observation"] if in_keys is None else list(in_keys)
+        in_keys = ["frame"] if in_keys is None else list(in_keys)
         out_keys = in_keys if out_keys is None else list(out_keys)
         super().__init__(in_keys=in_keys, out_keys=out_keys)
         self.screen_size = (int(screen_size[0]), int(screen_size[1]))
