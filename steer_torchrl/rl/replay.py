@@ -10,8 +10,8 @@ sampled, uint8 as the live ``observation`` is (the network divides by 255).
 
 Layout (TorchRL's parts, one slot per screen, in time order around the ring):
 
-* ``ReplayBuffer`` + ``LazyTensorStorage(capacity)`` + the default ``RoundRobinWriter``: the
-  ring. Slot fields: ``frame`` (uint8 [3, 144, 192]), ``action``, ``reward``, ``done``,
+* ``ReplayBuffer`` + :class:`FrameStorage` (``LazyTensorStorage``, gathering with
+  ``index_select``) + the default ``RoundRobinWriter``: the ring. Slot fields: ``frame`` (uint8 [3, 144, 192]), ``action``, ``reward``, ``done``,
   ``terminated`` (of the step taken from that screen), ``has_transition`` (False for an
   episode's last screen, which was never acted in), ``pos`` (absolute write count) and
   ``episode_start`` (``pos`` of the episode's first screen).
@@ -39,7 +39,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase, is_tensor_collection
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.envs.transforms import Compose, Transform
@@ -51,11 +51,69 @@ __all__ = [
     "FramePairReplayConfig",
     "FramePairSampler",
     "FrameReplay",
+    "FrameStorage",
+    "index_rows",
     "RebuildFramePairs",
     "StreamReplay",
 ]
 
 FRAME_KEY = "frame"
+
+
+def index_rows(x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """``x[rows]`` for a 1-d int64 ``rows``, with ``index_select``, the memory format kept.
+
+    The same values as ``x[rows]``. Advanced indexing gathers uint8 frames several times more
+    slowly than ``index_select`` here, and ``index_select`` alone returns NCHW for an NHWC
+    input; an NHWC tensor is gathered as the dense ``[N, H, W, C]`` it is.
+
+    Examples:
+        >>> import torch
+        >>> x = torch.arange(24).view(4, 6).to(torch.uint8)
+        >>> torch.equal(index_rows(x, torch.tensor([3, 1])), x[[3, 1]])
+        True
+    """
+    if (
+        x.dim() == 4
+        and not x.is_contiguous()
+        and x.is_contiguous(memory_format=torch.channels_last)
+    ):
+        return x.permute(0, 2, 3, 1).index_select(0, rows).permute(0, 3, 1, 2)
+    return x.index_select(0, rows)
+
+
+class FrameStorage(LazyTensorStorage):
+    """TorchRL's ``LazyTensorStorage`` that gathers a tensor of indices with ``index_select``.
+
+    A sample reads 4 frames a transition (128 uint8 frames for a batch of 32). A TensorDict's
+    ``storage[index]`` gathers them with advanced indexing, which on uint8 frames costs
+    several times what ``torch.index_select`` does (``BENCHMARKS.md``, "Replay sampling");
+    the values are the same. Every other read (slices, ints) is ``LazyTensorStorage``'s.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> storage = FrameStorage(10)
+        >>> storage.set(torch.arange(5), TensorDict(x=torch.arange(5) * 10, batch_size=[5]))
+        >>> storage.get(torch.tensor([[4, 0], [1, 1]]))["x"].tolist()
+        [[40, 0], [10, 10]]
+    """
+
+    def get(self, index):
+        if (
+            isinstance(index, torch.Tensor)
+            and index.dtype == torch.long
+            and index.dim() >= 1
+            and self.initialized
+            and is_tensor_collection(self._storage)
+        ):
+            if len(index) and int(index.max()) >= len(self):
+                raise IndexError(f"index {int(index.max())} beyond the {len(self)} filled slots")
+            flat = index.reshape(-1)
+            return self._storage.apply(
+                lambda x: index_rows(x, flat).unflatten(0, index.shape), batch_size=index.shape
+            )
+        return super().get(index)
 
 
 class FramePairSampler(Sampler):
@@ -239,7 +297,7 @@ class FrameReplay:
         self.capacity, self.gap = int(capacity), int(gap)
         self.sampler = FramePairSampler(gap)
         self.buffer = ReplayBuffer(
-            storage=LazyTensorStorage(self.capacity),
+            storage=FrameStorage(self.capacity),
             sampler=self.sampler,
             transform=RebuildFramePairs(reuse_sample_buffer, channels_last, transform),
         )
