@@ -315,7 +315,7 @@ def _is_write_failure(err: BaseException) -> bool:
     Looked up lazily: the CLI imports no torch before a command needs it, and a
     :class:`~steer_torchrl.data.RecordingWriteError` exists only once the recorder ran.
     """
-    recorder = sys.modules.get("steer_torchrl.data.recorder")
+    recorder = sys.modules.get("steer_torchrl.data.recording.recorder")
     return isinstance(err, OSError) or (
         recorder is not None and isinstance(err, recorder.RecordingWriteError)
     )

@@ -1,7 +1,7 @@
 """Child processes that do not outlive their parent.
 
 Only the standard library: the recording's writer process imports this module without
-``steer_torchrl``'s packages (see :mod:`steer_torchrl.data.writer_process`).
+``steer_torchrl``'s packages (see :mod:`steer_torchrl.data.recording.writer_process`).
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ from steer_torchrl.data.synthetic import noise_frame, synthetic_sample
 # (first the writer process's pid, or 0).
 CHILD = r"""
 import sys
-from steer_torchrl.data.recorder import Recorder
+from steer_torchrl.data.recording.recorder import Recorder
 from steer_torchrl.data.synthetic import noise_frame, synthetic_sample
 
 background = {"1": True, "0": False}.get(sys.argv[2], sys.argv[2])
@@ -98,7 +98,7 @@ def test_forgotten_close_still_completes_the_file(tmp_path, background):
     path = tmp_path / "forgotten.mcap"
     script = (
         "import sys\n"
-        "from steer_torchrl.data.recorder import Recorder\n"
+        "from steer_torchrl.data.recording.recorder import Recorder\n"
         "from steer_torchrl.data.synthetic import noise_frame\n"
         "rec = Recorder(sys.argv[1], background=sys.argv[2])\n"
         "for i in range(12):\n"

@@ -17,7 +17,7 @@ from steer_torchrl.data import (
     read_recordings,
     summarize,
 )
-from steer_torchrl.data import mcap_format as fmt
+from steer_torchrl.data.recording import mcap_format as fmt
 from steer_torchrl.data.synthetic import noise_frame, write_synthetic
 
 

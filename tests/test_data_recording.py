@@ -10,7 +10,7 @@ import torch
 from mcap.reader import make_reader
 
 from steer_torchrl.data import Recorder, read_recordings, summarize
-from steer_torchrl.data import mcap_format as fmt
+from steer_torchrl.data.recording import mcap_format as fmt
 from steer_torchrl.data.synthetic import noise_frame, synthetic_sample, write_synthetic
 
 
@@ -166,7 +166,7 @@ def test_summarize(tmp_path):
 
 
 def test_summarize_reads_no_chunk_of_a_closed_file(tmp_path, monkeypatch):
-    from steer_torchrl.data import scan
+    from steer_torchrl.data.recording import scan
 
     path = write_synthetic(tmp_path / "s.mcap", 15)
     monkeypatch.setattr(scan.McapScan, "messages", lambda *a, **k: pytest.fail("scanned"))

@@ -9,9 +9,9 @@ import signal
 import pytest
 
 from steer_torchrl.data import Recorder, read_recordings, summarize
-from steer_torchrl.data import mcap_format as fmt
-from steer_torchrl.data.mcap_writer import raw_image_head
-from steer_torchrl.data.recorder import default_background
+from steer_torchrl.data.recording import mcap_format as fmt
+from steer_torchrl.data.recording.mcap_writer import raw_image_head
+from steer_torchrl.data.recording.recorder import default_background
 from steer_torchrl.data.synthetic import noise_frame, synthetic_sample, write_synthetic
 
 
@@ -124,15 +124,15 @@ def test_a_forks_copy_does_not_close_the_recording(tmp_path):
 
 
 def test_a_writer_that_cannot_start_fails_the_constructor(tmp_path, monkeypatch):
-    from steer_torchrl.data import writer_process
+    from steer_torchrl.data.recording import writer_process
 
-    monkeypatch.setattr(writer_process, "_DATA_DIR", tmp_path / "nowhere")
+    monkeypatch.setattr(writer_process, "_RECORDING_DIR", tmp_path / "a" / "b" / "nowhere")
     with pytest.raises(RuntimeError, match="cannot record.*ModuleNotFoundError.*while starting"):
         Recorder(tmp_path / "x.mcap", background="process")
 
 
 def test_without_eventfd_the_bell_is_a_pipe(tmp_path, monkeypatch):
-    from steer_torchrl.data import writer_process
+    from steer_torchrl.data.recording import writer_process
 
     monkeypatch.setattr(writer_process, "_EVENTFD", False)
     path = write_synthetic(tmp_path / "pipe.mcap", 23, background="process")

@@ -7,7 +7,7 @@ import torch
 
 from steer_torchrl.artifacts import load_network
 from steer_torchrl.data.frames import FrameDataset
-from steer_torchrl.data.reader import read_recordings
+from steer_torchrl.data.recording.reader import read_recordings
 from steer_torchrl.models import make_policy_module
 from steer_torchrl.record import record
 from steer_torchrl.stages import (

@@ -29,7 +29,7 @@ import torch  # noqa: E402
 
 import steer_torchrl.record as session  # noqa: E402
 from steer_torchrl.data import Recorder  # noqa: E402
-from steer_torchrl.data.recorder import default_background  # noqa: E402
+from steer_torchrl.data.recording.recorder import default_background  # noqa: E402
 from steer_torchrl.record import record  # noqa: E402
 
 MODES = ("default", "process", "inline")

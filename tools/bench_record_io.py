@@ -24,12 +24,12 @@ import cv2
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from steer_torchrl.data.mcap_format import (
+from steer_torchrl.data.recording.mcap_format import (
     encode_raw_image,
     raw_image_descriptor_set,
     raw_image_prefix,
 )
-from steer_torchrl.data.mcap_writer import ChunkWriter
+from steer_torchrl.data.recording.mcap_writer import ChunkWriter
 from steer_torchrl.data.synthetic import road_frame
 
 

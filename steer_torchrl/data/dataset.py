@@ -10,9 +10,9 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from .reader import read_recordings
+from .recording.reader import read_recordings
+from .recording.table import PathLike
 from .splits import block_split
-from .table import PathLike
 
 _SOURCES = "recordings.json"  # beside tensordict's meta.json: which files the memmap holds
 

@@ -113,7 +113,7 @@ class FrameDataset:
         import shutil
         import tempfile
 
-        from steer_torchrl.data.reader import read_recordings
+        from steer_torchrl.data.recording.reader import read_recordings
 
         if scratch_dir is None:
             return cls(read_recordings(paths, progress=progress), env, progress=progress)

@@ -8,7 +8,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .recorder import Recorder
+from .recording.recorder import Recorder
 
 
 def road_frame(i: int, height: int = 288, width: int = 384) -> np.ndarray:

@@ -60,22 +60,23 @@ import numpy as np
 from .mcap_writer import ChunkWriter
 from .writer_child import ACK, DONE, ERROR, HEAD, READY
 
-_DATA_DIR = Path(__file__).resolve().parent
+_RECORDING_DIR = Path(__file__).resolve().parent
 
 # Runs in the child: stand-in packages, so that only writer_child, mcap_writer and processes
 # are imported.
 BOOTSTRAP = """\
 import os, sys, types
 try:
-    for name, path in (("steer_torchrl", sys.argv[1]), ("steer_torchrl.data", sys.argv[2])):
+    packages = ("steer_torchrl", "steer_torchrl.data", "steer_torchrl.data.recording")
+    for name, path in zip(packages, sys.argv[1:4]):
         module = types.ModuleType(name)
         module.__path__ = [path]
         sys.modules[name] = module
-    from steer_torchrl.data.writer_child import main
+    from steer_torchrl.data.recording.writer_child import main
 except BaseException as e:
-    os.write(int(sys.argv[5]), b"!" + repr(e).encode() + b", while starting")
+    os.write(int(sys.argv[6]), b"!" + repr(e).encode() + b", while starting")
     os._exit(1)
-os._exit(main(sys.argv[3:]))  # no interpreter teardown: close() waits for this exit
+os._exit(main(sys.argv[4:]))  # no interpreter teardown: close() waits for this exit
 """
 
 
@@ -162,7 +163,11 @@ class WriterProcess:
         fds += tuple(fd for fd in (self._event, self._ack_event) if fd >= 0)
         try:
             self._proc = _spawn(
-                [sys.executable, "-c", BOOTSTRAP, str(_DATA_DIR.parent), str(_DATA_DIR)]
+                [sys.executable, "-c", BOOTSTRAP]
+                + [
+                    str(d)
+                    for d in (_RECORDING_DIR.parents[1], _RECORDING_DIR.parent, _RECORDING_DIR)
+                ]
                 + [str(fd) for fd in fds[:5]]
                 + [str(self._event), str(self._ack_event), str(os.getpid())],
                 pass_fds=fds,

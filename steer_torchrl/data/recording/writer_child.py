@@ -41,7 +41,7 @@ import struct
 import sys
 import traceback
 
-from ..processes import die_with_parent
+from ...processes import die_with_parent
 from .mcap_writer import ChunkWriter, raw_image_head
 
 HEAD = struct.Struct("<I")  # the length of each message on the pipe

@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import UserError
+from ...errors import UserError
 from .mcap_writer import raw_image_head, varint
 
 FORMAT_NAME = "steer-torchrl-recording"
