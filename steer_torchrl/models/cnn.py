@@ -305,9 +305,10 @@ class PaperCNN(nn.Module):
         return x.reshape(-1, *x.shape[-3:]), batch
 
     def _trunk_flat(self, x: torch.Tensor) -> torch.Tensor:
-        x = network_input(x, self.cfg)
+        # NHWC first, while still uint8: a quarter of the bytes a float transpose moves
+        x = network_input(channels_last_like(x, self.features.conv1.weight), self.cfg)
         with conv_autocast(self.cfg, x):
-            z = run_layers(list(self.features), channels_last_like(x, self.features.conv1.weight))
+            z = run_layers(list(self.features), x)
         return torch.relu(self.fc(z.flatten(1).to(self.fc.weight.dtype)))
 
     def trunk(self, x: torch.Tensor) -> torch.Tensor:

@@ -87,7 +87,7 @@ class FusedCNNs(nn.Module):
         first = convs[0].weight
         weight = channels_last_like(torch.cat([c.weight for c in convs]), first)
         bias = torch.cat([c.bias for c in convs])
-        flat = channels_last_like(network_input(flat, self.nets[0].cfg), first)
+        flat = network_input(channels_last_like(flat, first), self.nets[0].cfg)  # NHWC as uint8
         with conv_autocast(self.nets[0].cfg, flat):
             z = run_layers(
                 list(self.nets[0].features)[:3], flat, lambda j, c, h: F.conv2d(h, weight, bias)

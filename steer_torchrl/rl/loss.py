@@ -38,29 +38,29 @@ __all__ = ["CachedTargetDQNLoss", "make_learner", "margin_loss", "restart_penalt
 class CachedTargetDQNLoss(DQNLoss):
     """``DQNLoss(double_dqn=True)`` with ``Q_theta~(s')`` cached per sampled transition.
 
-        Takes ``DQNLoss``'s arguments (``double_dqn`` must be True). The sample must carry
-        ``index`` (the transition's position, as :class:`~steer_torchrl.rl.replay.FrameReplay`
-        writes it) and may carry ``stream`` (which of several replay streams it came from). Counts
-        ``target_lookups`` / ``target_hits`` for the record.
+    Takes ``DQNLoss``'s arguments (``double_dqn`` must be True). The sample must carry
+    ``index`` (the transition's position, as :class:`~steer_torchrl.rl.replay.FrameReplay`
+    writes it) and may carry ``stream`` (which of several replay streams it came from). Counts
+    ``target_lookups`` / ``target_hits`` for the record.
 
-        Examples:
-            >>> import torch
-            >>> from tensordict import TensorDict
-            >>> from steer_torchrl.models import PaperCNN, make_qvalue_module
-            >>> loss = CachedTargetDQNLoss(make_qvalue_module(PaperCNN(head="q", dropout=0.0)),
-            ...                            loss_function="l2", delay_value=True, double_dqn=True)
-            >>> obs = torch.rand(4, 6, 144, 192)
-            >>> sample = TensorDict({"observation": obs, "action": torch.eye(3)[[0, 1, 2, 0]].long(),
-            ...     "index": torch.tensor([7, 8, 7, 9]),
-            ...     "next": {"observation": obs.flip(0), "reward": torch.zeros(4, 1),
-            ...              "done": torch.zeros(4, 1, dtype=torch.bool),
-            ...              "terminated": torch.zeros(4, 1, dtype=torch.bool)}}, batch_size=[4])
-            >>> _ = loss(sample)
-            >>> loss.target_hits, loss.target_lookups  # 7 twice: computed once; 8 and 9 new
-            (1, 4)
-            >>> _ = loss(sample)  # theta~ unchanged: all four from the cache
-            >>> loss.target_hits, loss.target_lookups
-            (5, 8)
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from steer_torchrl.models import PaperCNN, make_qvalue_module
+        >>> loss = CachedTargetDQNLoss(make_qvalue_module(PaperCNN(head="q", dropout=0.0)),
+        ...                            loss_function="l2", delay_value=True, double_dqn=True)
+        >>> obs = torch.rand(4, 6, 144, 192)
+        >>> sample = TensorDict({"observation": obs, "action": torch.eye(3)[[0, 1, 2, 0]].long(),
+        ...     "index": torch.tensor([7, 8, 7, 9]),
+        ...     "next": {"observation": obs.flip(0), "reward": torch.zeros(4, 1),
+        ...              "done": torch.zeros(4, 1, dtype=torch.bool),
+        ...              "terminated": torch.zeros(4, 1, dtype=torch.bool)}}, batch_size=[4])
+        >>> _ = loss(sample)
+        >>> loss.target_hits, loss.target_lookups  # 7 twice: computed once; 8 and 9 new
+        (1, 4)
+        >>> _ = loss(sample)  # theta~ unchanged: all four from the cache
+        >>> loss.target_hits, loss.target_lookups
+        (5, 8)
     """
 
     def __init__(self, *args, **kwargs) -> None:
