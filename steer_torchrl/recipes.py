@@ -44,6 +44,8 @@ import json
 import os
 import threading
 import time
+import types
+import typing
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, Optional
@@ -86,44 +88,99 @@ class RecipeError(UserError, ValueError):
     """A recipe or override the user can fix; one line naming the problem and the valid names."""
 
 
-@dataclasses.dataclass
-class RecordSchema:
-    """What the scripted instructors record (paper: ~70 000 demos, ~30 000 reward labels).
+def schema_of(
+    cls: type,
+    name: str,
+    doc: str,
+    exclude: Sequence[str] = (),
+    extra: Sequence[tuple[str, Any, Any]] = (),
+) -> type:
+    """A recipe section's structured-config schema, derived from a stage's own dataclass.
+
+    ``cls``'s fields and defaults, less ``exclude`` (what the recipe sets elsewhere), after
+    ``extra`` (``(name, type, dataclasses.field(...))``: the recipe's own settings of that
+    section). Derived, so the recipe's keys and the stage's config cannot drift; OmegaConf
+    needs real types, not the string annotations of a ``from __future__ import annotations``
+    module, and ``Optional[X]`` rather than ``X | None``.
+    """
+    hints = typing.get_type_hints(cls)
+    fields: list[tuple[str, Any, Any]] = list(extra)
+    for f in dataclasses.fields(cls):
+        if f.name in exclude:
+            continue
+        tp = hints[f.name]
+        if isinstance(tp, types.UnionType):
+            tp = typing.Union[tp.__args__]  # noqa: UP007
+        if f.default_factory is not dataclasses.MISSING:
+            default = dataclasses.field(default_factory=f.default_factory)
+        else:
+            default = dataclasses.field(default=f.default)
+        fields.append((f.name, tp, default))
+    schema = dataclasses.make_dataclass(name, fields)
+    schema.__doc__ = doc
+    return schema
+
+
+def _record_schema() -> type:
+    from steer_torchrl.record import RecordConfig
+
+    def files():
+        return dataclasses.field(default_factory=list)
+
+    return schema_of(
+        RecordConfig,
+        "RecordSchema",
+        """What the scripted instructors record (paper: ~70 000 demos, ~30 000 reward labels).
+
+    :class:`~steer_torchrl.record.RecordConfig`'s fields, less ``label_kmh`` (the env's
+    ``cruise_kmh``) and ``beta`` (``dagger.beta``), after the recipe's own:
 
     ``tracks``: where demonstrations and safety data are recorded, the frames split evenly
     (paper: Black Cat County, Imola and Nurburgring); empty = ``env.game.track`` alone. Reward
-    labels are taken on ``env.game.track``, the track of stage 5.
-    """
-
-    tracks: list[str] = dataclasses.field(default_factory=list)
-    #: existing recordings (e.g. made at the keyboard) a stage takes instead of, or beside, what
-    #: it records: ``demos_frames=0 'demos_from=[me.mcap]'`` trains on a person's demonstrations
-    demos_from: list[str] = dataclasses.field(default_factory=list)
-    reward_from: list[str] = dataclasses.field(default_factory=list)
-    safety_from: list[str] = dataclasses.field(default_factory=list)
-    demos_frames: int = 3000
-    reward_frames: int = 2000
-    safety_frames: int = 2000
-    demo_kmh: float = 60.0
-    key_noise: float = 0.02
-    reaction_delay: int = 0
-    wander: float = 0.15
-    burst_prob: float = 0.02
-    explore: float = 0.03
+    labels are taken on ``env.game.track``, the track of stage 5. ``*_from``: existing
+    recordings (e.g. made at the keyboard) a stage takes instead of, or beside, what it
+    records: ``demos_frames=0 'demos_from=[me.mcap]'`` trains on a person's demonstrations.
+    ``*_frames``: each recording stage's budget.
+    """,
+        exclude=("label_kmh", "beta"),
+        extra=[
+            ("tracks", list[str], files()),
+            ("demos_from", list[str], files()),
+            ("reward_from", list[str], files()),
+            ("safety_from", list[str], files()),
+            ("demos_frames", int, dataclasses.field(default=3000)),
+            ("reward_frames", int, dataclasses.field(default=2000)),
+            ("safety_frames", int, dataclasses.field(default=2000)),
+        ],
+    )
 
 
-@dataclasses.dataclass
-class DaggerSchema:
-    """DAgger after imitation (stage ``dagger``): P drives, the instructor's keys correct it.
+def _dagger_schema() -> type:
+    from steer_torchrl.stages.dagger import DAggerConfig
 
-    Retraining uses ``stage.imitation`` with ``epochs`` epochs, warm-started from the last P.
-    """
+    return schema_of(
+        DAggerConfig,
+        "DaggerSchema",
+        """DAgger after imitation (stage ``dagger``): P drives, the instructor's keys correct it.
 
-    rounds: int = 2
-    frames: int = 5000
-    beta: float = 0.0
-    epochs: int = 3
-    warm_start: bool = True
+    :class:`~steer_torchrl.stages.dagger.DAggerConfig`'s settings of the rounds; retraining
+    uses ``stage.imitation`` with ``epochs`` epochs (warm-started from the last P with
+    ``warm_start``), the instructor ``record``, the seed the recipe's.
+    """,
+        exclude=("imitation", "record", "seed", "eval_runs", "eval_seconds"),
+        extra=[("epochs", int, dataclasses.field(default=3))],
+    )
+
+
+RecordSchema = _record_schema()
+DaggerSchema = _dagger_schema()
+TrainSchema = schema_of(
+    TrainConfig,
+    "TrainSchema",
+    """A supervised stage's optimisation: :class:`~steer_torchrl.training.TrainConfig`'s fields,
+    less the seed and the device (the recipe's ``seed`` and ``device``).""",
+    exclude=("seed", "device"),
+)
 
 
 @dataclasses.dataclass
@@ -137,14 +194,14 @@ class ModelSchema:
 class StageSchema:
     """Optimisation of each supervised stage."""
 
-    unsupervised: TrainConfig = dataclasses.field(
-        default_factory=lambda: TrainConfig(epochs=2, select="neg_loss")
+    unsupervised: TrainSchema = dataclasses.field(
+        default_factory=lambda: TrainSchema(epochs=2, select="neg_loss")
     )
-    imitation: TrainConfig = dataclasses.field(
-        default_factory=lambda: TrainConfig(epochs=4, lr=2e-3)
+    imitation: TrainSchema = dataclasses.field(
+        default_factory=lambda: TrainSchema(epochs=4, lr=2e-3)
     )
-    reward: TrainConfig = dataclasses.field(default_factory=lambda: TrainConfig(epochs=4, lr=2e-3))
-    safety: TrainConfig = dataclasses.field(default_factory=lambda: TrainConfig(epochs=4, lr=2e-3))
+    reward: TrainSchema = dataclasses.field(default_factory=lambda: TrainSchema(epochs=4, lr=2e-3))
+    safety: TrainSchema = dataclasses.field(default_factory=lambda: TrainSchema(epochs=4, lr=2e-3))
     use_encoder: bool = False
     reward_ablation_fraction: float = 0.2
     unsafe_recall: float = 0.95
@@ -167,42 +224,42 @@ class InstructorSchema:
     scale: int = 2
 
 
-@dataclasses.dataclass
-class LoggerSchema:
-    """The TorchRL logger the stages also log to (``metrics.csv`` is always written): a kind of
-    :data:`steer_torchrl.loggers.LOGGERS` (``csv``, ``tensorboard``, ``wandb``, ``mlflow``);
-    in no cache hash."""
+def _logger_schema() -> type:
+    from steer_torchrl.loggers import LoggerConfig
 
-    kind: str = "csv"
+    return schema_of(
+        LoggerConfig,
+        "LoggerSchema",
+        """The TorchRL logger the stages also log to (``metrics.csv`` is always written): a kind of
+    :data:`steer_torchrl.loggers.LOGGERS` (``csv``, ``tensorboard``, ``wandb``, ``mlflow``);
+    :class:`~steer_torchrl.loggers.LoggerConfig`'s fields less ``run_dir`` (the run's); in no
+    cache hash.""",
+        exclude=("run_dir",),
+    )
+
+
+LoggerSchema = _logger_schema()
 
 
 def _rl_schema() -> type:
-    """Stage 5 in a recipe: :class:`~steer_torchrl.rl.RLConfig`'s fields and defaults
-    (the arm, env and seed come from the recipe), plus which arms to run, the arm repeated
-    with the 20%-label reward, how long P drives to measure its own average reward, and how
-    many arms train side by side (one process each).
-
-    Built from ``RLConfig`` so the two cannot drift; OmegaConf needs real types, not the
-    string annotations of a ``from __future__ import annotations`` module.
-    """
     from steer_torchrl.rl import ARMS, RLConfig
 
-    types = {"int": int, "float": float, "str": str, "bool": bool, "float | None": Optional[float]}  # noqa: UP045
-    fields: list[tuple[str, Any, Any]] = [
-        (
-            "arms",
-            list[str],
-            dataclasses.field(default_factory=lambda: list(ARMS)),
-        ),
-        ("ablation_arm", Optional[str], dataclasses.field(default=None)),  # noqa: UP045
-        ("p_reward_seconds", float, dataclasses.field(default=60.0)),
-        # arms trained at once, each in its own process with rl.threads torch threads
-        ("parallel_arms", int, dataclasses.field(default=1)),
-    ]
-    for f in dataclasses.fields(RLConfig):
-        if f.name not in ("arm", "env", "seed", "collector"):
-            fields.append((f.name, types[str(f.type)], dataclasses.field(default=f.default)))
-    return dataclasses.make_dataclass("RLSchema", fields)
+    return schema_of(
+        RLConfig,
+        "RLSchema",
+        """Stage 5 in a recipe: :class:`~steer_torchrl.rl.RLConfig`'s fields and defaults (the
+    arm, env, seed and collector come from the recipe), after which arms to run, the arm
+    repeated with the 20%-label reward, how long P drives to measure its own average reward,
+    and how many arms train side by side (one process each, ``rl.threads`` torch threads).
+    """,
+        exclude=("arm", "env", "seed", "collector", "device"),
+        extra=[
+            ("arms", list[str], dataclasses.field(default_factory=lambda: list(ARMS))),
+            ("ablation_arm", Optional[str], dataclasses.field(default=None)),  # noqa: UP045
+            ("p_reward_seconds", float, dataclasses.field(default=60.0)),
+            ("parallel_arms", int, dataclasses.field(default=1)),
+        ],
+    )
 
 
 RLSchema = _rl_schema()
@@ -216,6 +273,8 @@ class RunSchema:
     description: str = ""
     run_dir: str = ""
     seed: int = 0
+    #: where the networks train and act (``auto``: the GPU where there is one; ``cpu``, ``cuda``)
+    device: str = "auto"
     stages: list[str] = dataclasses.field(default_factory=list)
     #: times stages 3 and 5 run: rounds 2.. label the states the previous round's agent visits
     rounds: int = 1
@@ -399,11 +458,13 @@ def load_recipe(
         except (ValueError, KeyError, TypeError) as err:
             msg = err.args[0] if isinstance(err, KeyError) and err.args else str(err)
             raise RecipeError(f"recipe {name!r}: bad setting in {section}: {msg}") from None
+    from steer_torchrl.devices import resolve_device
     from steer_torchrl.models.precision import resolve_conv_dtype
 
     # rl.conv_dtype=auto resolved once, here: the run's config.yaml and stage 5's cache key
     # hold the precision it actually runs in (a machine that resolves otherwise reruns it).
     cfg.rl.conv_dtype = resolve_conv_dtype(cfg.rl.conv_dtype)
+    cfg.device = str(resolve_device(cfg.device))  # likewise: the device it runs on
     return cfg
 
 
@@ -431,19 +492,11 @@ def stage_configs(cfg: DictConfig) -> dict[str, Any]:
     from steer_torchrl.rl.collectors import CollectorConfig
     from steer_torchrl.stages import ImitationConfig, RewardConfig, SafetyConfig
     from steer_torchrl.stages import UnsupervisedConfig as Unsupervised
-    from steer_torchrl.stages.dagger import DAggerConfig
+    from steer_torchrl.stages.dagger import dagger_config_of
     from steer_torchrl.stages.node import cnn_of, env_of, record_config_of, train_of
 
     def train(key: str):
-        return train_of(cfg.stage[key], cfg.seed)
-
-    def dagger():
-        d = cfg.dagger
-        imitation = ImitationConfig(train=train("imitation"), cnn=cnn_of(cfg, "policy"))
-        return DAggerConfig(
-            rounds=d.rounds, frames=d.frames, beta=d.beta, warm_start=d.warm_start,
-            imitation=imitation, record=record_config_of(cfg), seed=cfg.seed,
-        )  # fmt: skip
+        return train_of(cfg, key)
 
     return {
         "'env'": lambda: env_of(cfg),
@@ -460,7 +513,7 @@ def stage_configs(cfg: DictConfig) -> dict[str, Any]:
             unsafe_recall=cfg.stage.unsafe_recall,
             required_accuracy=cfg.stage.required_accuracy,
         ),
-        "'dagger'": dagger,
+        "'dagger'": lambda: dagger_config_of(cfg),
         "'collector'": lambda: CollectorConfig.from_mapping(cfg.collector),
         "'rl'": lambda: rl_configs(cfg),
         "'logger'": lambda: LoggerConfig(kind=cfg.logger.kind),

@@ -30,6 +30,7 @@ from torch import nn
 from steer_torchrl.atomic import atomic_open, atomic_path
 from steer_torchrl.checkpoint import load_artifact, save_atomic
 from steer_torchrl.data.frames import FrameDataset
+from steer_torchrl.devices import check_device, resolve_device, to_device
 from steer_torchrl.loggers import LoggerConfig, close_logger, log_row, make_logger
 
 __all__ = ["TrainConfig", "fit", "plot_curves", "seed_everything", "split"]
@@ -51,6 +52,9 @@ class TrainConfig:
         seed: seeds initialisation, the split and the shuffling.
         select: the validation metric whose best epoch is kept.
         threads: torch threads (0 leaves torch's default).
+        device: where the network trains (:mod:`steer_torchrl.devices`: ``auto`` is the GPU
+            where there is one). Batches move there from pinned memory; the network comes back
+            to the CPU when ``fit`` returns, so its artifact loads anywhere.
     """
 
     epochs: int = 5
@@ -62,6 +66,10 @@ class TrainConfig:
     seed: int = 0
     select: str = "accuracy"
     threads: int = 0
+    device: str = "auto"
+
+    def __post_init__(self) -> None:
+        check_device(self.device)
 
 
 def split(data: FrameDataset, cfg: TrainConfig) -> tuple[torch.Tensor, torch.Tensor]:
@@ -95,7 +103,12 @@ def seed_everything(seed: int) -> None:
 
 
 def _evaluate(
-    model: nn.Module, data: FrameDataset, idx: torch.Tensor, loss_fn: LossFn, batch_size: int
+    model: nn.Module,
+    data: FrameDataset,
+    idx: torch.Tensor,
+    loss_fn: LossFn,
+    batch_size: int,
+    device: torch.device,
 ):
     model.eval()
     totals: dict[str, float] = {}
@@ -103,7 +116,7 @@ def _evaluate(
     with torch.no_grad():
         for start in range(0, len(idx), batch_size * 4):
             part = idx[start : start + batch_size * 4]
-            loss, stats = loss_fn(model, data.batch(part))
+            loss, stats = loss_fn(model, to_device(data.batch(part), device))
             for k, v in {"loss": float(loss.detach()), **stats}.items():
                 totals[k] = totals.get(k, 0.0) + v * len(part)
             n += len(part)
@@ -175,6 +188,8 @@ def fit(
     out_dir.mkdir(parents=True, exist_ok=True)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    device = resolve_device(cfg.device)
+    model.to(device)
     optim = torch.optim.Adam(params or model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     rows: list[dict[str, Any]] = []
@@ -202,7 +217,7 @@ def fit(
         sums: dict[str, float] = {}
         for s in range(steps):
             part = order[s * cfg.batch_size : (s + 1) * cfg.batch_size]
-            loss, stats = loss_fn(model, data.batch(part))
+            loss, stats = loss_fn(model, to_device(data.batch(part), device))
             optim.zero_grad(set_to_none=True)
             loss.backward()
             optim.step()
@@ -213,7 +228,7 @@ def fit(
                 bar.update(1)
                 bar.set_postfix(epoch=epoch, loss=f"{loss_value:.3f}", refresh=False)
         train = {k: v / len(train_idx) for k, v in sums.items()}
-        val = _evaluate(model, data, val_idx, loss_fn, cfg.batch_size)
+        val = _evaluate(model, data, val_idx, loss_fn, cfg.batch_size, device)
         row = {"epoch": epoch}
         row |= {f"train_{k}": round(v, 6) for k, v in train.items()}
         row |= {f"val_{k}": round(v, 6) for k, v in val.items()}
@@ -246,5 +261,6 @@ def fit(
     close_logger(log)
     if best_state is not None:
         model.load_state_dict(best_state)
+    model.to("cpu")
     best = {k[4:]: v for k, v in rows[best_epoch].items() if k.startswith("val_")} if rows else {}
     return {"best_epoch": best_epoch, "best": best, "rows": rows, "resumed_from": start_epoch}

@@ -189,16 +189,40 @@ def test_missing_upstream_stage_is_named(tmp_path):
         run_recipe("quickstart", [f"run_dir={tmp_path}", "stages=[record_reward]"], progress=False)
 
 
-def test_rl_schema_mirrors_the_rl_stage_config():
+def _schemas():
+    from steer_torchrl import recipes
+    from steer_torchrl.loggers import LoggerConfig
+    from steer_torchrl.record import RecordConfig
+    from steer_torchrl.rl import RLConfig
+    from steer_torchrl.stages.dagger import DAggerConfig
+    from steer_torchrl.training import TrainConfig
+
+    return [  # (recipe section schema, the stage's config, what the recipe sets elsewhere)
+        (recipes.RLSchema, RLConfig, {"arm", "env", "seed", "collector", "device"}),
+        (recipes.RecordSchema, RecordConfig, {"label_kmh", "beta"}),
+        (recipes.DaggerSchema, DAggerConfig,
+         {"imitation", "record", "seed", "eval_runs", "eval_seconds"}),
+        (recipes.TrainSchema, TrainConfig, {"seed", "device"}),
+        (recipes.LoggerSchema, LoggerConfig, {"run_dir"}),
+    ]  # fmt: skip
+
+
+@pytest.mark.parametrize("schema, config, elsewhere", _schemas())
+def test_each_recipe_section_is_derived_from_its_stage_config(schema, config, elsewhere):
     import dataclasses
 
-    from steer_torchrl.recipes import RLSchema
-    from steer_torchrl.rl import RLConfig
+    def defaults(cls):
+        out = {}
+        for f in dataclasses.fields(cls):
+            factory = f.default_factory
+            out[f.name] = factory() if factory is not dataclasses.MISSING else f.default
+        return out
 
-    stage = {f.name: f.default for f in dataclasses.fields(RLConfig)}
-    schema = {f.name: f.default for f in dataclasses.fields(RLSchema)}
-    for name in set(stage) - {"arm", "env", "seed", "collector"}:
-        assert schema[name] == stage[name], name
+    stage, section = defaults(config), defaults(schema)
+    assert set(stage) - elsewhere <= set(section)  # every stage setting is a recipe key
+    for name in set(stage) - elsewhere:
+        assert section[name] == stage[name], name
+    assert not elsewhere & set(section)  # and nothing set elsewhere is one twice
 
 
 ROUNDS_TINY = [

@@ -16,6 +16,7 @@ from tensordict import TensorDict
 
 from steer_torchrl.artifacts import load_network
 from steer_torchrl.checkpoint import load_artifact
+from steer_torchrl.devices import resolve_device
 from steer_torchrl.models import PaperCNN
 from steer_torchrl.rl import (
     ARMS,
@@ -72,6 +73,8 @@ def test_every_arm_runs_a_tiny_budget(arm, nets, tmp_path):
         assert all(math.isfinite(float(r[key])) for r in rows), key
     assert all(0 <= float(r["q_p_agreement"]) <= 1 for r in rows)
     assert -1 <= res["avg_reward"] <= 1 and res["td_loss"] >= 0
+    assert res["device"] == str(resolve_device("auto"))  # where it ran, recorded
+    assert art["metrics"]["device"] == res["device"]
 
 
 def test_q_p_agreement_compares_qs_greedy_key_with_ps():

@@ -3,11 +3,16 @@
 Both sides drive the same game (county by default) through the same TorchRL env,
 ``make_rl_env`` (game, CruiseControl, RestartDetector, Preprocess, mask, FramePair) and are
 paid the same learned reward R(s) of a ``PaperCNN(head="reward")`` (same weights). SB3 gets
-the env through a gymnasium adapter (``tools/sb3_baseline.py``) with R inside it
-(``make_rl_env(cfg, R)``: one batch-1 forward per step, the only way SB3 can receive a
-reward); ``rl()`` scores R(s) itself, batched per collector batch on the learner side (its
-design: same values, a fraction of the cost), and that difference is part of what is
-measured. Same network (the
+the env through a gymnasium adapter (``tools/sb3_baseline.py``), in two forms, both run in
+every round at each of ``--sb3-threads``:
+
+* stock SB3: R inside the env (``make_rl_env(cfg, R)``: one batch-1 forward per step), its
+  network NCHW;
+* the fair SB3: what an SB3 user would write to get our stage's two advantages, R scored on
+  each collected batch by a replay-buffer wrapper (``BatchedRewardReplayBuffer``) and NHWC
+  convolutions (``PaperCNNExtractor(channels_last=True)``). The goal is against this one.
+
+``rl()`` scores R(s) itself, batched per collector batch on the learner side. Same network (the
 paper's CNN, SB3 via a features extractor with the same parameters), same ratio of one
 update (batch 32) per 4 frames, replay of 5000, learning from frame ``--learning-starts``
 on, epsilon 0.05 constant, gamma 0.9, Adam 1e-4, target copied every 1000 updates (SB3 counts
@@ -146,16 +151,28 @@ def run_ours(args: argparse.Namespace, learn: bool = True, frames: int | None = 
 
 
 def run_sb3(
-    args: argparse.Namespace, learn: bool = True, frames: int | None = None, threads: int = 0
+    args: argparse.Namespace,
+    learn: bool = True,
+    frames: int | None = None,
+    threads: int = 0,
+    fair: bool = False,
 ) -> dict:
+    """SB3's DQN.learn on the same env; ``fair``: NHWC convolutions and R per collected batch."""
     clock_dir = tempfile.TemporaryDirectory(prefix="bench_e2e_")
     clock = os.path.join(clock_dir.name, "clock.f64")
     cfg = rl_config(args, learn, frames, clock)
     with torch_threads(threads or cfg.threads):
         t0 = time.perf_counter()
-        env = sb3_baseline.TorchRLGymEnv(make_rl_env(cfg, reward_net(args.seed)))
+        r = reward_net(args.seed)
+        if fair:  # R scored by the replay buffer on each collected batch, NHWC as ours
+            env = sb3_baseline.TorchRLGymEnv(make_rl_env(cfg))
+            extra = {"fair": True, "reward_net": r.to_channels_last().eval()}
+        else:  # R inside the env, one batch-1 pass a step
+            env = sb3_baseline.TorchRLGymEnv(make_rl_env(cfg, r))
+            extra = {}
         model = sb3_baseline.make_dqn(
             env,
+            **extra,
             buffer_size=cfg.memory_frames,
             # Learning off: learning_starts 0 so that Q acts from the first step (before it,
             # SB3 draws random actions without a forward pass) and no gradient steps.
@@ -306,7 +323,7 @@ def profile(args: argparse.Namespace, top: int) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0],
-        epilog="Goal (issue 7): ours >= 2x SB3 frames per second at one update per 4 frames.",
+        epilog="Goal: ours >= 2x the fair SB3's frames per second at one update per 4 frames.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("--repeats", type=int, default=3, help="paired rounds (median)")
@@ -402,10 +419,12 @@ def main(argv: list[str] | None = None) -> int:
     keys = ("game", "rl_env", "rl_env_reward", "ours_nolearn", "sb3_nolearn")
     samples: dict[str, list] = {k: [] for k in keys}
     sb3_keys = [f"sb3_t{t}" for t in args.sb3_threads]
+    fair_keys = [f"sb3fair_t{t}" for t in args.sb3_threads]
     trainer_keys = [f"trainer_t{t}" for t in args.trainer_threads]
-    runs: dict[str, list] = {k: [] for k in ["ours", *sb3_keys, *trainer_keys]}
-    ratios: list[float] = []  # ours / the fastest SB3 of the round
-    per_threads: dict[str, list[float]] = {k: [] for k in sb3_keys}  # ours / SB3 at t threads
+    runs: dict[str, list] = {k: [] for k in ["ours", *sb3_keys, *fair_keys, *trainer_keys]}
+    ratios: list[float] = []  # ours / the fastest stock SB3 of the round
+    fair_ratios: list[float] = []  # ours / the fastest fair SB3 of the round
+    per_threads: dict[str, list[float]] = {k: [] for k in sb3_keys + fair_keys}
     for r in range(args.repeats):
         print(f"  round {r + 1}/{args.repeats}", file=sys.stderr, flush=True)
         samples["game"].append(game_fps(args, args.env_steps))
@@ -423,6 +442,10 @@ def main(argv: list[str] | None = None) -> int:
                 for k, t in zip(sb3_keys, args.sb3_threads)
             ]
             + [
+                (k, functools.partial(run_sb3, threads=t, fair=True))
+                for k, t in zip(fair_keys, args.sb3_threads)
+            ]
+            + [
                 (k, functools.partial(run_trainer, threads=t))
                 for k, t in zip(trainer_keys, args.trainer_threads)
             ]
@@ -434,7 +457,8 @@ def main(argv: list[str] | None = None) -> int:
             got[key] = fn(args)
             runs[key].append(got[key])
         ratios.append(got["ours"]["fps"] / max(got[k]["fps"] for k in sb3_keys))
-        for k in sb3_keys:
+        fair_ratios.append(got["ours"]["fps"] / max(got[k]["fps"] for k in fair_keys))
+        for k in sb3_keys + fair_keys:
             per_threads[k].append(got["ours"]["fps"] / got[k]["fps"])
 
     def med(xs):
@@ -459,6 +483,9 @@ def main(argv: list[str] | None = None) -> int:
         [x["fps"] for x in runs["ours"]])  # fmt: skip
     for k, t in zip(sb3_keys, args.sb3_threads):
         row(f"SB3 DQN.learn at {t} thread(s), steady state", [x["fps"] for x in runs[k]])
+    for k, t in zip(fair_keys, args.sb3_threads):
+        row(f"fair SB3 (NHWC, R per batch) at {t} thread(s), steady state",
+            [x["fps"] for x in runs[k]])  # fmt: skip
     for k, t in zip(trainer_keys, args.trainer_threads):
         row(f"ours as TorchRL's DQNTrainer at {t} thread(s), steady state",
             [x["fps"] for x in runs[k]])  # fmt: skip
@@ -466,18 +493,20 @@ def main(argv: list[str] | None = None) -> int:
         ratio = [o["fps"] / x["fps"] for o, x in zip(runs["ours"], runs[k])]
         print(f"{f'ours rl() / DQNTrainer at {t} thread(s)':58} {med(ratio):9.2f}x   rounds: "
               + ", ".join(f"{x:.2f}" for x in ratio))  # fmt: skip
-    for k, t in zip(sb3_keys, args.sb3_threads):
+    for k, t in zip(sb3_keys + fair_keys, args.sb3_threads * 2):
+        name = "fair SB3" if k in fair_keys else "SB3"
         print(
-            f"{f'ours / SB3 at {t} thread(s)':58} {med(per_threads[k]):9.2f}x   rounds: "
+            f"{f'ours / {name} at {t} thread(s)':58} {med(per_threads[k]):9.2f}x   rounds: "
             + ", ".join(f"{x:.2f}" for x in per_threads[k])
         )
-    speedup = med(ratios)
-    print(
-        f"{'ours / SB3 at its best (median of per-round ratios)':58} {speedup:9.2f}x   rounds: "
-        + ", ".join(f"{x:.2f}" for x in ratios)
-    )
+    speedup, fair_speedup = med(ratios), med(fair_ratios)
+    for name, m, xs in (("SB3", speedup, ratios), ("fair SB3", fair_speedup, fair_ratios)):
+        print(
+            f"{f'ours / {name} at its best (median of per-round ratios)':58} {m:9.2f}x   rounds: "
+            + ", ".join(f"{x:.2f}" for x in xs)
+        )
     print()
-    labels = [("ours", "ours rl()")] + [(k, f"SB3 {k[4:]}") for k in sb3_keys]
+    labels = [("ours", "ours rl()")] + [(k, f"SB3 {k[4:]}") for k in sb3_keys + fair_keys]
     for key, label in labels:
         xs = runs[key]
         print(
@@ -493,10 +522,11 @@ def main(argv: list[str] | None = None) -> int:
             )
             + f"; episode ends {[x['episode_ends'] for x in xs]}"
         )
-    goal = speedup >= 2.0
+    goal = fair_speedup >= 2.0
     load1 = os.getloadavg()
     print(
-        f"\nGoal ours >= 2x SB3 frames/s: {'met' if goal else 'NOT met'}. "
+        f"\nGoal ours >= 2x the fair SB3's frames/s: {'met' if goal else 'NOT met'} "
+        f"({fair_speedup:.2f}x; stock SB3 {speedup:.2f}x). "
         f"load average after {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}; "
         f"total {time.perf_counter() - t_start:.0f} s"
     )
@@ -513,8 +543,10 @@ def main(argv: list[str] | None = None) -> int:
             "env_rates_fps": samples,
             "runs": runs,
             "ratios": ratios,
+            "fair_ratios": fair_ratios,
             "ratios_per_sb3_threads": per_threads,
             "speedup": speedup,
+            "fair_speedup": fair_speedup,
             "config": dataclasses.asdict(rl_config(args)),
         }
         with open(args.json, "w") as f:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from steer_torchrl.devices import check_device
 from steer_torchrl.envs import EnvConfig
 from steer_torchrl.models.cnn import CONV_DTYPES
 from steer_torchrl.models.precision import resolve_conv_dtype
@@ -75,12 +76,15 @@ class RLConfig:
         conv_dtype: ``"auto"`` (default), ``"float32"`` or ``"bfloat16"`` (mixed precision,
             like AMP): the convolutions of Q, R, S and P run in bfloat16
             (``CNNConfig.conv_dtype``; weights, FC layers, Q's values and the loss stay
-            float32; the replay samples bf16). It pays only on a CPU with bf16 units (AMX or
+            float32; the networks turn their uint8 input into bf16). It pays only on a CPU with bf16 units (AMX or
             AVX512-BF16) and is several times slower elsewhere, so ``auto`` picks it only where
             the CPU has them and a probe measures it faster
             (:func:`~steer_torchrl.models.precision.resolve_conv_dtype`); the field holds the
             resolved choice. Values move by ~1e-3, so keys pressed at near-ties may differ
             from float32's.
+        device: where Q learns, R scores the collected batches and the policy acts
+            (:mod:`steer_torchrl.devices`: ``auto`` is the GPU where there is one). The envs
+            and the replay memory stay on the CPU; each sampled batch moves to the device.
     """
 
     arm: str = "il_safety"
@@ -110,10 +114,12 @@ class RLConfig:
     compile: bool = False
     conv_dtype: str = "auto"
     restart: str = "truncate"
+    device: str = "auto"
 
     def __post_init__(self) -> None:
         if self.arm not in ARMS:
             raise ValueError(f"arm must be one of {list(ARMS)}, got {self.arm!r}")
+        check_device(self.device)
         if self.restart not in RESTART_MODES:
             raise ValueError(f"rl.restart must be one of {RESTART_MODES}, got {self.restart!r}")
         # "auto": bf16 only where this CPU has bf16 units and a probe measures it faster

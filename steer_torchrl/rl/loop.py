@@ -27,6 +27,7 @@ from torch import nn
 
 from steer_torchrl.artifacts import load_network, save_network
 from steer_torchrl.checkpoint import ArtifactError, load_artifact, save_atomic
+from steer_torchrl.devices import resolve_device, to_device
 from steer_torchrl.envs import observation_transforms
 from steer_torchrl.loggers import LoggerConfig, close_logger, log_row, make_logger
 from steer_torchrl.models import (
@@ -133,11 +134,12 @@ def _train_q(
     # (multiprocess, async) share the weights' memory, any layout.
     nhwc = cfg.channels_last
     ray = cfg.collector.backend == "ray"
+    dev = resolve_device(cfg.device)  # the learner, R and the acting policy; envs stay on CPU
     for net, sent in ((r, False), (p, True), (s, True), (judge_net, False)):
         if isinstance(net, PaperCNN) and nhwc and not (sent and ray):
             net.to_channels_last()
         if isinstance(net, PaperCNN):
-            net.set_conv_dtype(cfg.conv_dtype)
+            net.set_conv_dtype(cfg.conv_dtype).to(dev)
     q = PaperCNN(
         dataclasses.replace(
             (p or r).cfg,
@@ -146,7 +148,7 @@ def _train_q(
             channels_last=nhwc and not ray,
             conv_dtype=cfg.conv_dtype,
         )
-    )
+    ).to(dev)
     if cfg.il_init:
         init_q_from_policy(q, p, bound=cfg.init_bound)
     q_actor, loss_fn, target, optim = make_learner(cfg, q)
@@ -217,9 +219,11 @@ def _train_q(
         set_policy_evaluation(q, driver, evaluating)
         # TorchRL's Collector in this process, in worker processes or on Ray actors
         # (cfg.collector); a resumed run drives on from fresh episodes (seed + frames).
+        on_gpu = {} if dev.type == "cpu" else {"policy_device": dev, "env_device": "cpu",
+                                               "storing_device": "cpu"}  # fmt: skip
         collector = make_collector(
             cfg.collector, functools.partial(make_rl_env, cfg), driver,
-            cfg.frames_per_batch, cfg.frames - frames, seed=cfg.seed + frames,
+            cfg.frames_per_batch, cfg.frames - frames, seed=cfg.seed + frames, **on_gpu,
         )  # fmt: skip
         log = make_logger(logger, out_dir, fresh=not rows)
         t0 = time.perf_counter()
@@ -239,7 +243,7 @@ def _train_q(
                     credit >= 1 and frames >= cfg.learning_starts and len(memory) >= cfg.batch_size
                 ):
                     credit -= 1
-                    sample = memory.sample(cfg.batch_size)  # (s, a, r = R(s), s') ~ B, uniformly
+                    sample = to_device(memory.sample(cfg.batch_size), dev)  # (s, a, R(s), s') ~ B
                     if cfg.restart == "penalty":
                         restart_penalty(sample, cfg.gamma)
                     loss = td_loss = loss_fn(sample)["loss"]
@@ -277,7 +281,8 @@ def _train_q(
     if bar is not None:
         bar.close()
     q.requires_grad_(True)
-    metrics = {**(rows[-1] if rows else {}), "arm": cfg.arm, "conv_dtype": cfg.conv_dtype}
+    metrics = {**(rows[-1] if rows else {}), "arm": cfg.arm, "conv_dtype": cfg.conv_dtype,
+               "device": str(dev)}  # fmt: skip
     path = save_network(
         q, out_dir / "q.pt", "rl", metrics, extra={"arm": cfg.arm, "frames": frames}
     )

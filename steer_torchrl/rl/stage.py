@@ -19,7 +19,8 @@ RL_STAGE_ONLY = ("arms", "ablation_arm", "p_reward_seconds", "parallel_arms")
 
 def rl_config(cfg: DictConfig, arm: str, seed: int | None = None, **overrides: Any):
     """Stage 5's :class:`~steer_torchrl.rl.RLConfig` of ``arm`` in a resolved recipe
-    (``rl``, ``env`` and ``collector``; ``seed`` defaults to the run's), with ``overrides``."""
+    (``rl``, ``env``, ``collector`` and ``device``; ``seed`` defaults to the run's), with
+    ``overrides``."""
     from steer_torchrl.rl import RLConfig
     from steer_torchrl.rl.collectors import CollectorConfig
 
@@ -29,7 +30,7 @@ def rl_config(cfg: DictConfig, arm: str, seed: int | None = None, **overrides: A
     return RLConfig(
         **(settings | overrides), arm=arm, env=env_of(cfg),
         collector=CollectorConfig.from_mapping(cfg.collector),
-        seed=cfg.seed if seed is None else seed,
+        seed=cfg.seed if seed is None else seed, device=cfg.device,
     )  # fmt: skip
 
 
@@ -97,7 +98,7 @@ def _rl(cfg, out, inputs, progress):
     return results
 
 
-NODE = StageDef(_rl, ("policy", "reward", "safety", "reward_ablation?"), ("q",), ("env", "rl", "collector", "seed"),
+NODE = StageDef(_rl, ("policy", "reward", "safety", "reward_ablation?"), ("q",), ("env", "rl", "collector", "seed", "device"),
                 "stage 5: double DQN on the learned reward, with the safety module, per arm")  # fmt: skip
 
 

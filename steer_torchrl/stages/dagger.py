@@ -52,7 +52,7 @@ from steer_torchrl.stages.node import (
 )
 from steer_torchrl.training import TrainConfig, split
 
-__all__ = ["DAggerConfig", "dagger", "policy_accuracy"]
+__all__ = ["DAggerConfig", "dagger", "dagger_config_of", "policy_accuracy"]
 
 
 @dataclasses.dataclass
@@ -226,22 +226,28 @@ def dagger(
     return {"artifact": str(final), **metrics, "rounds": rows}
 
 
-def _dagger(cfg, out, inputs, progress):
+def dagger_config_of(cfg) -> DAggerConfig:
+    """The stage's :class:`DAggerConfig` from a resolved recipe: its ``dagger`` section (the
+    schema derived from this class), retraining with ``stage.imitation`` for
+    ``dagger.epochs`` epochs, the recipe's instructor settings and seed."""
     from steer_torchrl.models import CNNConfig
     from steer_torchrl.stages import ImitationConfig
 
     d = cfg.dagger
-    train = dataclasses.replace(train_of(cfg.stage.imitation, cfg.seed), epochs=d.epochs, threads=1)
+    train = dataclasses.replace(train_of(cfg, "imitation"), epochs=d.epochs, threads=1)
     cnn = CNNConfig(head="policy", dropout=cfg.model.dropout, channels_last=True)
-    dcfg = DAggerConfig(
-        rounds=d.rounds, frames=d.frames, beta=d.beta, warm_start=d.warm_start,
-        imitation=ImitationConfig(train=train, cnn=cnn), record=record_config_of(cfg), seed=cfg.seed,
-    )  # fmt: skip
+    own = {f.name: d[f.name] for f in dataclasses.fields(DAggerConfig) if f.name in d}
+    return DAggerConfig(**own, imitation=ImitationConfig(train=train, cnn=cnn),
+                        record=record_config_of(cfg), seed=cfg.seed)  # fmt: skip
+
+
+def _dagger(cfg, out, inputs, progress):
+    dcfg = dagger_config_of(cfg)
     data = frames_of(cfg, inputs["demos"], progress)
     res = dagger(dcfg, data, inputs["policy"], out, env_of(cfg), progress, logger=logger_of(cfg))
     return {k: v for k, v in res.items() if k != "rounds"} | {"rounds": len(res["rounds"])}
 
 
 NODE = StageDef(_dagger, ("demos", "policy"), ("corrected_policy",),
-                ("env", "model", "stage.imitation", "record", "dagger", "seed"),
+                ("env", "model", "stage.imitation", "record", "dagger", "seed", "device"),
                 "DAgger: P drives, the instructor's keys correct it, P retrains (replaces P downstream)")  # fmt: skip

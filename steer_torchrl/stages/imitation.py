@@ -124,12 +124,12 @@ def imitation(
 
 
 def _imitation(cfg, out, inputs, progress):
-    icfg = ImitationConfig(train=train_of(cfg.stage.imitation, cfg.seed), cnn=cnn_of(cfg, "policy"))
+    icfg = ImitationConfig(train=train_of(cfg, "imitation"), cnn=cnn_of(cfg, "policy"))
     encoder = inputs.get("encoder") if cfg.stage.use_encoder else None
     data = frames_of(cfg, inputs["demos"], progress)
     return imitation(icfg, data, out, encoder=encoder, progress=progress, logger=logger_of(cfg))
 
 
 NODE = StageDef(_imitation, ("demos", "encoder?"), ("policy",),
-                ("env", "model", "stage.imitation", "stage.use_encoder", "seed"),
+                ("env", "model", "stage.imitation", "stage.use_encoder", "seed", "device"),
                 "stage 2: the policy P from demonstrations (NLL)")  # fmt: skip

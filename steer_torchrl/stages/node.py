@@ -44,13 +44,13 @@ def env_of(cfg: DictConfig) -> EnvConfig:
 
 
 def record_config_of(cfg: DictConfig):
+    """The instructors' :class:`~steer_torchrl.record.RecordConfig`: the recipe's ``record``
+    section (its schema is derived from that class), labelling at the env's cruise speed."""
     from steer_torchrl.record import RecordConfig
 
-    r = cfg.record
-    return RecordConfig(
-        demo_kmh=r.demo_kmh, label_kmh=cfg.env.cruise_kmh, key_noise=r.key_noise,
-        reaction_delay=r.reaction_delay, wander=r.wander, burst_prob=r.burst_prob, explore=r.explore,
-    )  # fmt: skip
+    given = {f.name: cfg.record[f.name] for f in dataclasses.fields(RecordConfig)
+             if f.name in cfg.record}  # fmt: skip
+    return RecordConfig(**{**given, "label_kmh": cfg.env.cruise_kmh})
 
 
 def recordings(artifact: Path | list[Path]) -> list[Path]:
@@ -77,8 +77,10 @@ def cnn_of(cfg: DictConfig, head: str):
     return CNNConfig(head=head, dropout=cfg.model.dropout)
 
 
-def train_of(node: DictConfig, seed: int) -> TrainConfig:
-    return TrainConfig(**{**OmegaConf.to_container(node, resolve=True), "seed": seed})
+def train_of(cfg: DictConfig, stage: str) -> TrainConfig:
+    """``stage.<stage>``'s optimisation, with the run's seed and device."""
+    node = OmegaConf.to_container(cfg.stage[stage], resolve=True)
+    return TrainConfig(**{**node, "seed": cfg.seed, "device": cfg.device})
 
 
 def logger_of(cfg: DictConfig):

@@ -153,7 +153,7 @@ def _reward(fraction_key: str | None, artifact: str):
     def run(cfg, out, inputs, progress):
         fraction = cfg.stage[fraction_key] if fraction_key else 1.0
         rcfg = RewardConfig(
-            train=train_of(cfg.stage.reward, cfg.seed),
+            train=train_of(cfg, "reward"),
             cnn=cnn_of(cfg, "reward"),
             data_fraction=fraction,
         )
@@ -175,7 +175,7 @@ def reward_from_rounds(
 
     paths = recordings(list(label_artifacts))
     data = FrameDataset.from_recordings(paths, env_of(cfg), progress=progress, scratch_dir=out)
-    rcfg = RewardConfig(train=train_of(cfg.stage.reward, cfg.seed), cnn=cnn_of(cfg, "reward"))
+    rcfg = RewardConfig(train=train_of(cfg, "reward"), cnn=cnn_of(cfg, "reward"))
     res = reward_induction(rcfg, data, out, policy, progress, logger=logger_of(cfg))
     return {**res, "union_samples": len(data), "label_recordings": [str(p) for p in paths]}
 
@@ -189,9 +189,9 @@ def _reward_union(k: int):
 
 NODES = {
     "reward_induction": StageDef(_reward(None, "reward.pt"), ("reward_labels", "policy"), ("reward",),
-                                 ("env", "model", "stage.reward", "seed"), "stage 3: R(s) from the labels (MSE)"),
+                                 ("env", "model", "stage.reward", "seed", "device"), "stage 3: R(s) from the labels (MSE)"),
     "reward_ablation": StageDef(_reward("reward_ablation_fraction", "reward_ablation.pt"), ("reward_labels", "policy"),
-                                ("reward_ablation",), ("env", "model", "stage.reward", "stage.reward_ablation_fraction", "seed"),
+                                ("reward_ablation",), ("env", "model", "stage.reward", "stage.reward_ablation_fraction", "seed", "device"),
                                 "stage 3 on a fraction of the labels (paper: 20%)"),
 }  # fmt: skip
 

@@ -122,7 +122,7 @@ def safety(
 
 def _safety(cfg, out, inputs, progress):
     scfg = SafetyConfig(
-        train=train_of(cfg.stage.safety, cfg.seed), cnn=cnn_of(cfg, "safety"),
+        train=train_of(cfg, "safety"), cnn=cnn_of(cfg, "safety"),
         unsafe_recall=cfg.stage.unsafe_recall, required_accuracy=cfg.stage.required_accuracy,
     )  # fmt: skip
     data = frames_of(cfg, inputs["safety_labels"], progress)
@@ -130,5 +130,5 @@ def _safety(cfg, out, inputs, progress):
 
 
 NODE = StageDef(_safety, ("safety_labels", "policy"), ("safety",),
-                ("env", "model", "stage.safety", "stage.unsafe_recall", "stage.required_accuracy", "seed"),
+                ("env", "model", "stage.safety", "stage.unsafe_recall", "stage.required_accuracy", "seed", "device"),
                 "stage 4: S(s) and its threshold")  # fmt: skip

@@ -79,12 +79,10 @@ def unsupervised(
 
 
 def _unsupervised(cfg, out, inputs, progress):
-    ucfg = UnsupervisedConfig(
-        train=train_of(cfg.stage.unsupervised, cfg.seed), cnn=cnn_of(cfg, "policy")
-    )
+    ucfg = UnsupervisedConfig(train=train_of(cfg, "unsupervised"), cnn=cnn_of(cfg, "policy"))
     data = frames_of(cfg, inputs["demos"], progress)
     return unsupervised(ucfg, data, out, progress, logger=logger_of(cfg))
 
 
-NODE = StageDef(_unsupervised, ("demos",), ("encoder",), ("env", "model", "stage.unsupervised", "seed"),
+NODE = StageDef(_unsupervised, ("demos",), ("encoder",), ("env", "model", "stage.unsupervised", "seed", "device"),
                 "stage 1: a convolutional autoencoder on the recorded frames (F0)")  # fmt: skip

@@ -12,6 +12,8 @@ from torch import nn
 from torchrl.data import Bounded, Composite
 from torchrl.envs.transforms import Transform
 
+from steer_torchrl.devices import module_device, to_device
+
 __all__ = ["LearnedReward", "LearnedRewardConfig", "run_frozen"]
 
 
@@ -20,11 +22,14 @@ def run_frozen(net: nn.Module, obs: torch.Tensor) -> torch.Tensor:
 
     The networks a transform holds are judges, not learners: a TorchRL env never calls
     ``.eval()`` on them and dropout would make every score noisy, so this forces eval mode.
+    ``obs`` goes to the network's device (``device=cuda``) and the output comes back to
+    ``obs``'s.
     """
     if net.training:
         net.eval()
     with torch.no_grad():
-        return net(obs).to(torch.float32)
+        out = net(to_device(obs, module_device(net, obs.device)))
+    return out.to(device=obs.device, dtype=torch.float32)
 
 
 class LearnedReward(Transform):
