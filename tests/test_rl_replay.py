@@ -150,3 +150,11 @@ def test_channels_last_samples_are_the_same_transitions_laid_out_nhwc(rollout, r
             assert b[key].is_contiguous(memory_format=torch.channels_last)
             assert not a[key].is_contiguous(memory_format=torch.channels_last)
             assert torch.equal(a[key], b[key])
+
+
+def test_a_one_ring_checkpoint_of_an_older_version_is_refused_with_what_to_do(rollout):
+    from steer_torchrl.rl.replay import StreamReplay
+
+    old, _ = _fill(rollout)  # FrameReplay's own state: one ring, no worker streams
+    with pytest.raises(ValueError, match="older than this version.*new run directory"):
+        StreamReplay(capacity=CAPACITY).load_state_dict(old.state_dict())

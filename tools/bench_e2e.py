@@ -506,7 +506,8 @@ def main(argv: list[str] | None = None) -> int:
             + ", ".join(f"{x:.2f}" for x in xs)
         )
     print()
-    labels = [("ours", "ours rl()")] + [(k, f"SB3 {k[4:]}") for k in sb3_keys + fair_keys]
+    labels = [("ours", "ours rl()")] + [(k, f"SB3 {k[4:]}") for k in sb3_keys]
+    labels += [(k, f"fair {k[8:]}") for k in fair_keys]
     for key, label in labels:
         xs = runs[key]
         print(

@@ -477,8 +477,11 @@ class StreamReplay:
         return {"streams": [m.state_dict() for m in self.streams]}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        if "streams" not in state:  # a one-ring checkpoint (FrameReplay's own layout)
-            state = {"streams": [state]}
+        if "streams" not in state:
+            raise ValueError(
+                "the checkpoint's replay memory is one ring, a layout older than this version's "
+                "worker streams: start a new run directory (or rerun the stage with --from)"
+            )
         if len(state["streams"]) != len(self.streams):
             raise ValueError(
                 f"the checkpoint's replay memory has {len(state['streams'])} worker streams, "
