@@ -62,7 +62,17 @@ def resolve_device(name: str) -> torch.device:
             f"device={name} but this torch sees no GPU (torch {torch.__version__}, "
             f"torch.cuda.is_available() is False): use device=auto or device=cpu"
         )
-    return torch.device(name)
+    device = torch.device(name)
+    if (
+        device.type == "cuda"
+        and device.index is not None
+        and device.index >= torch.cuda.device_count()
+    ):
+        raise DeviceError(
+            f"device={name} but this machine has {torch.cuda.device_count()} GPU(s): "
+            "use device=cuda (the first) or a smaller index"
+        )
+    return device
 
 
 def module_device(net: nn.Module, default: torch.device | None = None) -> torch.device:

@@ -452,6 +452,12 @@ def load_recipe(
                 )
     _check_recordings_from(name, cfg)
     _check_instructor(name, cfg)
+    from steer_torchrl.devices import DeviceError, check_device
+
+    try:  # the top-level key, before the sections that take it up report it as theirs
+        check_device(cfg.device)
+    except DeviceError as err:
+        raise RecipeError(f"recipe {name!r}: bad setting in 'device': {err}") from None
     for section, build in stage_configs(cfg).items():
         try:
             build()

@@ -43,11 +43,15 @@ def test_the_recipe_resolves_its_device_once_into_the_config():
     assert load_recipe("quickstart", ["device=cpu"]).device == "cpu"
 
 
-def test_a_bad_device_in_a_recipe_is_one_line_and_exit_2(capsys):
-    argv = ["show", "quickstart", "device=cuda" if not HAS_GPU else "device=tpu"]
-    assert cli.main(argv) == 2
+@pytest.mark.parametrize("value", ["tpu", "cuda"])
+def test_a_bad_device_in_a_recipe_is_one_line_and_exit_2(value, capsys):
+    if value == "cuda" and HAS_GPU:
+        value = "cuda:99"  # a GPU this machine has not either
+    assert cli.main(["show", "quickstart", f"device={value}"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "device" in err[0], err
+    if value == "tpu":  # named as the top-level key, not as a section that reads it
+        assert "bad setting in 'device'" in err[0] and "stage." not in err[0]
 
 
 def test_learned_reward_scores_on_the_networks_device_and_answers_on_the_batchs():
