@@ -68,7 +68,7 @@ def test_the_recorded_path_gives_the_live_tensors(live):
 @pytest.mark.parametrize("channels_last", [False, True])
 def test_the_replayed_path_gives_the_live_tensors(live, channels_last):
     cfg, roll = live
-    memory = FrameReplay(capacity=100, transform=observation_transforms(cfg),
+    memory = FrameReplay(capacity=100, transform=observation_transforms(cfg, offline=True),
                          channels_last=channels_last)  # fmt: skip
     at = torch.cat([memory.extend(roll[i : i + 7]) for i in range(0, len(roll), 7)])
     steps = torch.arange(len(roll) - 1)  # the newest step waits for its next frame
@@ -86,3 +86,23 @@ def test_the_network_divides_uint8_and_takes_floats_as_they_are():
     u8 = torch.randint(0, 256, (2, 6, 144, 192), dtype=torch.uint8)
     assert torch.equal(net(u8), net(u8.float() / 255))
     assert not torch.allclose(net(u8.float()), net(u8.float() / 255))  # floats: no division
+
+
+def test_a_transform_that_reads_the_screen_runs_live_and_is_skipped_offline():
+    # The example's RoadEdges reads pixels and adds a feature: the live env has it, a
+    # recorded or replayed batch has no screen to read, so the chain passes over it there.
+    edges = {"_target_": "examples.external_features.RoadEdges", "threshold": 60}
+    cfg = EnvConfig(game=GameConfig(duration=1.2), network_input=True, extra_transforms=[edges])
+    env = make_env(cfg)
+    env.set_seed(0)
+    roll = env.rollout(12, break_when_any_done=False)
+    assert ("features", "road_edges") in roll.keys(True)
+    is_init = torch.arange(12) == 0  # one episode: 1.2 s is 12 decisions
+    recorded = TensorDict(pixels=roll["pixels"], is_init=is_init, batch_size=[12])
+    assert torch.equal(FrameDataset(recorded, env=cfg).observation(torch.arange(3)),
+                       roll["observation"][:3])  # fmt: skip
+    memory = FrameReplay(capacity=50, transform=observation_transforms(cfg, offline=True))
+    memory.extend(roll)
+    assert memory.sample(4)["observation"].dtype == torch.uint8
+    with pytest.raises(KeyError):  # not tolerant: the live env's chain must find its inputs
+        observation_transforms(cfg)(TensorDict(observation=roll["observation"][:2], batch_size=[2]))

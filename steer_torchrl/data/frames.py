@@ -68,7 +68,7 @@ class FrameDataset:
                 f"{env.game.height}x{env.game.width}; set env.game.height/width to match"
             )
         self.env = env
-        self.transform = observation_transforms(env)
+        self.transform = observation_transforms(env, offline=True)
         pre = Preprocess(height=env.input_height, width=env.input_width)
         mask = SpeedIndicatorMask(screen_size=(h, w))
         frames = torch.empty(n, 3, env.input_height, env.input_width, dtype=torch.uint8)

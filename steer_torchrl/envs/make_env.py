@@ -165,7 +165,7 @@ def network_input_transforms(cfg: EnvConfig | None = None) -> Compose:
     )
 
 
-def observation_transforms(cfg: EnvConfig | None = None) -> Compose:
+def observation_transforms(cfg: EnvConfig | None = None, offline: bool = False) -> Compose:
     """The recipe's transforms of the observation, ``env.extra_transforms``, built in order.
 
     One chain for the three paths a network's input takes, so that a transform a recipe adds
@@ -177,9 +177,12 @@ def observation_transforms(cfg: EnvConfig | None = None) -> Compose:
     * replayed data: the RL stage's replay memory runs it on each sample's ``observation``
       and ``("next", "observation")`` (:class:`~steer_torchrl.rl.replay.RebuildFramePairs`).
 
-    Offline it runs on tensordicts that hold ``observation`` (and ``is_init``), batch
-    ``[B]``: a transform for this chain reads and writes the observation and keeps no state
-    between steps. An empty ``Compose`` (the identity) when the recipe adds none.
+    Offline (``offline=True``, the last two) it runs on tensordicts that hold ``observation``
+    (and a dataset's recorded keys), batch ``[B]``: a transform for this chain reads and
+    writes the observation and keeps no state between steps. A transform whose inputs such a
+    batch lacks (one that reads the screen's ``pixels`` to add a feature, say) is skipped
+    there, by TorchRL's own ``missing_tolerance``: what it adds exists in the live env only.
+    An empty ``Compose`` (the identity) when the recipe adds none.
 
     Examples:
         >>> cfg = EnvConfig(extra_transforms=[{"_target_": "torchrl.envs.transforms.ObservationNorm",
@@ -188,7 +191,10 @@ def observation_transforms(cfg: EnvConfig | None = None) -> Compose:
         'ObservationNorm'
     """
     cfg = cfg or EnvConfig()
-    return Compose(*[_instantiate(spec) for spec in cfg.extra_transforms])
+    chain = Compose(*[_instantiate(spec) for spec in cfg.extra_transforms])
+    if offline:
+        chain.set_missing_tolerance(True)
+    return chain
 
 
 def make_env(cfg: EnvConfig | Mapping[str, Any] | None = None, **overrides: Any) -> TransformedEnv:

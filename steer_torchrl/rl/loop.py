@@ -157,7 +157,7 @@ def _train_q(
     # them as on the live env's observation (env.extra_transforms).
     memory = StreamReplay(cfg.memory_frames, cfg.env.frame_gap, cfg.collector.num_collectors,
                           reuse_sample_buffer=True, channels_last=q.cfg.channels_last,
-                          transform=observation_transforms(cfg.env))  # fmt: skip
+                          transform=observation_transforms(cfg.env, offline=True))  # fmt: skip
     driver = SafeAgent(q, cfg.epsilon, p, s if cfg.uses_safety else None, threshold or 0.0,
                     cfg.safety_hold, compile=cfg.compile)  # fmt: skip
     # R(s_t) of each collected batch at once, on the learner side (LearnedReward.forward):
