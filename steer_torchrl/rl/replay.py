@@ -11,7 +11,8 @@ sampled, uint8 as the live ``observation`` is (the network divides by 255).
 Layout (TorchRL's parts, one slot per screen, in time order around the ring):
 
 * ``ReplayBuffer`` + :class:`FrameStorage` (``LazyTensorStorage``, gathering with
-  ``index_select``) + the default ``RoundRobinWriter``: the ring. Slot fields: ``frame`` (uint8 [3, 144, 192]), ``action``, ``reward``, ``done``,
+  ``index_select``) + the default ``RoundRobinWriter``: the ring. Slot fields: ``frame``
+  (uint8 [3, 144, 192]), ``action``, ``reward``, ``done``,
   ``terminated`` (of the step taken from that screen), ``has_transition`` (False for an
   episode's last screen, which was never acted in), ``pos`` (absolute write count) and
   ``episode_start`` (``pos`` of the episode's first screen).
@@ -87,7 +88,7 @@ class FrameStorage(LazyTensorStorage):
 
     A sample reads 4 frames a transition (128 uint8 frames for a batch of 32). A TensorDict's
     ``storage[index]`` gathers them with advanced indexing, which on uint8 frames costs
-    several times what ``torch.index_select`` does (``BENCHMARKS.md``, "Replay sampling");
+    several times what ``torch.index_select`` does (``BENCHMARKS.md``, "One frame path");
     the values are the same. Every other read (slices, ints) is ``LazyTensorStorage``'s.
 
     Examples:
