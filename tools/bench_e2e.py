@@ -90,6 +90,9 @@ def rl_config(
     frames: int | None = None,
     clock: str | None = None,
     collector: str = "sync",
+    frozen_layers: int = 0,
+    utd: float | None = None,
+    learner_threads: int | None = None,
 ) -> RLConfig:
     """The run's config; ``clock``: the file the env's FrameClock appends its stamps to."""
     env = EnvConfig(extra_transforms=[{"_target_": "sb3_baseline.FrameClock", "path": clock}])
@@ -102,12 +105,17 @@ def rl_config(
         checkpoint_frames=frames,
         frames_per_batch=args.frames_per_batch,
         learning_starts=args.learning_starts,
-        utd=args.utd if learn else 0.0,
+        utd=(args.utd if utd is None else utd) if learn else 0.0,
+        frozen_layers=frozen_layers,
         batch_size=args.batch,
         threads=args.threads,
         seed=args.seed,
         env=env,
-        collector=CollectorConfig(collector, learner_threads=args.learner_threads or None),
+        collector=CollectorConfig(
+            collector,
+            learner_threads=(args.learner_threads if learner_threads is None else learner_threads)
+            or None,
+        ),
         conv_dtype=args.conv_dtype,
     )
 
@@ -125,10 +133,19 @@ def window_fps(args: argparse.Namespace, stamps: list[float]) -> float:
     return args.window / (stamps[b] - stamps[a])
 
 
-def run_ours(args: argparse.Namespace, learn: bool = True, frames: int | None = None) -> dict:
+def run_ours(
+    args: argparse.Namespace,
+    learn: bool = True,
+    frames: int | None = None,
+    frozen_layers: int = 0,
+    utd: float | None = None,
+    learner_threads: int | None = None,
+) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench_e2e_") as out_dir:
         clock = os.path.join(out_dir, "clock.f64")  # stamped where the env steps
-        cfg = rl_config(args, learn, frames, clock, args.collector)
+        cfg = rl_config(
+            args, learn, frames, clock, args.collector, frozen_layers, utd, learner_threads
+        )
         t0 = time.perf_counter()
         out = rl(cfg, out_dir, reward=reward_net(args.seed), progress=False)
         wall = time.perf_counter() - t0
@@ -385,11 +402,28 @@ def main(argv: list[str] | None = None) -> int:
         default=300,
         help="frames of each side's loop with learning off (0: skip)",
     )
+    parser.add_argument(
+        "--fast",
+        nargs="*",
+        default=[],
+        metavar="K:UTD[:THREADS]",
+        help="also time ours with rl.frozen_layers=K (the frozen-trunk fast path) at UTD "
+        "updates a frame and THREADS learner threads (default --learner-threads), each every "
+        "round, e.g. 4:0.25:1 2:0.25 4:1 4:4; each is given as a ratio to ours "
+        "(frozen_layers 0, --utd) and to the fastest fair SB3 of its round",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--profile", type=int, default=0, metavar="N",
                         help="also cProfile one run of each side, print the top N")  # fmt: skip
     parser.add_argument("--json", metavar="PATH", help="write every figure to this JSON file")
     args = parser.parse_args(argv)
+    try:
+        fast = [
+            (int(f[0]), float(f[1]), int(f[2]) if len(f) > 2 else args.learner_threads)
+            for f in (v.split(":") for v in args.fast)
+        ]
+    except (ValueError, IndexError):
+        parser.error("--fast takes K:UTD[:THREADS], e.g. 4:0.25 or 4:0.25:1")
     for name in ("window", "learning_starts"):
         if getattr(args, name) % args.frames_per_batch:
             parser.error(f"--{name.replace('_', '-')} must be a multiple of --frames-per-batch")
@@ -421,7 +455,13 @@ def main(argv: list[str] | None = None) -> int:
     sb3_keys = [f"sb3_t{t}" for t in args.sb3_threads]
     fair_keys = [f"sb3fair_t{t}" for t in args.sb3_threads]
     trainer_keys = [f"trainer_t{t}" for t in args.trainer_threads]
-    runs: dict[str, list] = {k: [] for k in ["ours", *sb3_keys, *fair_keys, *trainer_keys]}
+    fast_keys = [f"fast_k{k}_utd{u:g}_t{t}" for k, u, t in fast]
+    runs: dict[str, list] = {
+        k: [] for k in ["ours", *fast_keys, *sb3_keys, *fair_keys, *trainer_keys]
+    }
+    fast_ratios: dict[str, dict[str, list[float]]] = {
+        k: {"ours": [], "fair_sb3": [], "ceiling": []} for k in fast_keys
+    }
     ratios: list[float] = []  # ours / the fastest stock SB3 of the round
     fair_ratios: list[float] = []  # ours / the fastest fair SB3 of the round
     per_threads: dict[str, list[float]] = {k: [] for k in sb3_keys + fair_keys}
@@ -437,6 +477,10 @@ def main(argv: list[str] | None = None) -> int:
                 samples[key].append(fn(args, learn=False, frames=args.no_learning_runs)["fps"])
         order = (
             [("ours", run_ours)]
+            + [
+                (key, functools.partial(run_ours, frozen_layers=k, utd=u, learner_threads=t))
+                for key, (k, u, t) in zip(fast_keys, fast)
+            ]
             + [
                 (k, functools.partial(run_sb3, threads=t))
                 for k, t in zip(sb3_keys, args.sb3_threads)
@@ -460,6 +504,11 @@ def main(argv: list[str] | None = None) -> int:
         fair_ratios.append(got["ours"]["fps"] / max(got[k]["fps"] for k in fair_keys))
         for k in sb3_keys + fair_keys:
             per_threads[k].append(got["ours"]["fps"] / got[k]["fps"])
+        for k in fast_keys:
+            fast_ratios[k]["ours"].append(got[k]["fps"] / got["ours"]["fps"])
+            fast_ratios[k]["fair_sb3"].append(got[k]["fps"] / max(got[f]["fps"] for f in fair_keys))
+            if args.no_learning_runs:  # ours with learning off, this round: the loop's ceiling
+                fast_ratios[k]["ceiling"].append(got[k]["fps"] / samples["ours_nolearn"][-1])
 
     def med(xs):
         return statistics.median(xs) if xs else float("nan")
@@ -481,6 +530,9 @@ def main(argv: list[str] | None = None) -> int:
         row("SB3 DQN.learn, learning off (+ Q acting, its buffer)", samples["sb3_nolearn"])
     row(f"ours rl(), 1 update / {1 / args.utd:.0f} frames, steady state",
         [x["fps"] for x in runs["ours"]])  # fmt: skip
+    for key, (k, u, t) in zip(fast_keys, fast):
+        row(f"ours rl(), frozen_layers={k}, utd {u:g}, {t} learner thr., steady state",
+            [x["fps"] for x in runs[key]])  # fmt: skip
     for k, t in zip(sb3_keys, args.sb3_threads):
         row(f"SB3 DQN.learn at {t} thread(s), steady state", [x["fps"] for x in runs[k]])
     for k, t in zip(fair_keys, args.sb3_threads):
@@ -499,6 +551,12 @@ def main(argv: list[str] | None = None) -> int:
             f"{f'ours / {name} at {t} thread(s)':58} {med(per_threads[k]):9.2f}x   rounds: "
             + ", ".join(f"{x:.2f}" for x in per_threads[k])
         )
+    for key, (k, u, t) in zip(fast_keys, fast):
+        for what, name in (("ours", "ours frozen_layers=0"), ("fair_sb3", "the best fair SB3"),
+                           ("ceiling", "ours' learning-off rate")):  # fmt: skip
+            xs = fast_ratios[key][what]
+            print(f"{f'frozen_layers={k} utd {u:g} t{t} / {name}':58} {med(xs):9.2f}x   rounds: "
+                  + ", ".join(f"{x:.2f}" for x in xs))  # fmt: skip
     speedup, fair_speedup = med(ratios), med(fair_ratios)
     for name, m, xs in (("SB3", speedup, ratios), ("fair SB3", fair_speedup, fair_ratios)):
         print(
@@ -506,19 +564,20 @@ def main(argv: list[str] | None = None) -> int:
             + ", ".join(f"{x:.2f}" for x in xs)
         )
     print()
-    labels = [("ours", "ours rl()")] + [(k, f"SB3 {k[4:]}") for k in sb3_keys]
+    labels = [("ours", "ours rl()")] + [(k, k) for k in fast_keys]
+    labels += [(k, f"SB3 {k[4:]}") for k in sb3_keys]
     labels += [(k, f"fair {k[8:]}") for k in fair_keys]
     for key, label in labels:
         xs = runs[key]
         print(
             f"{label:10} whole run {med([x['fps_run'] for x in xs]):6.1f} fps "
             f"({med([x['wall_s'] for x in xs]):5.1f} s for {frames} frames, with set-up, warm-up"
-            f"{', catch-up, checkpoint' if key == 'ours' else ''}); updates "
+            f"{', catch-up, checkpoint' if key == 'ours' or key in fast_keys else ''}); updates "
             f"{[x['updates'] for x in xs]}"
             + (
                 f"; rl() seconds_per_frame {med([x['rl_seconds_per_frame'] for x in xs]):.4f}"
                 f", target-value cache hits {med([x['target_cache_hit_rate'] for x in xs]):.0%}"
-                if key == "ours"
+                if key == "ours" or key in fast_keys
                 else ""
             )
             + f"; episode ends {[x['episode_ends'] for x in xs]}"
@@ -548,6 +607,7 @@ def main(argv: list[str] | None = None) -> int:
             "ratios_per_sb3_threads": per_threads,
             "speedup": speedup,
             "fair_speedup": fair_speedup,
+            "fast_ratios": fast_ratios,
             "config": dataclasses.asdict(rl_config(args)),
         }
         with open(args.json, "w") as f:

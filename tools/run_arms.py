@@ -109,6 +109,23 @@ def main(argv: list[str] | None = None) -> int:
         ]  # fmt: skip
     except (TypeError, ValueError) as err:
         parser.error(str(err))
+    first = jobs[0][0]
+    if first.eval_every:
+        # P's evaluation is the same for every job (one P, the fixed starts, its own epsilon
+        # generator): made once here, copied into each run, where the loop finds it done.
+        shared = args.out / "p_eval.json"
+        if not shared.exists():
+            from steer_torchrl.artifacts import load_network
+            from steer_torchrl.atomic import write_json
+            from steer_torchrl.rl.evaluate import evaluate_policy_p
+
+            p, _ = load_network(nets["policy"], head="policy")
+            r, _ = load_network(nets["reward"], head="reward")
+            write_json(shared, evaluate_policy_p(p, first, r, not args.no_progress))
+        for job in jobs:
+            job[1].mkdir(parents=True, exist_ok=True)
+            if not (job[1] / "p_eval.json").exists():
+                shutil.copyfile(shared, job[1] / "p_eval.json")
     # Longest first is not needed: every job has the same budget. Seeds outer, arms inner, so
     # a partial run has every arm at the first seeds.
     run_arms(jobs, args.jobs, not args.no_progress)
@@ -118,6 +135,9 @@ def main(argv: list[str] | None = None) -> int:
             dest = args.results / out_dir.relative_to(args.out) / "metrics.csv"
             dest.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(out_dir / "metrics.csv", dest)
+            for extra in ("eval.csv", "p_eval.json"):  # the greedy evaluation (rl.eval_every)
+                if (out_dir / extra).exists():
+                    shutil.copyfile(out_dir / extra, dest.parent / extra)
         print(f"metrics copied to {args.results}")
     return 0
 

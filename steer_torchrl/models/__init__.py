@@ -9,7 +9,15 @@ Examples:
 """
 
 from steer_torchrl.models.autoencoder import ConvAutoencoder
-from steer_torchrl.models.cnn import CNNConfig, Head, PaperCNN, conv_output_shape, network_input
+from steer_torchrl.models.cnn import (
+    CNNConfig,
+    Head,
+    PaperCNN,
+    conv_output_shape,
+    feature_shape,
+    network_input,
+)
+from steer_torchrl.models.frozen_trunk import FrozenTrunk
 from steer_torchrl.models.fused import FusedCNNs
 from steer_torchrl.models.init import (
     POLICY_EVALUATION_LAYERS,
@@ -21,7 +29,9 @@ from steer_torchrl.models.init import (
 )
 from steer_torchrl.models.modules import (
     ACTION_NAMES,
+    FEATURES_KEY,
     OBSERVATION_KEY,
+    FromFeatures,
     action_spec,
     make_policy_module,
     make_qvalue_module,
@@ -31,16 +41,20 @@ from steer_torchrl.models.modules import (
 
 __all__ = [
     "ACTION_NAMES",
+    "FEATURES_KEY",
     "OBSERVATION_KEY",
     "POLICY_EVALUATION_LAYERS",
     "TRUNK_LAYERS",
     "CNNConfig",
     "ConvAutoencoder",
+    "FromFeatures",
+    "FrozenTrunk",
     "FusedCNNs",
     "Head",
     "PaperCNN",
     "action_spec",
     "conv_output_shape",
+    "feature_shape",
     "freeze_all_but",
     "init_from",
     "init_q_from_policy",

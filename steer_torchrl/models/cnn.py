@@ -29,6 +29,7 @@ __all__ = [
     "PaperCNN",
     "conv_autocast",
     "conv_output_shape",
+    "feature_shape",
     "network_input",
 ]
 
@@ -145,6 +146,28 @@ def conv_output_shape(cfg: CNNConfig) -> tuple[int, int, int]:
         if h < 1 or w < 1:
             raise ValueError(f"input {cfg.height}x{cfg.width} is too small for {cfg}")
     return cfg.conv_channels[-1], h, w
+
+
+def feature_shape(cfg: CNNConfig, blocks: int) -> tuple[int, int, int]:
+    """Shape (C, H, W) after the first ``blocks`` conv blocks (conv + ReLU + pool) of ``cfg``.
+
+    ``blocks`` = 0 is the input itself; ``len(cfg.conv_channels)`` is
+    :func:`conv_output_shape`.
+
+    Examples:
+        >>> feature_shape(CNNConfig(), 4), feature_shape(CNNConfig(), 2)
+        ((16, 6, 9), (8, 33, 45))
+    """
+    if not 0 <= blocks <= len(cfg.conv_channels):
+        raise ValueError(
+            f"blocks must be in [0, {len(cfg.conv_channels)}] for {cfg.conv_channels}, got {blocks}"
+        )
+    c, h, w = cfg.in_channels, cfg.height, cfg.width
+    for c_out in cfg.conv_channels[:blocks]:
+        c = c_out
+        h = (h - cfg.kernel_size + 1) // cfg.pool_size
+        w = (w - cfg.kernel_size + 1) // cfg.pool_size
+    return c, h, w
 
 
 def channels_last_like(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
@@ -322,6 +345,53 @@ class PaperCNN(nn.Module):
         """
         flat, batch = self._flatten_batch(x)
         return self._trunk_flat(flat).reshape(*batch, -1)
+
+    def features_at(self, x: torch.Tensor, blocks: int) -> torch.Tensor:
+        """The output of the first ``blocks`` conv blocks on ``x`` (``[..., C, H, W]``).
+
+        The network split in two (:meth:`from_features` is the rest): the frozen trunk of
+        stage 5's fast path (``rl.frozen_layers``). ``[..., c, h, w]``, contiguous NCHW, in
+        the convolutions' dtype.
+
+        Examples:
+            >>> import torch
+            >>> q = PaperCNN(head="q").eval()
+            >>> x = torch.rand(2, 6, 144, 192)
+            >>> torch.allclose(q.from_features(q.features_at(x, 2), 2), q(x), atol=1e-6)
+            True
+        """
+        flat, batch = self._flatten_batch(x)
+        if blocks == 0:
+            return x
+        flat = network_input(channels_last_like(flat, self.features.conv1.weight), self.cfg)
+        with conv_autocast(self.cfg, flat):
+            z = run_layers(list(self.features)[: 3 * blocks], flat)
+        return z.contiguous().reshape(*batch, *z.shape[1:])
+
+    def from_features(self, z: torch.Tensor, blocks: int) -> torch.Tensor:
+        """The head output from :meth:`features_at`'s ``blocks``-block features ``z``.
+
+        ``z`` may be stored in a smaller float type (float16 in stage 5's replay): it is cast
+        back to float32 first. Runs conv block ``blocks + 1`` onwards, FC100, dropout, head.
+        """
+        if blocks == 0:
+            return self(z)
+        flat, batch = self._flatten_batch(z)
+        layers = list(self.features)[3 * blocks :]
+        h = flat.to(self.fc.weight.dtype)
+        if layers:
+            h = channels_last_like(h, layers[0].weight)
+            with conv_autocast(self.cfg, h):
+                h = run_layers(layers, h)
+        return self.head_from_conv(h).reshape(*batch, -1)
+
+    def head_from_conv(self, h: torch.Tensor) -> torch.Tensor:
+        """FC100, ReLU, dropout and the head (tanh for reward / safety) on the last conv
+        block's output ``h`` (``[B, c, h, w]``)."""
+        out = self.head(self.dropout(torch.relu(self.fc(h.flatten(1).to(self.fc.weight.dtype)))))
+        if self.head_type in (Head.REWARD, Head.SAFETY):
+            out = torch.tanh(out)
+        return out
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Head output for ``x`` of shape ``[..., C, H, W]``; see the class docstring."""

@@ -28,7 +28,6 @@ from torch import nn
 from torch.nn import functional as F
 
 from steer_torchrl.models.cnn import (
-    Head,
     PaperCNN,
     channels_last_like,
     conv_autocast,
@@ -48,6 +47,9 @@ class FusedCNNs(nn.Module):
     Args:
         nets: networks with equal ``in_channels``, ``kernel_size``, ``pool_size`` and
             ``conv_dtype`` (the stack runs in that precision, as each network's would).
+        tap: if > 0, :meth:`forward` also returns the first network's features after that
+            many conv blocks (``PaperCNN.features_at``): the frozen trunk of stage 5's fast
+            path, read off the fused pass at no extra cost.
 
     Examples:
         >>> import torch
@@ -59,8 +61,9 @@ class FusedCNNs(nn.Module):
         True
     """
 
-    def __init__(self, nets: Sequence[PaperCNN]) -> None:
+    def __init__(self, nets: Sequence[PaperCNN], tap: int = 0) -> None:
         super().__init__()
+        self.tap = int(tap)
         if not nets:
             raise ValueError("FusedCNNs needs at least one network")
         first = nets[0].cfg
@@ -104,32 +107,47 @@ class FusedCNNs(nn.Module):
         return _head(net, h, batch)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Each network's output; with ``tap`` set, then the first network's features after
+        conv block ``tap`` (``[B, c, h, w]``, contiguous NCHW), for stage 5's frozen trunk."""
         z, batch = self.first(x)
         layers = [list(net.features.children())[3:] for net in self.nets]  # conv2 onwards
-        if len(self.nets) == 1 or len({len(stack) for stack in layers}) > 1:
-            return tuple(self.tail(i, z, batch) for i in range(len(self.nets)))
+        if len(self.nets) == 1 and not self.tap or len({len(stack) for stack in layers}) > 1:
+            outs = tuple(self.tail(i, z, batch) for i in range(len(self.nets)))
+            if self.tap:  # stacks of different depths: the tap costs its own pass
+                outs += (self.nets[0].features_at(x.reshape(-1, *x.shape[-3:]), self.tap),)
+            return outs
 
         def block_conv(j: int, _, h: torch.Tensor) -> torch.Tensor:
             convs = [stack[j] for stack in layers]  # one block-diagonal convolution for all
             weight = _block_diagonal([c.weight for c in convs], h)
             return F.conv2d(h, weight, torch.cat([c.bias for c in convs]))
 
-        # ReLU and pools have no parameters: the first network's serve all
+        # ReLU and pools have no parameters: the first network's serve all. Block by block,
+        # so that the first network's features can be read off after block ``tap``.
+        tapped, h = None, z
+        first_width = self.nets[0].features.conv1.out_channels
         with conv_autocast(self.nets[0].cfg, z):
-            h = run_layers(layers[0], z, block_conv)
+            for block in range(2, len(layers[0]) // 3 + 2):
+                if block - 1 == self.tap:
+                    tapped = h[:, :first_width].contiguous()
+                lo = 3 * (block - 2)
+                h = run_layers(
+                    layers[0][lo : lo + 3], h, lambda j, c, t, lo=lo: block_conv(lo + j, c, t)
+                )
+                first_width = layers[0][lo].out_channels
+        if tapped is None and self.tap:
+            tapped = h[:, :first_width].contiguous()
         outs, start = [], 0
         for net in self.nets:
             width = [m for m in net.features if isinstance(m, nn.Conv2d)][-1].out_channels
             outs.append(_head(net, h[:, start : start + width], batch))
             start += width
-        return tuple(outs)
+        return tuple(outs) + ((tapped,) if self.tap else ())
 
 
 def _head(net: PaperCNN, h: torch.Tensor, batch: torch.Size | None) -> torch.Tensor:
     """``net``'s FC100, dropout, head (tanh for reward / safety) on its last conv features."""
-    out = net.head(net.dropout(torch.relu(net.fc(h.flatten(1).to(net.fc.weight.dtype)))))
-    if net.head_type in (Head.REWARD, Head.SAFETY):
-        out = torch.tanh(out)
+    out = net.head_from_conv(h)
     return out if batch is None else out.reshape(*batch, out.shape[-1])
 
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 import torch
 from tensordict.nn import InteractionType, TensorDictModule
 from tensordict.utils import NestedKey
+from torch import nn
 from torchrl.data import OneHot
 from torchrl.modules import OneHotCategorical, ProbabilisticActor, QValueActor
 
@@ -30,7 +31,9 @@ from steer_torchrl.models.cnn import Head, PaperCNN
 
 __all__ = [
     "ACTION_NAMES",
+    "FEATURES_KEY",
     "OBSERVATION_KEY",
+    "FromFeatures",
     "action_spec",
     "make_policy_module",
     "make_qvalue_module",
@@ -42,6 +45,9 @@ __all__ = [
 ACTION_NAMES: tuple[str, str, str] = ("none", "left", "right")
 #: The only key any network reads.
 OBSERVATION_KEY = "observation"
+#: Stage 5's fast path (``rl.frozen_layers``): a frozen trunk's output on ``observation``,
+#: computed from it alone, read by Q's trainable part and P's head, stored in the replay.
+FEATURES_KEY = "features"
 
 
 def action_spec(
@@ -137,7 +143,31 @@ def make_safety_module(cnn: PaperCNN, out_key: NestedKey = ("safety", "score")) 
     return TensorDictModule(cnn, in_keys=[OBSERVATION_KEY], out_keys=[out_key])
 
 
-def make_qvalue_module(cnn: PaperCNN, *, spec: OneHot | None = None) -> QValueActor:
+class FromFeatures(nn.Module):
+    """What of a :class:`PaperCNN` follows its first ``blocks`` conv blocks, as a module:
+    ``net.from_features(z, blocks)`` (the trainable part of Q on a frozen trunk's features).
+
+    Holds ``net`` by reference; its parameters (the trunk's too, unused here) are ``net``'s.
+
+    Examples:
+        >>> import torch
+        >>> q = PaperCNN(head="q").eval()
+        >>> x = torch.rand(2, 6, 144, 192)
+        >>> torch.allclose(FromFeatures(q, 4)(q.features_at(x, 4)), q(x), atol=1e-6)
+        True
+    """
+
+    def __init__(self, net: PaperCNN, blocks: int) -> None:
+        super().__init__()
+        self.net, self.blocks = net, int(blocks)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return self.net.from_features(z, self.blocks)
+
+
+def make_qvalue_module(
+    cnn: PaperCNN, *, spec: OneHot | None = None, from_blocks: int = 0
+) -> QValueActor:
     """The Q-network as TorchRL's :class:`~torchrl.modules.QValueActor` (greedy action).
 
     Writes ``action_value`` ``[..., 3]``, ``action`` (one-hot argmax) and
@@ -147,6 +177,9 @@ def make_qvalue_module(cnn: PaperCNN, *, spec: OneHot | None = None) -> QValueAc
     Args:
         cnn: a ``PaperCNN`` with the ``q`` head.
         spec: action spec; defaults to :func:`action_spec`.
+        from_blocks: if > 0, read ``features`` (the output of ``cnn``'s first
+            ``from_blocks`` conv blocks, :meth:`PaperCNN.features_at`) instead of
+            ``observation``, and run only the rest (:class:`FromFeatures`).
 
     Examples:
         >>> import torch
@@ -157,5 +190,10 @@ def make_qvalue_module(cnn: PaperCNN, *, spec: OneHot | None = None) -> QValueAc
         (torch.Size([3, 2, 3]), torch.Size([3, 2, 1]))
     """
     _check_head(cnn, (Head.Q,), len(ACTION_NAMES))
+    if from_blocks:
+        net = TensorDictModule(
+            FromFeatures(cnn, from_blocks), in_keys=[FEATURES_KEY], out_keys=["action_value"]
+        )
+        return QValueActor(net, spec=spec if spec is not None else action_spec())
     net = TensorDictModule(cnn, in_keys=[OBSERVATION_KEY], out_keys=["action_value"])
     return QValueActor(net, spec=spec if spec is not None else action_spec())

@@ -11,6 +11,7 @@ from torch import nn
 from torchrl.modules import EGreedyModule
 
 from steer_torchrl.models import (
+    FEATURES_KEY,
     POLICY_EVALUATION_LAYERS,
     FusedCNNs,
     PaperCNN,
@@ -25,7 +26,16 @@ from steer_torchrl.transforms.safety_arbiter import (
     takeover_rule,
 )
 
-__all__ = ["SafeAgent", "set_policy_evaluation"]
+__all__ = ["SafeAgent", "set_policy_evaluation", "shares_blocks"]
+
+
+def shares_blocks(q: nn.Module, other: nn.Module | None, blocks: int) -> bool:
+    """Whether ``other``'s first ``blocks`` conv blocks hold exactly ``q``'s weights."""
+    if not isinstance(other, PaperCNN) or not isinstance(q, PaperCNN):
+        return False
+    mine, theirs = dict(q.features.named_parameters()), dict(other.features.named_parameters())
+    names = [f"conv{i}.{w}" for i in range(1, blocks + 1) for w in ("weight", "bias")]
+    return all(n in theirs and torch.equal(mine[n], theirs[n]) for n in names)
 
 
 class SafeAgent(TensorDictModuleBase):
@@ -50,6 +60,14 @@ class SafeAgent(TensorDictModuleBase):
     outputs to ~1e-7 (``tools/bench_decision.py``). It compiles at the first decision of each
     process that acts (seconds; Inductor's disk cache shortens later ones) and for the
     observation shape it first sees; other shapes run eagerly.
+
+    With ``trunk_layers`` = k > 0 (stage 5's fast path, ``rl.frozen_layers``), Q's first k
+    conv blocks are a frozen trunk, and each decision also writes ``features`` (Q's
+    features after block k, ``[..., c, h, w]``), read off the same fused pass
+    (:class:`~steer_torchrl.models.FusedCNNs`'s ``tap``), for the replay memory to store in
+    place of the screens. Where P's first k blocks are that trunk (the IL arms: Q started as
+    P and those blocks never learn), P's key costs only P's remaining layers on the features
+    (its FC100 and head at k = 4), not a pass of its own.
     """
 
     def __init__(
@@ -61,8 +79,10 @@ class SafeAgent(TensorDictModuleBase):
         threshold: float = 0.0,
         hold: int = 0,
         compile: bool = False,
+        trunk_layers: int = 0,
     ):
         super().__init__()
+        self.trunk_layers = int(trunk_layers)
         self.compile_networks = bool(compile)  # (nn.Module.compile is a method)
         self.in_keys = ["observation", "is_init"]
         self.out_keys = ["action", "action_value"]
@@ -71,6 +91,10 @@ class SafeAgent(TensorDictModuleBase):
                 raise ValueError("the safety module needs the safe policy P (p_net=)")
             self.out_keys += [SCORE_KEY, TAKEOVER_KEY]
         self.q, self.p_net, self.safety_net = q, p_net, safety_net
+        if self.trunk_layers:
+            self.out_keys.append(FEATURES_KEY)
+        # P's first k blocks are the trunk (the IL arms): P's key from the trunk's features.
+        self.p_shares_trunk = self.trunk_layers > 0 and shares_blocks(q, p_net, self.trunk_layers)
         # A buffer, not a bool attribute: collector workers receive buffers with the weights.
         self.register_buffer("_p_drives", torch.zeros((), dtype=torch.bool))
         # One pass over the observation for Q and the network it is paired with: S in the
@@ -79,8 +103,13 @@ class SafeAgent(TensorDictModuleBase):
         # layers run only when needed (FusedCNNs.tail); P in a safety arm runs on its own,
         # only on the states it takes over.
         partner = safety_net if safety_net is not None else p_net
+        if self.p_shares_trunk and safety_net is None:
+            partner = None  # P's keys come from the trunk's features: no pass of its own
         pair = [q] + ([partner] if partner is not None else [])
-        self.fused = FusedCNNs(pair) if all(isinstance(n, PaperCNN) for n in pair) else None
+        fusable = all(isinstance(n, PaperCNN) for n in pair)
+        if self.trunk_layers and not fusable:
+            raise ValueError("trunk_layers needs PaperCNN networks (the fused pass taps Q's)")
+        self.fused = FusedCNNs(pair, tap=self.trunk_layers) if fusable else None
         self.threshold, self.hold = float(threshold), int(hold)
         self.explore = EGreedyModule(action_spec(), eps_init=epsilon, eps_end=epsilon)
         self.register_buffer("_hold_left", torch.zeros((), dtype=torch.long))
@@ -96,9 +125,11 @@ class SafeAgent(TensorDictModuleBase):
         p_net: nn.Module | None = None,
         threshold: float = 0.0,
         hold: int = 0,
+        trunk_layers: int = 0,
     ) -> SafeAgent:
         """The trained agent as it is deployed: greedy Q (epsilon 0) and, with ``safety_net``,
         the safety module; in eval mode, counting its ``decisions`` and ``takeovers``.
+        ``trunk_layers``: as the constructor's (the same keys, P's from the trunk's features).
 
         S and P act in Q's precision (``q.pt`` records ``rl.conv_dtype``), as they did beside
         it in training; their own artifacts say float32, and the fused pass needs one.
@@ -116,7 +147,7 @@ class SafeAgent(TensorDictModuleBase):
         for net in (safety_net, p_net):
             if isinstance(net, PaperCNN):
                 net.set_conv_dtype(q.cfg.conv_dtype)
-        agent = cls(q, 0.0, p_net, safety_net, threshold, hold)
+        agent = cls(q, 0.0, p_net, safety_net, threshold, hold, trunk_layers=trunk_layers)
         agent.eval()
         agent.counting = True
         return agent
@@ -137,8 +168,16 @@ class SafeAgent(TensorDictModuleBase):
                 judge.eval()
         return self
 
-    def _p_keys(self, obs: torch.Tensor, logits: torch.Tensor | None = None) -> torch.Tensor:
-        """P's greedy one-hot keys on ``obs`` (from its ``logits`` where the pass gave them)."""
+    def _p_keys(
+        self,
+        obs: torch.Tensor,
+        logits: torch.Tensor | None = None,
+        features: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """P's greedy one-hot keys on ``obs`` (from its ``logits`` where the pass gave them,
+        or from the trunk's ``features`` where P shares the trunk)."""
+        if logits is None and features is not None and self.p_shares_trunk:
+            logits = self.p_net.from_features(features, self.trunk_layers)
         if logits is None:
             return greedy_keys(self.p_net, obs, torch.long)
         return nn.functional.one_hot(logits.argmax(-1), logits.shape[-1])
@@ -165,16 +204,25 @@ class SafeAgent(TensorDictModuleBase):
     def forward(self, td):
         obs = td["observation"]
         partner = None  # the fused partner's output: S's score, or P's logits (IL arms)
-        fused = self.fused is not None and (self.safety_net is not None or self.p_drives)
+        features = None  # the trunk's, flat [B, c, h, w] (trunk_layers > 0)
+        fused = self.fused is not None and (
+            self.safety_net is not None or self.p_drives or self.trunk_layers > 0
+        )
         net = self._networks(fused, obs)
         if fused:
-            values, partner = net(obs)  # Q and its partner in one pass
+            outs = net(obs)  # Q and its partner in one pass (+ the trunk's features)
+            if self.trunk_layers:
+                *outs, features = outs
+                td.set(FEATURES_KEY, features.reshape(*obs.shape[:-3], *features.shape[1:]))
+            values = outs[0]
+            partner = outs[1] if len(outs) > 1 else None
         else:
             values = net(obs)
         td.set("action_value", values)
         if self.p_drives:
             logits = partner if self.safety_net is None else None
-            td.set("action", self._p_keys(obs, logits).reshape(values.shape))
+            keys = self._p_keys(obs.reshape(-1, *obs.shape[-3:]), logits, features)
+            td.set("action", keys.reshape(values.shape))
         else:
             td.set("action", nn.functional.one_hot(values.argmax(-1), values.shape[-1]))
             td = self.explore(td)
@@ -199,19 +247,24 @@ class SafeAgent(TensorDictModuleBase):
         if mask.any() and not self.p_drives:
             action = td["action"].clone()
             flat = mask.reshape(-1)
-            keys = self._p_keys(obs.reshape(-1, *obs.shape[-3:])[flat])
+            rows = features[flat] if features is not None else None
+            keys = self._p_keys(obs.reshape(-1, *obs.shape[-3:])[flat], features=rows)
             action.view(-1, action.shape[-1])[flat] = keys.to(action.dtype)
             td.set("action", action)
         return td
 
 
-def set_policy_evaluation(q: PaperCNN, driver: SafeAgent, on: bool) -> None:
+def set_policy_evaluation(q: PaperCNN, driver: SafeAgent, on: bool, frozen_layers: int = 0) -> None:
     """Policy evaluation (IL arms first): P drives and only Q's FC100 + head learn.
 
     Frozen parameters get no gradient, so Adam leaves them be and backward stops at FC100.
-    Off: all of Q learns and epsilon-greedy Q drives.
+    Off: epsilon-greedy Q drives and all of Q learns but its first ``frozen_layers`` conv
+    blocks (``rl.frozen_layers``: the fast path's frozen trunk; 0, the paper: all of Q).
     """
     driver.p_drives = on
     q.requires_grad_(True)
     if on:
         freeze_all_but(q, POLICY_EVALUATION_LAYERS)
+    elif frozen_layers:
+        for i in range(1, frozen_layers + 1):
+            q.features.get_submodule(f"conv{i}").requires_grad_(False)

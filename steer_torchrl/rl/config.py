@@ -82,6 +82,25 @@ class RLConfig:
             (:func:`~steer_torchrl.models.precision.resolve_conv_dtype`); the field holds the
             resolved choice. Values move by ~1e-3, so keys pressed at near-ties may differ
             from float32's.
+        frozen_layers: stage 5's fast path (not in the paper): Q's first this many conv
+            blocks (conv + ReLU + pool, 0-4) stay fixed after the hand-off (in the IL arms
+            they are P's; in the random arms Q's own random initialisation). The fixed part
+            runs once per observation, on the acting side, fused with S's convolutions
+            (:class:`SafeAgent`'s ``trunk_layers``); the replay memory stores its output, the
+            ``features``, instead of the screens (:class:`~steer_torchrl.rl.replay.FeatureReplay`),
+            and the learner runs only the rest of Q, on s and s'. 0 (default, the paper):
+            all of Q learns after policy evaluation. Policy evaluation freezes what it always did.
+        feature_dtype: how the memory stores the features (``frozen_layers`` > 0):
+            ``float16`` (default; Q's values within ~1e-3 of float32's), ``bfloat16``,
+            ``float32``.
+        eval_every: frames between greedy evaluations (:mod:`~steer_torchrl.rl.evaluate`:
+            epsilon 0, no learning, the arm's safety module, fixed starts; ``eval.csv``, the
+            logger, ``q_best.pt`` by evaluation R); 0: none. A multiple of frames_per_batch.
+        eval_runs, eval_seconds: runs and game seconds of each evaluation (2 x 100 s: 2000
+            decisions).
+        eval_p_decisions: P's own evaluation, once per run (``p_eval.json``), greedy and
+            with ``epsilon``: at least this many decisions, for a useful interval on its
+            accident rate.
         device: where Q learns, R scores the collected batches and the policy acts
             (:mod:`steer_torchrl.devices`: ``auto`` is the GPU where there is one). The envs
             and the replay memory stay on the CPU; each sampled batch moves to the device.
@@ -115,11 +134,25 @@ class RLConfig:
     conv_dtype: str = "auto"
     restart: str = "truncate"
     device: str = "auto"
+    frozen_layers: int = 0
+    feature_dtype: str = "float16"
+    eval_every: int = 0
+    eval_runs: int = 2
+    eval_seconds: float = 100.0
+    eval_p_decisions: int = 10_000
 
     def __post_init__(self) -> None:
         if self.arm not in ARMS:
             raise ValueError(f"arm must be one of {list(ARMS)}, got {self.arm!r}")
         check_device(self.device)
+        if not 0 <= self.frozen_layers <= 4:
+            raise ValueError(
+                f"rl.frozen_layers must be 0-4 (conv blocks kept fixed), got {self.frozen_layers}"
+            )
+        if self.feature_dtype not in ("float16", "bfloat16", "float32"):
+            raise ValueError(
+                f"rl.feature_dtype must be float16, bfloat16 or float32, got {self.feature_dtype!r}"
+            )
         if self.restart not in RESTART_MODES:
             raise ValueError(f"rl.restart must be one of {RESTART_MODES}, got {self.restart!r}")
         # "auto": bf16 only where this CPU has bf16 units and a probe measures it faster
@@ -129,7 +162,13 @@ class RLConfig:
                 f"conv_dtype must be one of {['auto', *sorted(CONV_DTYPES)]}, got {self.conv_dtype!r}"
             )
         self.conv_dtype = resolve_conv_dtype(self.conv_dtype)
-        for name in ("frames", "epoch_frames", "checkpoint_frames", "policy_eval_frames"):
+        if self.eval_every < 0 or self.eval_runs < 1 or self.eval_seconds <= 0:
+            raise ValueError(
+                "rl.eval_every must be >= 0 (0: no evaluation), rl.eval_runs >= 1 and "
+                f"rl.eval_seconds > 0; got {self.eval_every}, {self.eval_runs}, {self.eval_seconds}"
+            )
+        for name in ("frames", "epoch_frames", "checkpoint_frames", "policy_eval_frames",
+                     "eval_every"):  # fmt: skip
             if getattr(self, name) % self.frames_per_batch:
                 raise ValueError(
                     f"{name}={getattr(self, name)} is not a multiple of frames_per_batch="

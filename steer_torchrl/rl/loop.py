@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import random
 import time
 from pathlib import Path
@@ -26,6 +27,7 @@ import torch
 from torch import nn
 
 from steer_torchrl.artifacts import load_network, save_network
+from steer_torchrl.atomic import write_json
 from steer_torchrl.checkpoint import ArtifactError, load_artifact, save_atomic
 from steer_torchrl.devices import resolve_device, to_device
 from steer_torchrl.envs import observation_transforms
@@ -42,9 +44,10 @@ from steer_torchrl.rl.collectors import (
 )
 from steer_torchrl.rl.config import RLConfig
 from steer_torchrl.rl.env import make_rl_env
+from steer_torchrl.rl.evaluate import evaluate_agent, evaluate_policy_p
 from steer_torchrl.rl.loss import make_learner, margin_loss, restart_penalty
 from steer_torchrl.rl.metrics import LIVE, batch_sums, epoch_row, plot_rl_curves
-from steer_torchrl.rl.replay import StreamReplay
+from steer_torchrl.rl.replay import FeatureReplay, StreamReplay
 from steer_torchrl.threads import torch_threads
 from steer_torchrl.training import _write_csv, seed_everything
 from steer_torchrl.transforms import LearnedReward
@@ -151,21 +154,41 @@ def _train_q(
     ).to(dev)
     if cfg.il_init:
         init_q_from_policy(q, p, bound=cfg.init_bound)
+    k = cfg.frozen_layers  # the fast path: Q's first k conv blocks a frozen trunk
+    if k > len(q.cfg.conv_channels):
+        raise ValueError(f"rl.frozen_layers={k}, but Q has {len(q.cfg.conv_channels)} conv blocks")
     q_actor, loss_fn, target, optim = make_learner(cfg, q)
-    # Each sample is consumed by one update before the next is drawn: reuse its buffers.
-    # Samples come uint8 in Q's memory layout; the recipe's observation transforms run on
-    # them as on the live env's observation (env.extra_transforms).
-    memory = StreamReplay(cfg.memory_frames, cfg.env.frame_gap, cfg.collector.num_collectors,
-                          reuse_sample_buffer=True, channels_last=q.cfg.channels_last,
-                          transform=observation_transforms(cfg.env, offline=True))  # fmt: skip
+    if k:
+        # One feature row per observation, computed where the agent acts (SafeAgent's
+        # trunk_layers); the trunk runs here only on screens nobody acted in (an episode's
+        # last). The observation transforms ran in the env, before the trunk.
+        def encoder(obs: torch.Tensor) -> torch.Tensor:
+            return q.features_at(to_device(obs, dev), k)
+
+        memory = StreamReplay(cfg.memory_frames, workers=cfg.collector.num_collectors,
+                              stream=lambda n: FeatureReplay(n, encoder, cfg.feature_dtype))  # fmt: skip
+    else:
+        # Each sample is consumed by one update before the next is drawn: reuse its buffers.
+        # Samples come uint8 in Q's memory layout; the recipe's observation transforms run on
+        # them as on the live env's observation (env.extra_transforms).
+        memory = StreamReplay(cfg.memory_frames, cfg.env.frame_gap, cfg.collector.num_collectors,
+                              reuse_sample_buffer=True, channels_last=q.cfg.channels_last,
+                              transform=observation_transforms(cfg.env, offline=True))  # fmt: skip
     driver = SafeAgent(q, cfg.epsilon, p, s if cfg.uses_safety else None, threshold or 0.0,
-                    cfg.safety_hold, compile=cfg.compile)  # fmt: skip
+                       cfg.safety_hold, compile=cfg.compile, trunk_layers=k)  # fmt: skip
+
+    def q_values(sample):  # Q on a sample's s, as the loss reads it
+        return q.from_features(sample["features"], k) if k else q(sample["observation"])
+
+    # P's key from the trunk's features where P shares it (the IL arms): its head only
+    p_features = k if driver.p_shares_trunk else 0
     # R(s_t) of each collected batch at once, on the learner side (LearnedReward.forward):
     # batched it costs a fraction of a forward pass per decision, and is off the decision path.
     learned_reward = LearnedReward(r)
     judge_reward = LearnedReward(judge_net, out_key="judge_reward") if judge_net else None
 
     frames, updates, credit, rows, epoch = 0, 0, 0.0, [], {}
+    evals: list[dict[str, Any]] = []  # greedy evaluations (rl.eval_every), eval.csv's rows
     ckpt_path = out_dir / "checkpoint.pt"
     if ckpt_path.exists():
         ck = load_artifact(ckpt_path, "stage 5's resume checkpoint")
@@ -173,22 +196,55 @@ def _train_q(
             raise ArtifactError(
                 f"{out_dir} holds a {ck['arm']!r} run; use another --out for {cfg.arm!r}"
             )
+        if ck.get("frozen_layers", 0) != k:
+            raise ArtifactError(
+                f"{out_dir} holds a run with rl.frozen_layers={ck.get('frozen_layers', 0)}; "
+                f"resume it with that value, or use another --out for rl.frozen_layers={k}"
+            )
         loss_fn.load_state_dict(ck["loss"])  # Q (theta) and its target (theta~)
         optim.load_state_dict(ck["optim"])
         target.load_state_dict(ck["target"])
         memory.load_state_dict(ck["memory"])
         frames, updates, credit, rows = ck["frames"], ck["updates"], ck["credit"], ck["rows"]
+        evals = ck.get("evals", [])
         epoch = ck["epoch"]
         torch.set_rng_state(ck["rng"]["torch"])  # exploration and replay sampling
         random.setstate(ck["rng"]["python"])
     resumed_from = frames
     if rows:  # a kill between the checkpoint and the CSV must not lose or repeat a row
         _write_csv(rows, out_dir / "metrics.csv")
+    if evals:
+        _write_csv(evals, out_dir / "eval.csv")
+
+    def evaluate(log) -> None:
+        """Greedy evaluation of the agent now (rl.eval_every); q_best.pt by evaluation R."""
+        t = time.perf_counter()
+        agent = SafeAgent.deployed(q, s if cfg.uses_safety else None, p, threshold or 0.0,
+                                   cfg.safety_hold, trunk_layers=k)  # fmt: skip
+        # the training's own seconds so far (evaluations excluded): learning per hour
+        trained = sum(r["seconds_per_frame"] * (r["frames"] - (rows[i - 1]["frames"] if i else 0))
+                      for i, r in enumerate(rows)) + epoch.get("seconds", 0.0)  # fmt: skip
+        row = {"frames": frames, "updates": updates, "train_seconds": round(trained, 2),
+               **evaluate_agent(agent, cfg, r)}  # fmt: skip
+        row["eval_wall_seconds"] = round(time.perf_counter() - t, 2)
+        q.train()
+        best = max((e["eval_avg_reward"] for e in evals), default=-math.inf)
+        evals.append(row)
+        _write_csv(evals, out_dir / "eval.csv")
+        log_row(log, row, by="frames")
+        if row["eval_avg_reward"] > best:  # R selects, never truth: the agent cannot see it
+            save_network(q, out_dir / "q_best.pt", "rl", row,
+                         extra={"arm": cfg.arm, "frames": frames})  # fmt: skip
+
+    if cfg.eval_every and p is not None and not (out_dir / "p_eval.json").exists():
+        # P once per run, by the same protocol (greedy, and with the training epsilon)
+        write_json(out_dir / "p_eval.json", evaluate_policy_p(p, cfg, r, progress))
 
     def checkpoint() -> None:
         save_atomic(
             {
                 "arm": cfg.arm,
+                "frozen_layers": k,
                 "loss": loss_fn.state_dict(),
                 "optim": optim.state_dict(),
                 "target": target.state_dict(),
@@ -197,6 +253,7 @@ def _train_q(
                 "updates": updates,
                 "credit": credit,
                 "rows": rows,
+                "evals": evals,
                 "epoch": epoch,
                 "rng": {"torch": torch.get_rng_state(), "python": random.getstate()},
             },
@@ -216,7 +273,7 @@ def _train_q(
     if frames < cfg.frames:
         # Only the safety arms get the module (in the driver): others ignore a safety.pt.
         evaluating = cfg.il_init and frames < cfg.policy_eval_frames
-        set_policy_evaluation(q, driver, evaluating)
+        set_policy_evaluation(q, driver, evaluating, k)
         # TorchRL's Collector in this process, in worker processes or on Ray actors
         # (cfg.collector); a resumed run drives on from fresh episodes (seed + frames).
         on_gpu = {} if dev.type == "cpu" else {"policy_device": dev, "env_device": "cpu",
@@ -233,7 +290,7 @@ def _train_q(
                 memory.extend(part, worker)
             if judge_reward is not None:  # for the metrics only: nothing learns from it
                 judge_reward(batch)
-            for key, value in batch_sums(batch, evaluating, p).items():
+            for key, value in batch_sums(batch, evaluating, p, p_features).items():
                 epoch[key] = epoch.get(key, 0) + value
             frames += batch.numel()
             credit += cfg.utd * batch.numel()
@@ -248,7 +305,7 @@ def _train_q(
                         restart_penalty(sample, cfg.gamma)
                     loss = td_loss = loss_fn(sample)["loss"]
                     if evaluating and cfg.pe_margin > 0:  # every stored key is P's (P drove)
-                        loss = loss + margin_loss(q(sample["observation"]), sample["action"],
+                        loss = loss + margin_loss(q_values(sample), sample["action"],
                                                   cfg.pe_margin)  # fmt: skip
                     optim.zero_grad(set_to_none=True)
                     loss.backward()
@@ -264,6 +321,9 @@ def _train_q(
                 rows.append(epoch_row(epoch, len(rows), frames, updates))
                 epoch = {}
                 log_row(log, rows[-1], by="frames")
+            if cfg.eval_every and (frames % cfg.eval_every == 0 or frames == cfg.frames):
+                evaluate(log)
+                t0 = time.perf_counter()  # an evaluation's time is not the training's
             if (
                 frames % cfg.checkpoint_frames == 0
                 or frames % cfg.epoch_frames == 0
@@ -271,7 +331,7 @@ def _train_q(
             ):
                 checkpoint()
             evaluating = cfg.il_init and frames < cfg.policy_eval_frames
-            set_policy_evaluation(q, driver, evaluating)
+            set_policy_evaluation(q, driver, evaluating, k)
             if bar is not None:
                 bar.update(batch.numel())
                 live = epoch_row(epoch, len(rows), frames, updates) if epoch else rows[-1]
@@ -282,7 +342,7 @@ def _train_q(
         bar.close()
     q.requires_grad_(True)
     metrics = {**(rows[-1] if rows else {}), "arm": cfg.arm, "conv_dtype": cfg.conv_dtype,
-               "device": str(dev)}  # fmt: skip
+               "device": str(dev), "frozen_layers": k}  # fmt: skip
     path = save_network(
         q, out_dir / "q.pt", "rl", metrics, extra={"arm": cfg.arm, "frames": frames}
     )

@@ -177,7 +177,8 @@ def make_learner(cfg, q: PaperCNN) -> tuple[nn.Module, DQNLoss, HardUpdate, Adam
     Build it before freezing anything: ``HardUpdate`` only tracks the parameters that require
     grad when it is made, and the conv layers must follow theta after policy evaluation too.
     """
-    q_actor = make_qvalue_module(q)
+    # rl.frozen_layers = k > 0: Q learns on the trunk's stored features, s and s' alike
+    q_actor = make_qvalue_module(q, from_blocks=getattr(cfg, "frozen_layers", 0))
     # L(theta) = E[(r + gamma Q_theta~(s', argmax_a' Q_theta(s', a')) - Q_theta(s, a))^2];
     # TorchRL's DQNLoss, Q_theta~(s') kept per transition while theta~ stays (dqn_loss.py).
     loss_fn = CachedTargetDQNLoss(q_actor, loss_function="l2", delay_value=True, double_dqn=True)

@@ -12,26 +12,37 @@ import torch
 from torch import nn
 
 from steer_torchrl.atomic import atomic_path
+from steer_torchrl.devices import module_device
 from steer_torchrl.transforms.restart_detector import RESTART_STUCK, RESTART_WRONG_WAY
 from steer_torchrl.transforms.safety_arbiter import greedy_keys
 
 __all__ = ["CURVES", "LIVE", "batch_sums", "epoch_row", "plot_rl_curves"]
 
 
-def batch_sums(b, evaluating: bool, p_net: nn.Module | None = None) -> dict[str, float]:
+def batch_sums(
+    b, evaluating: bool, p_net: nn.Module | None = None, p_features: int = 0
+) -> dict[str, float]:
     """A batch's share of the epoch's figures. Truth is read here, for the curves only.
 
     With ``p_net``, P's greedy key on the batch's states (batched, on the learner side, a
     fraction of a batch-1 pass per state) is compared with Q's greedy key at decision time
     (``q_p_agreement``): how far Q's policy has moved from P's (at the hand-off after policy
-    evaluation, how much of P an IL arm keeps).
+    evaluation, how much of P an IL arm keeps). With ``p_features`` = k > 0, P's first k
+    conv blocks are the frozen trunk whose ``features`` the batch carries: P's key from them.
     """
     r, lane = b["next", "reward"].reshape(-1), b["truth", "in_designated_lane"].reshape(-1)
     truth = b["next", "truth"]
     extra = {}
     if p_net is not None:  # while P drives (policy evaluation) its greedy key is the action
-        keys = b["action"] if evaluating else greedy_keys(p_net, b["observation"], torch.long)
-        extra["q_p_agree"] = int((b["action_value"].argmax(-1) == keys.argmax(-1)).sum())
+        if evaluating:
+            keys = b["action"]
+        elif p_features:
+            with torch.no_grad():
+                keys = p_net.from_features(b["features"].to(module_device(p_net)), p_features)
+        else:
+            keys = greedy_keys(p_net, b["observation"], torch.long)
+        agree = b["action_value"].argmax(-1) == keys.argmax(-1).to(b["action_value"].device)
+        extra["q_p_agree"] = int(agree.sum())
     return extra | {
         "frames": b.numel(),
         "evaluating": b.numel() * evaluating,

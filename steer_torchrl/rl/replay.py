@@ -45,9 +45,14 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.envs.transforms import Compose, Transform
 
+from steer_torchrl.models.modules import FEATURES_KEY
 from steer_torchrl.transforms.frame_pair import earlier_frame
 
 __all__ = [
+    "FEATURE_DTYPES",
+    "FeaturePairSampler",
+    "FeaturePairs",
+    "FeatureReplay",
     "FramePairReplayBuffer",
     "FramePairReplayConfig",
     "FramePairSampler",
@@ -287,6 +292,8 @@ class FrameReplay:
         True
     """
 
+    key = FRAME_KEY  # what a slot stores of its screen
+
     def __init__(
         self,
         capacity: int = 5000,
@@ -306,6 +313,7 @@ class FrameReplay:
         self._episode_start = 0
         self._last_was_end = True  # the next screen starts an episode
         self._pending: torch.Tensor | None = None  # next frame of the newest, open step
+        self._pending_row: torch.Tensor | None = None  # what its slot will store
 
     def __len__(self) -> int:
         """Sampleable transitions."""
@@ -335,18 +343,34 @@ class FrameReplay:
         done = batch.get(("next", "done")).reshape(-1)
         ends = done.clone()  # an episode (or a contiguous stretch of the stream) ends here
         ends[:-1] |= (nxt[:-1] != root[1:]).flatten(1).any(1)
-        rows: list[tuple[torch.Tensor, int]] = []  # (frame, step index or -1 for a last screen)
+        # The stored rows of the next screens needed: each episode's last, and the batch's
+        # last step's (the stream's open end). Frames are the screens; features are computed.
+        need = ends.clone()
+        need[-1] = True
+        idx = need.nonzero().squeeze(-1)
+        next_rows = dict(zip(idx.tolist(), self._next_rows(batch, idx).unbind(0)))
+        values = self._root_rows(batch)
+        rows: list[tuple[torch.Tensor, int]] = []  # (stored row, step index or -1: last screen)
         if self._pending is not None and not torch.equal(self._pending, root[0]):
-            rows.append((self._pending, -1))  # the stream broke: close the open episode
+            rows.append((self._pending_row, -1))  # the stream broke: close the open episode
         at = torch.empty(len(batch), dtype=torch.long)
         for t in range(len(batch)):
             at[t] = self.written + len(rows)
-            rows.append((root[t], t))
+            rows.append((values[t], t))
             if ends[t]:
-                rows.append((nxt[t], -1))
+                rows.append((next_rows[t], -1))
         self._pending = None if ends[-1] else nxt[-1].clone()
+        self._pending_row = None if ends[-1] else next_rows[len(batch) - 1].clone()
         self._write(rows, batch)
         return at
+
+    def _root_rows(self, batch: TensorDictBase) -> torch.Tensor:
+        """What a slot stores of each step's screen ``[T, ...]``: the frame itself."""
+        return batch.get(FRAME_KEY)
+
+    def _next_rows(self, batch: TensorDictBase, steps: torch.Tensor) -> torch.Tensor:
+        """What a slot stores of the next screens of ``steps``: the frames themselves."""
+        return batch.get(("next", FRAME_KEY))[steps]
 
     def _write(self, rows: list[tuple[torch.Tensor, int]], batch: TensorDictBase) -> None:
         steps = torch.tensor([t for _, t in rows])
@@ -365,7 +389,7 @@ class FrameReplay:
 
         slots = TensorDict(
             {
-                "frame": torch.stack([f for f, _ in rows]),
+                self.key: torch.stack([f for f, _ in rows]),
                 "action": pick("action"),
                 "reward": pick(("next", "reward")).to(torch.float32),
                 "done": pick(("next", "done")),
@@ -402,6 +426,7 @@ class FrameReplay:
             "episode_start": self._episode_start,
             "last_was_end": self._last_was_end,
             "pending": self._pending,
+            **({} if self.key == FRAME_KEY else {"pending_row": self._pending_row}),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -414,6 +439,140 @@ class FrameReplay:
         self._episode_start = state["episode_start"]
         self._last_was_end = state["last_was_end"]
         self._pending = state["pending"]
+        self._pending_row = state.get("pending_row", self._pending)
+
+
+class FeaturePairSampler(FramePairSampler):
+    """Uniform over stored transitions of a :class:`FeatureReplay`: ``[B, 2]`` ring indices
+    (t, t+1). A feature row is a whole observation (the frame pair is inside it), so only
+    the successor must be written; no earlier frame is needed."""
+
+    def __init__(self) -> None:
+        super().__init__(gap=0)
+
+    def valid(self, storage) -> torch.Tensor:
+        if len(storage) == 0:
+            return torch.zeros(0, dtype=torch.bool)
+        pos, _, has = self._meta(storage)
+        return has & (pos < pos.max())
+
+    def quadruples(self, storage, slots: torch.Tensor) -> torch.Tensor:
+        """Ring indices ``[B, 2]`` of observations t and t+1 (the name is the frames')."""
+        p = self._meta(storage)[0][slots]
+        return self.ring_index(storage, torch.stack([p, p + 1], -1))
+
+
+class FeaturePairs(Transform):
+    """Sample transform of a :class:`FeatureReplay`: slots ``[B, 2]`` (t, t+1) to transitions
+    ``[B]`` with ``features`` and ``("next", "features")`` (as stored: float16 by default),
+    ``action``, ``("next", "reward" | "done" | "terminated")`` and ``index``."""
+
+    def __init__(self) -> None:
+        super().__init__(in_keys=[FEATURES_KEY], out_keys=[FEATURES_KEY])
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        rows = tensordict.get(FEATURES_KEY)
+        first = tensordict.exclude(FEATURES_KEY)[:, 0].contiguous()
+        return TensorDict(
+            {
+                FEATURES_KEY: rows[:, 0],
+                "action": first.get("action"),
+                "index": first.get("pos"),
+                "next": {
+                    FEATURES_KEY: rows[:, 1],
+                    "reward": first.get("reward"),
+                    "done": first.get("done"),
+                    "terminated": first.get("terminated"),
+                },
+            },
+            batch_size=tensordict.shape[:1],
+        )
+
+
+#: Storage dtypes of :class:`FeatureReplay` (``rl.feature_dtype``).
+FEATURE_DTYPES = {"float16": torch.float16, "bfloat16": torch.bfloat16, "float32": torch.float32}
+
+
+class FeatureReplay(FrameReplay):
+    """Stage 5's fast-path memory (``rl.frozen_layers`` > 0): the most recent observations as
+    the frozen trunk's features, one row per observation.
+
+    The ring, its slots and its stream bookkeeping are :class:`FrameReplay`'s; a slot stores
+    the trunk's ``features`` of its observation (``[c, h, w]``, ``dtype``) instead of a frame,
+    and s' is the next row within the episode (:class:`FeaturePairSampler`). The acting side
+    wrote ``features`` for every state it acted in (:class:`~steer_torchrl.rl.agent.SafeAgent`
+    with ``trunk_layers``); ``encoder`` computes them for the screens it never acted in (an
+    episode's last, and the batch's open end), from ``("next", "observation")``, unless the
+    batch carries ``("next", "features")`` (the trunk as an env transform,
+    :class:`~steer_torchrl.models.FrozenTrunk`). The recipe's observation transforms ran
+    before the trunk (in the env), so none run here. Frames still decide where the stream
+    breaks, as in :class:`FrameReplay`.
+
+    Args:
+        capacity: observations kept (paper: 5000 frames).
+        encoder: observations ``[n, 6, h, w]`` to features ``[n, c, h', w']`` (the trunk).
+        dtype: ``"float16"`` (default: 864 values a row at k = 4 are 1.7 KB; Q's values
+            move by ~1e-4, ``tests/test_rl_frozen.py``), ``"bfloat16"`` or ``"float32"``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from steer_torchrl.models import PaperCNN
+        >>> q = PaperCNN(head="q").eval()
+        >>> encoder = lambda obs: q.features_at(obs, 4)
+        >>> frames = torch.randint(0, 256, (9, 3, 144, 192), dtype=torch.uint8)
+        >>> obs = torch.cat([frames, frames[[0, 0, 0, 0, 0, 0, 1, 2, 3]]], 1)
+        >>> step = TensorDict({"frame": frames[:8], "features": encoder(obs[:8]),
+        ...     "action": torch.zeros(8, 3).long(),
+        ...     "next": {"frame": frames[1:], "observation": obs[1:], "reward": torch.zeros(8, 1),
+        ...              "done": torch.zeros(8, 1).bool(), "terminated": torch.zeros(8, 1).bool()}},
+        ...     batch_size=[8])
+        >>> memory = FeatureReplay(100, encoder)
+        >>> _ = memory.extend(step)
+        >>> memory.sample(4)["next", "features"].shape, memory.nbytes < 100 * 2 * 16 * 6 * 9 + 10_000
+        (torch.Size([4, 16, 6, 9]), True)
+    """
+
+    key = FEATURES_KEY
+
+    def __init__(self, capacity: int = 5000, encoder=None, dtype: str = "float16") -> None:
+        if dtype not in FEATURE_DTYPES:
+            raise ValueError(f"feature dtype must be one of {list(FEATURE_DTYPES)}, got {dtype!r}")
+        self.capacity, self.gap = int(capacity), 0
+        self.encoder, self.dtype = encoder, FEATURE_DTYPES[dtype]
+        self.sampler = FeaturePairSampler()
+        self.buffer = ReplayBuffer(
+            storage=FrameStorage(self.capacity), sampler=self.sampler, transform=FeaturePairs()
+        )
+        self.written, self._episode_start, self._last_was_end = 0, 0, True
+        self._pending: torch.Tensor | None = None
+        self._pending_row: torch.Tensor | None = None
+
+    def _store(self, x: torch.Tensor) -> torch.Tensor:
+        x = x.detach().to("cpu").to(self.dtype)
+        if self.dtype == torch.float16 and not bool(torch.isfinite(x).all()):
+            raise ValueError(
+                "the trunk's features overflow float16 (beyond 65504): run with "
+                "rl.feature_dtype=bfloat16 or float32"
+            )
+        return x
+
+    def _root_rows(self, batch: TensorDictBase) -> torch.Tensor:
+        if FEATURES_KEY not in batch.keys():
+            raise KeyError(
+                "the feature memory stores each step's 'features' (rl.frozen_layers > 0): act "
+                "with SafeAgent(trunk_layers=k), or put the FrozenTrunk transform in the env"
+            )
+        return self._store(batch.get(FEATURES_KEY))
+
+    def _next_rows(self, batch: TensorDictBase, steps: torch.Tensor) -> torch.Tensor:
+        nxt = batch.get("next")
+        if FEATURES_KEY in nxt.keys():
+            return self._store(nxt.get(FEATURES_KEY)[steps])
+        if self.encoder is None:
+            raise ValueError("FeatureReplay needs encoder= (the trunk) for the next screens")
+        with torch.no_grad():
+            return self._store(self.encoder(nxt.get("observation")[steps]))
 
 
 class StreamReplay:
@@ -440,11 +599,15 @@ class StreamReplay:
         reuse_sample_buffer: bool = False,
         channels_last: bool = False,
         transform: Transform | None = None,
+        stream=None,
     ) -> None:
-        self.streams = [
-            FrameReplay(capacity // workers, gap, reuse_sample_buffer, channels_last, transform)
-            for _ in range(workers)
-        ]
+        # stream: capacity -> a ring (a FeatureReplay for the fast path); default FrameReplay
+        if stream is None:
+
+            def stream(n: int) -> FrameReplay:
+                return FrameReplay(n, gap, reuse_sample_buffer, channels_last, transform)
+
+        self.streams = [stream(capacity // workers) for _ in range(workers)]
 
     def __len__(self) -> int:
         return sum(len(m) for m in self.streams)

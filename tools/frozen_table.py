@@ -1,0 +1,123 @@
+"""The frozen-trunk comparison's table: greedy evaluation by setting and arm, at equal frames
+and at equal training time, from ``results/frozen/<setting>/<arm>/seed<k>/eval.csv``.
+
+Each setting's runs come from ``tools/run_arms.py`` with ``eval_every`` on (one P, R, S; the
+same seeds and budget; only ``frozen_layers`` / ``utd`` differ). Per (setting, arm): the
+evaluation at the last frame every run reached, mean ± 95% t interval over seeds, and the
+training seconds it took (evaluations excluded); then every setting at the training time of
+the fastest setting's last evaluation (each run's last evaluation by then). P's own figures
+(``p_eval.json``, greedy and with the training epsilon) are the yardstick.
+
+Examples:
+    python tools/frozen_table.py results/frozen --out results/frozen/table.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import statistics
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from anywhere
+
+from tools.table1 import _fmt, mean_ci  # noqa: E402
+
+FIGURES = (
+    ("eval_avg_reward", "R", 3),
+    ("eval_lane_fraction", "lane", 3),
+    ("eval_accidents_per_1k", "accidents / 1k", 1),
+    ("eval_takeover_fraction", "takeovers", 3),
+)
+ARM_LABELS = {"il_safety": "IL + Safety", "random_safety": "Random + Safety", "il": "IL",
+              "random": "Random"}  # fmt: skip
+
+
+def read(root: Path) -> dict[str, dict[str, dict[int, list[dict[str, float]]]]]:
+    """``{setting: {arm: {seed: eval rows}}}``."""
+    out: dict = {}
+    for path in sorted(root.glob("*/*/seed*/eval.csv")):
+        seed = int(path.parent.name.removeprefix("seed"))
+        arm, setting = path.parent.parent.name, path.parent.parent.parent.name
+        with path.open() as f:
+            rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+        if rows:
+            out.setdefault(setting, {}).setdefault(arm, {})[seed] = rows
+    return out
+
+
+def _cells(rows: list[dict[str, float]]) -> list[str]:
+    cells = []
+    for key, _, digits in FIGURES:
+        m, h, _ = mean_ci([r[key] for r in rows])
+        cells.append(_fmt(m, h, digits))
+    return cells
+
+
+def table(root: Path) -> str:
+    runs = read(root)
+    if not runs:
+        raise SystemExit(f"error: no */<arm>/seed*/eval.csv under {root}: run tools/run_arms.py "
+                         "with eval_every=... and --results first")  # fmt: skip
+    head = "| setting | arm | seeds | frames | train s | " + " | ".join(n for _, n, _ in FIGURES)
+    rule = "|---" * (5 + len(FIGURES)) + "|"
+    lines = ["## At equal frames (each run's last evaluation)", "", head + " |", rule]
+    last_time = {}
+    for setting, arms in runs.items():
+        for arm, seeds in arms.items():
+            frames = min(rows[-1]["frames"] for rows in seeds.values())
+            at = [next(r for r in rows if r["frames"] == frames) for rows in seeds.values()]
+            secs = statistics.median(r["train_seconds"] for r in at)
+            last_time[setting, arm] = secs
+            lines.append(f"| {setting} | {ARM_LABELS.get(arm, arm)} | {len(at)} | {frames:.0f} | "
+                         f"{secs:.0f} | " + " | ".join(_cells(at)) + " |")  # fmt: skip
+    lines += ["", "## At equal training time (the fastest setting's last evaluation)", ""]
+    lines += [head + " |", rule]
+    arms_all = sorted({arm for arms in runs.values() for arm in arms})
+    for arm in arms_all:
+        times = [t for (s, a), t in last_time.items() if a == arm]
+        budget = min(times)
+        for setting, arms in runs.items():
+            if arm not in arms:
+                continue
+            at = []
+            for rows in arms[arm].values():
+                before = [r for r in rows if r["train_seconds"] <= budget * 1.05]
+                at.append(before[-1] if before else rows[0])
+            frames = statistics.median(r["frames"] for r in at)
+            secs = statistics.median(r["train_seconds"] for r in at)
+            lines.append(f"| {setting} | {ARM_LABELS.get(arm, arm)} | {len(at)} | {frames:.0f} | "
+                         f"{secs:.0f} | " + " | ".join(_cells(at)) + " |")  # fmt: skip
+    p_files = sorted(root.glob("*/*/seed*/p_eval.json"))
+    if p_files:
+        p = json.loads(p_files[0].read_text())
+        lines += ["", "## P, the teacher (the same fixed starts; pooled over its runs)", ""]
+        lines += ["| P | decisions | R | lane | accidents / 1k |", "|---|---|---|---|---|"]
+        for name in ("greedy", "epsilon"):
+            g = p[name]
+            n = g["p_decisions"]
+            acc = g["p_accidents_per_1k"]
+            # Poisson 95% interval on the count, per 1k decisions (normal approximation)
+            half = 1.96 * math.sqrt(max(g["p_accidents"], 1)) * 1000 / n
+            lines.append(f"| {name} | {n} | {g['p_avg_reward']:.3f} | {g['p_lane_fraction']:.3f} "
+                         f"| {acc:.2f} ± {half:.2f} |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("root", type=Path, help="results/frozen (one folder per setting)")
+    parser.add_argument("--out", type=Path, help="also write the table here")
+    args = parser.parse_args(argv)
+    text = table(args.root)
+    print(text)
+    if args.out:
+        args.out.write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
