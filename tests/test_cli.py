@@ -2,6 +2,7 @@
 
 import ast
 import os
+import re
 import subprocess
 import sys
 import warnings
@@ -189,3 +190,21 @@ def test_keyboard_without_a_display_is_one_line_and_exit_2(tmp_path):
     # The scripted instructors need no display: they render offscreen.
     res = _cli("record", "safety", "--frames", "10", "--out", str(out), "--quiet", env=env)
     assert res.returncode == 0, res.stderr
+
+
+@pytest.mark.parametrize(
+    ("override", "says"),
+    [
+        ("rl.epsilon=2", r"rl.epsilon=2(\.0)? is out of range"),
+        ("rl.gamma=1.5", "rl.gamma=1.5 is out of range"),
+        ("rl.lr=-1", r"rl.lr=-1(\.0)? is out of range"),
+        ("rl.frames=-10", "rl.frames=-10 is out of range"),  # not "not a multiple"
+        ("rl.frozen_layers=5", "rl.frozen_layers must be 0-4"),
+        ("rl.pe_target=mean", "rl.pe_target must be"),
+    ],
+)
+def test_out_of_range_stage_5_settings_are_one_line_at_show(override, says):
+    res = _cli("show", "quickstart", override)
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and re.search(says, lines[0]) and "Traceback" not in res.stderr, lines

@@ -50,7 +50,9 @@ def test_greedy_evaluation_every_eval_every_frames(nets, tmp_path):
     # P once, by the same protocol, over at least eval_p_decisions decisions
     p_eval = json.loads((tmp_path / "p_eval.json").read_text())
     assert set(p_eval) == {"greedy", "epsilon"}
-    assert p_eval["greedy"]["p_decisions"] == 60 and p_eval["greedy"]["p_takeover_fraction"] == 0
+    greedy = p_eval["greedy"]
+    assert greedy["p_decisions"] == 60 and 0 <= greedy["p_takeover_fraction"] <= 1  # S watched
+    assert greedy["p_clean_takeovers_per_1k"] <= 1000 * greedy["p_takeover_fraction"] + 1e-6
     assert [r["seed"] for r in p_eval["greedy"]["runs_detail"]][:1] == [10_000]
 
 

@@ -121,7 +121,9 @@ def main(argv: list[str] | None = None) -> int:
 
             p, _ = load_network(nets["policy"], head="policy")
             r, _ = load_network(nets["reward"], head="reward")
-            write_json(shared, evaluate_policy_p(p, first, r, not args.no_progress))
+            s, art = load_network(nets["safety"], head="safety")  # S watches P (false alarms)
+            watch = (s, first.safety_threshold or float(art["extra"]["threshold"]))
+            write_json(shared, evaluate_policy_p(p, first, r, not args.no_progress, watch))
         for job in jobs:
             job[1].mkdir(parents=True, exist_ok=True)
             if not (job[1] / "p_eval.json").exists():

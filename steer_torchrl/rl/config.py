@@ -48,6 +48,12 @@ class RLConfig:
             of P's keys (the learned reward is mostly negative) and leave the keys P never
             pressed at their initial ~0, so that Q rarely ranks P's key first and the epoch
             after the hand-off has more accidents (BENCHMARKS.md, "The hand-off from P to Q").
+        pe_target: IL arms, policy evaluation only: the TD target's a' (not in the paper's
+            loss, which is double DQN's ``max``; its prose calls the phase an evaluation of
+            P, "learning a critic ... while fixing the acting policy"): ``max`` (default,
+            the paper's written loss), ``sarsa`` (the key P pressed at s', P's greedy key
+            where none was logged) or ``expected`` (P's softmax at s'); see
+            :func:`~steer_torchrl.rl.loss.pe_policy`.
         frames_per_batch: collector batch; every other frame count must be a multiple.
         checkpoint_frames: frames between checkpoints (and at every epoch's end).
         safety_threshold: overrides ``safety.pt``'s threshold. safety_hold: decisions P keeps
@@ -119,6 +125,7 @@ class RLConfig:
     learning_starts: int = 500
     policy_eval_frames: int = 5000
     pe_margin: float = 0.8
+    pe_target: str = "max"
     frames_per_batch: int = 50
     checkpoint_frames: int = 5000
     safety_threshold: float | None = None
@@ -145,6 +152,8 @@ class RLConfig:
         if self.arm not in ARMS:
             raise ValueError(f"arm must be one of {list(ARMS)}, got {self.arm!r}")
         check_device(self.device)
+        if self.pe_target not in ("max", "sarsa", "expected"):
+            raise ValueError(f"rl.pe_target must be max, sarsa or expected, got {self.pe_target!r}")
         if not 0 <= self.frozen_layers <= 4:
             raise ValueError(
                 f"rl.frozen_layers must be 0-4 (conv blocks kept fixed), got {self.frozen_layers}"
@@ -162,11 +171,7 @@ class RLConfig:
                 f"conv_dtype must be one of {['auto', *sorted(CONV_DTYPES)]}, got {self.conv_dtype!r}"
             )
         self.conv_dtype = resolve_conv_dtype(self.conv_dtype)
-        if self.eval_every < 0 or self.eval_runs < 1 or self.eval_seconds <= 0:
-            raise ValueError(
-                "rl.eval_every must be >= 0 (0: no evaluation), rl.eval_runs >= 1 and "
-                f"rl.eval_seconds > 0; got {self.eval_every}, {self.eval_runs}, {self.eval_seconds}"
-            )
+        self._check_ranges()
         for name in ("frames", "epoch_frames", "checkpoint_frames", "policy_eval_frames",
                      "eval_every"):  # fmt: skip
             if getattr(self, name) % self.frames_per_batch:
@@ -174,6 +179,45 @@ class RLConfig:
                     f"{name}={getattr(self, name)} is not a multiple of frames_per_batch="
                     f"{self.frames_per_batch}; pick values the collector's batches divide"
                 )
+
+    #: (field, lowest, highest, lowest allowed?, highest allowed?, what it is): checked first, so
+    #: that a value out of range is named as such, not as a divisibility error.
+    RANGES = (
+        ("frames", 1, None, True, True, "frames to collect"),
+        ("epoch_frames", 1, None, True, True, "frames per metrics row"),
+        ("checkpoint_frames", 1, None, True, True, "frames between checkpoints"),
+        ("frames_per_batch", 1, None, True, True, "the collector's batch"),
+        ("policy_eval_frames", 0, None, True, True, "policy evaluation's frames"),
+        ("learning_starts", 0, None, True, True, "frames before the first update"),
+        ("memory_frames", 1, None, True, True, "the replay memory's frames"),
+        ("target_update_interval", 1, None, True, True, "updates between target syncs"),
+        ("batch_size", 1, None, True, True, "the minibatch"),
+        ("gamma", 0.0, 1.0, True, False, "the discount"),
+        ("epsilon", 0.0, 1.0, True, True, "the exploration probability"),
+        ("lr", 0.0, None, True, True, "Adam's step (0: Q stays as it starts)"),
+        ("utd", 0.0, None, True, True, "updates per frame"),
+        ("pe_margin", 0.0, None, True, True, "the margin"),
+        ("q_dropout", 0.0, 1.0, True, False, "Q's dropout"),
+        ("init_bound", 0.0, None, True, True, "the IL head's init bound"),
+        ("safety_hold", 0, None, True, True, "decisions P holds"),
+        ("eval_every", 0, None, True, True, "frames between evaluations (0: none)"),
+        ("eval_runs", 1, None, True, True, "runs per evaluation"),
+        ("eval_seconds", 0.0, None, False, True, "game seconds per evaluation run"),
+        ("eval_p_decisions", 1, None, True, True, "P's evaluation decisions"),
+        ("threads", 0, None, True, True, "torch threads (0: torch's default)"),
+    )
+
+    def _check_ranges(self) -> None:
+        for name, lo, hi, lo_ok, hi_ok, what in self.RANGES:
+            v = getattr(self, name)
+            bad = (lo is not None and (v < lo or (v == lo and not lo_ok))) or (
+                hi is not None and (v > hi or (v == hi and not hi_ok))
+            )
+            if bad:
+                left = "[" if lo_ok else "("
+                right = "]" if hi_ok else ")"
+                span = f"{left}{lo}, {hi if hi is not None else 'inf'}{right if hi is not None else ')'}"
+                raise ValueError(f"rl.{name}={v} is out of range: {what} must be in {span}")
 
     @property
     def il_init(self) -> bool:

@@ -16,6 +16,7 @@ is kept as ``q_best.pt`` by the loop.
 from __future__ import annotations
 
 import math
+import statistics
 from typing import Any
 
 import torch
@@ -36,10 +37,13 @@ def pool_runs(runs: list[dict[str, Any]], prefix: str = "eval_") -> dict[str, fl
     Examples:
         >>> runs = [{"decisions": 1000, "accidents": 2, "restarts": 1, "restarts_stuck": 1,
         ...          "restarts_wrong_way": 0, "takeovers": 50, "in_designated_lane": 0.5,
-        ...          "mean_reward": -0.2}] * 2
+        ...          "mean_reward": -0.2, "lead_times": [0, 7], "accidents_warned": 1,
+        ...          "takeover_segments": 4, "recovered": 3, "clean_takeovers": 20}] * 2
         >>> row = pool_runs(runs)
         >>> row["eval_accidents_per_1k"], row["eval_lane_fraction"], row["eval_takeover_fraction"]
         (2.0, 0.5, 0.05)
+        >>> row["eval_accidents_warned_fraction"], row["eval_recovery_rate"]
+        (0.5, 0.75)
     """
     n = sum(r["decisions"] for r in runs)
 
@@ -47,6 +51,8 @@ def pool_runs(runs: list[dict[str, Any]], prefix: str = "eval_") -> dict[str, fl
         return sum(r[key] for r in runs)
 
     rewards = [r["mean_reward"] * r["decisions"] for r in runs if r["mean_reward"] is not None]
+    accidents, segments = total("accidents"), total("takeover_segments")
+    leads = [lead for r in runs for lead in r["lead_times"]]
     return {
         f"{prefix}decisions": n,
         f"{prefix}runs": len(runs),
@@ -58,6 +64,11 @@ def pool_runs(runs: list[dict[str, Any]], prefix: str = "eval_") -> dict[str, fl
         f"{prefix}restarts_stuck": int(total("restarts_stuck")),
         f"{prefix}restarts_wrong_way": int(total("restarts_wrong_way")),
         f"{prefix}takeover_fraction": round(total("takeovers") / n, 6),
+        # the safety module before the crash (stages.evaluate.lead_times)
+        f"{prefix}accidents_warned_fraction": round(total("accidents_warned") / accidents, 4) if accidents else math.nan,
+        f"{prefix}lead_time_median": statistics.median(leads) if leads else math.nan,
+        f"{prefix}recovery_rate": round(total("recovered") / segments, 4) if segments else math.nan,
+        f"{prefix}clean_takeovers_per_1k": round(1000 * total("clean_takeovers") / n, 4),
     }  # fmt: skip
 
 
@@ -92,6 +103,28 @@ class EpsilonKeys(TensorDictModuleBase):
         return td
 
 
+class WatchedBy(TensorDictModuleBase):
+    """A driver watched by the safety module: ``("safety", "takeover")`` where
+    ``S(s) < threshold``, the key left as the driver pressed it. For P this is exact (a
+    takeover would press P's own key) and counts how often S fires while P drives: the false
+    takeovers where P's driving stays clean (:func:`~steer_torchrl.stages.evaluate.lead_times`).
+    """
+
+    def __init__(self, driver: nn.Module, safety_net: nn.Module, threshold: float) -> None:
+        super().__init__()
+        self.driver, self.safety_net, self.threshold = driver, safety_net, float(threshold)
+        self.in_keys, self.out_keys = ["observation"], ["action", ("safety", "takeover")]
+
+    def forward(self, td):
+        from steer_torchrl.transforms.learned_reward import run_frozen
+
+        td = self.driver(td)
+        score = run_frozen(self.safety_net, td["observation"])
+        td.set(("safety", "score"), score)
+        td.set(("safety", "takeover"), score < self.threshold)
+        return td
+
+
 def evaluate_agent(agent, cfg, reward_net: nn.Module, progress: bool = False) -> dict[str, float]:
     """The agent drives ``cfg.eval_runs`` runs of ``cfg.eval_seconds`` greedily; pooled figures.
 
@@ -106,10 +139,15 @@ def evaluate_agent(agent, cfg, reward_net: nn.Module, progress: bool = False) ->
 
 
 def evaluate_policy_p(
-    p_net: nn.Module, cfg, reward_net: nn.Module, progress: bool = False
+    p_net: nn.Module,
+    cfg,
+    reward_net: nn.Module,
+    progress: bool = False,
+    safety: tuple[nn.Module, float] | None = None,
 ) -> dict[str, Any]:
     """P by the same protocol, over at least ``cfg.eval_p_decisions`` decisions (the fixed
-    starts, then as many more as it takes), greedy and with the training epsilon.
+    starts, then as many more as it takes), greedy and with the training epsilon; with
+    ``safety`` = (S, threshold), S watches (:class:`WatchedBy`: its takeovers while P drives).
 
     Returns ``{"greedy": {...}, "epsilon": {...}}``, each :func:`pool_runs`' figures
     (``p_`` prefix), with its runs.
@@ -121,6 +159,8 @@ def evaluate_policy_p(
     seeds = range(EVAL_SEED, EVAL_SEED + n)
     p_net.eval()
     greedy = make_policy_module(p_net)
+    if safety is not None:
+        greedy = WatchedBy(greedy, *safety)
     out = {}
     for name, driver in (("greedy", greedy), ("epsilon", EpsilonKeys(greedy, cfg.epsilon))):
         runs = drive_policy(driver, cfg.env, cfg.eval_seconds, seeds,

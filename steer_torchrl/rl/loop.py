@@ -45,7 +45,13 @@ from steer_torchrl.rl.collectors import (
 from steer_torchrl.rl.config import RLConfig
 from steer_torchrl.rl.env import make_rl_env
 from steer_torchrl.rl.evaluate import evaluate_agent, evaluate_policy_p
-from steer_torchrl.rl.loss import make_learner, margin_loss, restart_penalty
+from steer_torchrl.rl.loss import (
+    PE_POLICY_KEY,
+    make_learner,
+    margin_loss,
+    pe_policy,
+    restart_penalty,
+)
 from steer_torchrl.rl.metrics import LIVE, batch_sums, epoch_row, plot_rl_curves
 from steer_torchrl.rl.replay import FeatureReplay, StreamReplay
 from steer_torchrl.threads import torch_threads
@@ -182,6 +188,12 @@ def _train_q(
 
     # P's key from the trunk's features where P shares it (the IL arms): its head only
     p_features = k if driver.p_shares_trunk else 0
+
+    def p_next_logits(sample):  # P on a sample's s' (rl.pe_target), from the features if shared
+        if p_features:
+            return p.from_features(sample["next", "features"], k)
+        return p(sample["next", "observation"])
+
     # R(s_t) of each collected batch at once, on the learner side (LearnedReward.forward):
     # batched it costs a fraction of a forward pass per decision, and is off the decision path.
     learned_reward = LearnedReward(r)
@@ -238,7 +250,8 @@ def _train_q(
 
     if cfg.eval_every and p is not None and not (out_dir / "p_eval.json").exists():
         # P once per run, by the same protocol (greedy, and with the training epsilon)
-        write_json(out_dir / "p_eval.json", evaluate_policy_p(p, cfg, r, progress))
+        watch = (s, threshold) if s is not None and threshold is not None else None
+        write_json(out_dir / "p_eval.json", evaluate_policy_p(p, cfg, r, progress, watch))
 
     def checkpoint() -> None:
         save_atomic(
@@ -303,6 +316,8 @@ def _train_q(
                     sample = to_device(memory.sample(cfg.batch_size), dev)  # (s, a, R(s), s') ~ B
                     if cfg.restart == "penalty":
                         restart_penalty(sample, cfg.gamma)
+                    if evaluating and cfg.pe_target != "max":  # the value of P, not of greedy Q
+                        sample.set(PE_POLICY_KEY, pe_policy(sample, cfg.pe_target, p_next_logits))
                     loss = td_loss = loss_fn(sample)["loss"]
                     if evaluating and cfg.pe_margin > 0:  # every stored key is P's (P drove)
                         loss = loss + margin_loss(q_values(sample), sample["action"],

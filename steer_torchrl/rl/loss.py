@@ -32,7 +32,21 @@ from torchrl.objectives.utils import distance_loss
 from steer_torchrl.models import PaperCNN, make_qvalue_module
 from steer_torchrl.rl.replay import index_rows
 
-__all__ = ["CachedTargetDQNLoss", "make_learner", "margin_loss", "restart_penalty"]
+__all__ = [
+    "PE_POLICY_KEY",
+    "PE_TARGETS",
+    "CachedTargetDQNLoss",
+    "make_learner",
+    "margin_loss",
+    "pe_policy",
+    "restart_penalty",
+]
+
+#: A sample's fixed policy at s' (``[B, 3]``, probabilities or one-hot): where it is set, the
+#: target is ``r + gamma sum_a' pi(a'|s') Q~(s', a')`` (the policy's value) instead of double DQN's.
+PE_POLICY_KEY = ("next", "pe_policy")
+#: ``rl.pe_target``: how policy evaluation's target picks a' (see :func:`pe_policy`).
+PE_TARGETS = ("max", "sarsa", "expected")
 
 
 class CachedTargetDQNLoss(DQNLoss):
@@ -125,6 +139,10 @@ class CachedTargetDQNLoss(DQNLoss):
         """The double-DQN loss of a replay sample (``DQNLoss.forward``, target values cached)."""
         ids = self._ids(tensordict)
         if ids is None or tensordict.batch_dims != 1 or self._stochastic():
+            if PE_POLICY_KEY in tensordict.keys(True):
+                raise ValueError(
+                    f"{PE_POLICY_KEY} needs a replay sample with 'index' and no dropout"
+                )
             return super().forward(tensordict)
         self._check_target()
         td_copy = tensordict.clone(False)
@@ -134,11 +152,15 @@ class CachedTargetDQNLoss(DQNLoss):
         pred_val = td_copy.get(self.tensor_keys.action_value)
         step_td = step_mdp(td_copy, keep_other=False)
         next_pred_val = self._target_values(step_td, ids)  # before the online pass writes to it
-        with self.value_network_params.data.to_module(
-            self.value_network, preserve_module_state=False
-        ):  # the online network picks a' (double DQN)
-            self.value_network(step_td)
-            next_action = step_td.get(self.tensor_keys.action)
+        fixed = tensordict.get(PE_POLICY_KEY, None)
+        if fixed is not None:  # a fixed policy's value (rl.pe_target): E_{a' ~ pi}[Q~(s', a')]
+            next_action = fixed.to(next_pred_val.dtype)
+        else:
+            with self.value_network_params.data.to_module(
+                self.value_network, preserve_module_state=False
+            ):  # the online network picks a' (double DQN)
+                self.value_network(step_td)
+                next_action = step_td.get(self.tensor_keys.action)
         if self.action_space == "categorical":
             if action.ndim != pred_val.ndim:
                 action = action.unsqueeze(-1)
@@ -187,6 +209,42 @@ def make_learner(cfg, q: PaperCNN) -> tuple[nn.Module, DQNLoss, HardUpdate, Adam
     # the (interval + 1)-th step, so ask it for one less.
     target = HardUpdate(loss_fn, value_network_update_interval=cfg.target_update_interval - 1)
     return q_actor, loss_fn, target, Adam(loss_fn.parameters(), lr=cfg.lr)
+
+
+def pe_policy(sample, target: str, p_logits) -> torch.Tensor | None:
+    """The policy at s' that policy evaluation's target averages over (``rl.pe_target``).
+
+    * ``max``: none (``None``): double DQN's ``argmax_a' Q(s', a')``, the paper's written loss;
+    * ``sarsa``: one-hot ``a'``, the key P pressed at s' as the memory logged it
+      (``("next", "logged_action")``), or P's greedy key on s' where none was logged (an
+      episode's last screen): ``r + gamma Q~(s', a')``;
+    * ``expected``: P's softmax at s': ``r + gamma sum_a' P(a'|s') Q~(s', a')``.
+
+    ``p_logits``: P's logits on a sample's s' (``p_logits(sample)``, ``[B, 3]``), asked for
+    only where the target needs them.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> s = TensorDict({"next": {"logged_action": torch.tensor([[0, 1, 0], [0, 0, 0]]),
+        ...                          "logged": torch.tensor([[True], [False]])}}, [2])
+        >>> logits = lambda sample: torch.tensor([[0.0, 0.0, 9.0], [9.0, 0.0, 0.0]])
+        >>> pe_policy(s, "sarsa", logits).tolist()  # logged key, else P's greedy key
+        [[0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]
+        >>> pe_policy(s, "max", logits) is None
+        True
+    """
+    if target == "max":
+        return None
+    if target not in PE_TARGETS:
+        raise ValueError(f"rl.pe_target must be one of {PE_TARGETS}, got {target!r}")
+    with torch.no_grad():
+        logits = p_logits(sample).float()
+    if target == "expected":
+        return torch.softmax(logits, -1)
+    greedy = nn.functional.one_hot(logits.argmax(-1), logits.shape[-1]).float()
+    logged = sample.get(("next", "logged_action")).to(greedy.device).float()
+    return torch.where(sample.get(("next", "logged")).to(greedy.device), logged, greedy)
 
 
 def restart_penalty(sample, gamma: float):

@@ -122,6 +122,12 @@ class FrameStorage(LazyTensorStorage):
         return super().get(index)
 
 
+def _logged_next(action: torch.Tensor, acted: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The key pressed at s' as the stream logged it, and whether one was (an episode's last
+    screen was never acted in): what a SARSA target reads (``rl.pe_target=sarsa``)."""
+    return {"logged_action": action, "logged": acted.reshape(-1, 1)}
+
+
 class FramePairSampler(Sampler):
     """Uniform over rebuildable transitions; returns ``[B, 4]`` ring indices (see module doc).
 
@@ -193,8 +199,9 @@ class RebuildFramePairs(Transform):
 
     Writes ``observation`` and ``("next", "observation")`` (``[B, 6, 144, 192]``, uint8 like
     the live env's, or what the recipe's observation transforms make of them), ``action``,
-    ``("next", "reward" | "done" | "terminated")`` and ``index`` (the transition's absolute
-    position in the stream).
+    ``("next", "reward" | "done" | "terminated")``, ``("next", "logged_action")`` and
+    ``("next", "logged")`` (the key pressed at s', if one was) and ``index`` (the
+    transition's absolute position in the stream).
 
     Args:
         reuse_buffer: write every sample's observations into buffers kept between calls: a
@@ -242,6 +249,7 @@ class RebuildFramePairs(Transform):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs, nxt = self._pairs(tensordict.get(FRAME_KEY))  # (t, t-gap), (t+1, t+1-gap)
         first = tensordict.exclude(FRAME_KEY)[:, 0].contiguous()
+        second = tensordict.get("action")[:, 2], tensordict.get("has_transition")[:, 2]
         out = TensorDict(
             {
                 "observation": obs,
@@ -252,6 +260,7 @@ class RebuildFramePairs(Transform):
                     "reward": first.get("reward"),
                     "done": first.get("done"),
                     "terminated": first.get("terminated"),
+                    **_logged_next(*second),
                 },
             },
             batch_size=tensordict.shape[:1],
@@ -473,6 +482,7 @@ class FeaturePairs(Transform):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         rows = tensordict.get(FEATURES_KEY)
         first = tensordict.exclude(FEATURES_KEY)[:, 0].contiguous()
+        second = tensordict.get("action")[:, 1], tensordict.get("has_transition")[:, 1]
         return TensorDict(
             {
                 FEATURES_KEY: rows[:, 0],
@@ -483,6 +493,7 @@ class FeaturePairs(Transform):
                     "reward": first.get("reward"),
                     "done": first.get("done"),
                     "terminated": first.get("terminated"),
+                    **_logged_next(*second),
                 },
             },
             batch_size=tensordict.shape[:1],

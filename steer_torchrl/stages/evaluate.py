@@ -20,7 +20,7 @@ from steer_torchrl.envs import EnvConfig, make_env
 from steer_torchrl.stages.node import StageDef, env_of
 from steer_torchrl.threads import torch_threads
 
-__all__ = ["drive_policy"]
+__all__ = ["drive_policy", "lead_times"]
 
 
 def drive_policy(
@@ -50,7 +50,8 @@ def drive_policy(
         ``crash_events``, ``restarts`` (and by reason: ``restarts_stuck``,
         ``restarts_wrong_way``), ``takeovers`` (decisions the policy's safety module drove,
         if it writes ``("safety", "takeover")``), ``in_designated_lane`` (fraction),
-        ``mean_reward``.
+        ``mean_reward``, and :func:`lead_times`' figures (did a safety module act before
+        each accident; did P recover).
     """
     import dataclasses
 
@@ -72,6 +73,8 @@ def drive_policy(
         c = dict.fromkeys(("off", "crash", "restarts", "stuck", "wrong", "lane", "takeovers"), 0)
         rewards: list[float] = []
         pending: list[torch.Tensor] = []  # observations still to score with R
+        trace: dict[str, list[bool]] = {"takeover": [], "accident": [], "restart": [],
+                                        "on_road": []}  # per decision: the lead-time data  # fmt: skip
 
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC), torch_threads(1):
             for _ in range(steps):
@@ -89,7 +92,12 @@ def drive_policy(
                 reason = int(td["next", "restart_reason"])
                 c["stuck"] += reason == RESTART_STUCK
                 c["wrong"] += reason == RESTART_WRONG_WAY
-                c["takeovers"] += int(td.get(("safety", "takeover"), torch.zeros(1)).sum())
+                took = bool(td.get(("safety", "takeover"), torch.zeros(1)).any())
+                c["takeovers"] += took
+                trace["takeover"].append(took)
+                trace["accident"].append(bool(truth["off_road_event"] or truth["crash_event"]))
+                trace["restart"].append(bool(td["next", "done"]))
+                trace["on_road"].append(bool(truth["on_road"]))
                 td = nxt
                 if bar is not None:
                     bar.update(1)
@@ -109,11 +117,68 @@ def drive_policy(
                 "takeovers": c["takeovers"],
                 "in_designated_lane": c["lane"] / steps,
                 "mean_reward": sum(rewards) / len(rewards) if rewards else None,
+                **lead_times(**trace),
             }
         )
     if bar is not None:
         bar.close()
     return runs
+
+
+def lead_times(
+    takeover: list[bool],
+    accident: list[bool],
+    restart: list[bool],
+    on_road: list[bool],
+    window: int = 40,
+    ahead: int = 5,
+) -> dict[str, Any]:
+    """Whether the safety module acted before each accident, from one run's decisions in order.
+
+    * ``lead_times``: per accident, the decisions from the first takeover among the ``window``
+      before it to the accident (0: none in the window);
+    * ``accidents_warned``: accidents with a takeover at least ``ahead`` decisions before
+      (0.5 s at 10 Hz);
+    * ``takeover_segments`` / ``recovered``: runs of consecutive takeovers, and those that
+      ended with the car on the road and no restart during them or at their end (P brought it
+      back);
+    * ``clean_takeovers``: takeover decisions that no accident follows within ``window``
+      (false takeovers, where the driving was clean).
+
+    Examples:
+        >>> t = [False, True, True, True, False, False, False, True, False]
+        >>> a = [False, False, False, False, True, False, False, False, False]
+        >>> out = lead_times(t, a, [False] * 9, [True] * 9, window=4, ahead=2)
+        >>> out["lead_times"], out["accidents_warned"], out["takeover_segments"], out["recovered"]
+        ([3], 1, 2, 2)
+        >>> out["clean_takeovers"]  # the takeover at 7: no accident in the 4 decisions after
+        1
+    """
+    n = len(takeover)
+    leads = []
+    for t in (i for i in range(n) if accident[i]):
+        before = [i for i in range(max(0, t - window), t + 1) if takeover[i]]
+        leads.append(t - before[0] if before else 0)
+    segments = recovered = 0
+    i = 0
+    while i < n:
+        if not takeover[i]:
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and takeover[j + 1]:
+            j += 1
+        segments += 1
+        recovered += on_road[j] and not any(restart[i : j + 1])
+        i = j + 1
+    soon = [any(accident[i : i + window + 1]) for i in range(n)]
+    return {
+        "lead_times": leads,
+        "accidents_warned": sum(lead >= ahead for lead in leads),
+        "takeover_segments": segments,
+        "recovered": int(recovered),
+        "clean_takeovers": sum(takeover[i] and not soon[i] for i in range(n)),
+    }
 
 
 def _score(reward, pending: list[torch.Tensor], rewards: list[float]) -> None:
