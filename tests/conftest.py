@@ -5,6 +5,21 @@ os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 
 
+#: Stage 5 on tiny budgets: 10-frame batches and epochs, 4-sample minibatches, one update per
+#: 2 frames, policy evaluation for the first 10 frames.
+TINY_RL = dict(
+    frames=30,
+    epoch_frames=10,
+    frames_per_batch=10,
+    checkpoint_frames=10,
+    policy_eval_frames=10,
+    batch_size=4,
+    learning_starts=10,
+    utd=0.5,
+    target_update_interval=5,
+)
+
+
 def random_nets(directory, threshold: float) -> dict[str, str]:
     """Randomly initialised P, R, S artifacts (seed 3) in ``directory``; S's stored threshold
     ``threshold`` (2 makes every state unsafe; 0.05 splits S's random scores)."""

@@ -11,7 +11,7 @@ import time
 
 import pytest
 import torch
-from conftest import random_nets
+from conftest import TINY_RL, random_nets
 from tensordict import TensorDict
 
 from steer_torchrl.artifacts import load_network
@@ -31,17 +31,7 @@ from steer_torchrl.rl import (
 from steer_torchrl.rl.__main__ import main
 
 # Tiny budgets: 10-frame batches and epochs, 4-sample minibatches, one update per 2 frames.
-TINY = dict(
-    frames=30,
-    epoch_frames=10,
-    frames_per_batch=10,
-    checkpoint_frames=10,
-    policy_eval_frames=10,
-    batch_size=4,
-    learning_starts=10,
-    utd=0.5,
-    target_update_interval=5,
-)
+TINY = TINY_RL
 CONV = ("features.conv1.weight", "features.conv2.bias", "features.conv4.weight")
 
 
@@ -158,11 +148,13 @@ def test_policy_evaluation_phase_leaves_the_trunk_as_p_made_it(nets, tmp_path):
     assert not torch.equal(q.fc.weight, p.fc.weight) and q.head.weight.abs().max() > 1e-3
 
 
-def test_sigkill_then_rerun_continues_the_run(nets, tmp_path):
+@pytest.mark.parametrize("frozen_layers", [0, 4])
+def test_sigkill_then_rerun_continues_the_run(frozen_layers, nets, tmp_path):
+    # frozen_layers=4: the fast path's memory (feature rows, not screens) resumes as well
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "steer_torchrl.rl", "--out", str(out), "--arm",
            "il_safety", "--policy", nets["policy"], "--reward", nets["reward"], "--safety",
-           nets["safety"], "--no-progress"]  # fmt: skip
+           nets["safety"], "--no-progress", "--frozen-layers", str(frozen_layers)]  # fmt: skip
     for key, value in {**TINY, "frames": 60, "policy_eval_frames": 20}.items():
         cmd += [f"--{key.replace('_', '-')}", str(value)]
     env = {**os.environ, "SDL_VIDEODRIVER": "offscreen"}
@@ -175,8 +167,12 @@ def test_sigkill_then_rerun_continues_the_run(nets, tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert not (out / "q.pt").exists(), "the run finished before it was killed"
-    at_kill = load_artifact(out / "checkpoint.pt")["frames"]
-    assert 10 <= at_kill < 60
+    ck = load_artifact(out / "checkpoint.pt")
+    at_kill = ck["frames"]
+    assert 10 <= at_kill < 60 and ck["frozen_layers"] == frozen_layers
+    slots = ck["memory"]["streams"][0]["slots"]
+    assert ("features" if frozen_layers else "frame") in slots
+    assert ("frame" if frozen_layers else "features") not in slots
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     result = json.loads(done.stdout.strip().splitlines()[-1])
@@ -185,7 +181,12 @@ def test_sigkill_then_rerun_continues_the_run(nets, tmp_path):
     assert [int(r["epoch"]) for r in rows] == list(range(6))
     assert [int(r["frames"]) for r in rows] == [10, 20, 30, 40, 50, 60]
     assert [float(r["policy_evaluation_fraction"]) for r in rows] == [1, 1, 0, 0, 0, 0]
-    assert load_network(out / "q.pt", head="q")[1]["extra"]["frames"] == 60
+    q, art = load_network(out / "q.pt", head="q")
+    assert art["extra"]["frames"] == 60
+    if frozen_layers:  # the frozen blocks are still P's after the kill and the resume
+        p = load_network(nets["policy"])[0].state_dict()
+        for name in ("features.conv1.weight", "features.conv4.bias"):
+            assert torch.equal(q.state_dict()[name], p[name]), name
 
 
 def test_cli_help_and_config_errors(capsys, tmp_path):

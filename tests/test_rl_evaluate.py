@@ -4,22 +4,12 @@ import csv
 import json
 
 import pytest
-from conftest import random_nets
+from conftest import TINY_RL, random_nets
 
 from steer_torchrl.artifacts import load_network
 from steer_torchrl.rl import RLConfig, rl
 
-TINY = dict(
-    frames=30,
-    epoch_frames=10,
-    frames_per_batch=10,
-    checkpoint_frames=10,
-    policy_eval_frames=10,
-    batch_size=4,
-    learning_starts=10,
-    utd=0.5,
-    target_update_interval=5,
-)
+TINY = TINY_RL
 EVAL = dict(eval_every=10, eval_runs=1, eval_seconds=3.0, eval_p_decisions=45)
 
 

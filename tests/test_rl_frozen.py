@@ -1,17 +1,9 @@
 """Stage 5's fast path (rl.frozen_layers): a frozen trunk, features in the replay, the learner
 on the rest of Q. Real highway-env episodes, real TorchRL collectors, losses and buffers."""
 
-import csv
-import json
-import os
-import signal
-import subprocess
-import sys
-import time
-
 import pytest
 import torch
-from conftest import random_nets
+from conftest import TINY_RL, random_nets
 from tensordict import TensorDict
 
 from steer_torchrl.artifacts import load_network
@@ -20,17 +12,7 @@ from steer_torchrl.models import FusedCNNs, PaperCNN, init_q_from_policy
 from steer_torchrl.rl import RLConfig, SafeAgent, make_rl_env, rl
 from steer_torchrl.rl.replay import FeatureReplay
 
-TINY = dict(
-    frames=30,
-    epoch_frames=10,
-    frames_per_batch=10,
-    checkpoint_frames=10,
-    policy_eval_frames=10,
-    batch_size=4,
-    learning_starts=10,
-    utd=0.5,
-    target_update_interval=5,
-)
+TINY = TINY_RL
 CONV_BLOCKS = [f"features.conv{i}.{w}" for i in range(1, 5) for w in ("weight", "bias")]
 # float16 storage keeps Q's values to ~2e-4 of float32's on these networks (measured: 1.9e-4
 # at k = 4, 1.0e-4 at k = 2); the bound leaves a margin, and would catch bfloat16 (~1e-3).
@@ -147,41 +129,6 @@ def test_bad_frozen_layers_is_refused():
         RLConfig(feature_dtype="int8")
 
 
-def test_sigkill_then_rerun_continues_a_frozen_trunk_run(nets, tmp_path):
-    out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "steer_torchrl.rl", "--out", str(out), "--arm",
-           "il_safety", "--policy", nets["policy"], "--reward", nets["reward"], "--safety",
-           nets["safety"], "--no-progress", "--frozen-layers", "4"]  # fmt: skip
-    for key, value in {**TINY, "frames": 60, "policy_eval_frames": 20}.items():
-        cmd += [f"--{key.replace('_', '-')}", str(value)]
-    env = {**os.environ, "SDL_VIDEODRIVER": "offscreen"}
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    deadline = time.monotonic() + 120
-    while not (out / "checkpoint.pt").exists():
-        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
-        assert time.monotonic() < deadline, "no checkpoint within 120 s"
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert not (out / "q.pt").exists(), "the run finished before it was killed"
-    ck = load_artifact(out / "checkpoint.pt")
-    at_kill = ck["frames"]
-    assert 10 <= at_kill < 60 and ck["frozen_layers"] == 4
-    # the memory holds feature rows, not screens
-    rows = ck["memory"]["streams"][0]["slots"]
-    assert "features" in rows and "frame" not in rows
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-2000:]
-    result = json.loads(done.stdout.strip().splitlines()[-1])
-    assert result["resumed_from"] == at_kill and result["frames"] == 60
-    with open(out / "metrics.csv") as f:
-        assert [int(r["frames"]) for r in csv.DictReader(f)] == [10, 20, 30, 40, 50, 60]
-    q, _ = load_network(out / "q.pt", head="q")
-    p, _ = load_network(nets["policy"])
-    for name, value in _blocks(p.state_dict(), 4).items():
-        assert torch.equal(q.state_dict()[name], value), name
-
-
 @pytest.mark.parametrize(
     "collector",
     [
@@ -239,3 +186,16 @@ def test_stage_5_on_the_gpu_with_and_without_the_trunk(k, nets, tmp_path):
     assert res["device"].startswith("cuda") and res["updates"] > 0
     q, _ = load_network(tmp_path / "q.pt", head="q")
     assert next(q.parameters()).device.type == "cpu"
+
+
+def test_frozen_trunk_transform_declares_its_spec():
+    from torchrl.envs.utils import check_env_specs
+
+    from steer_torchrl.envs import make_env
+    from steer_torchrl.models import FrozenTrunk
+
+    env = make_env(network_input=True).append_transform(FrozenTrunk(PaperCNN(head="policy"), 2))
+    assert env.observation_spec["features"].shape == (8, 33, 45)
+    check_env_specs(env, seed=0)
+    with pytest.raises(ValueError, match="blocks"):
+        FrozenTrunk(PaperCNN(head="policy"), 5)

@@ -2,14 +2,20 @@
 # - DAgger after behavioural cloning (Ross et al. 2011): P drives, the scripted instructor's
 #   keys correct it, P retrains on demonstrations + corrections (replaces P downstream);
 # - DQfD's large-margin loss during policy evaluation (Hester et al. 2018), margin 0.8, so that
-#   Q still ranks P's key first when it takes over from P.
+#   Q still ranks P's key first when it takes over from P;
+# - the frozen-trunk fast path (rl.frozen_layers=4): Q's conv blocks stay P's after the
+#   hand-off, the replay stores their features, the learner trains FC100 and the head. 5.4x the
+#   frames per hour of the full network on 2 cores, and no worse per frame at 6 000 frames x 3
+#   seeds (BENCHMARKS.md, "The frozen-trunk fast path"). Table 1's paper_plus runs in results/
+#   predate it (frozen_layers=0).
 # Everything else is recipe `paper`.
 defaults:
   - paper
   - _self_
 
-description: the paper plus DAgger and DQfD's margin in policy evaluation (the additions measured to help)
+description: the paper plus DAgger, DQfD's margin in policy evaluation and the frozen-trunk fast path (the additions measured to help)
 stages: [record_demos, imitation, dagger, evaluate_policy, record_reward, reward_induction, reward_ablation, record_safety, safety, rl]
 dagger: {rounds: 2, frames: 5000, epochs: 3}
 rl:
   pe_margin: 0.8
+  frozen_layers: 4

@@ -205,9 +205,11 @@ def make_learner(cfg, q: PaperCNN) -> tuple[nn.Module, DQNLoss, HardUpdate, Adam
     # TorchRL's DQNLoss, Q_theta~(s') kept per transition while theta~ stays (dqn_loss.py).
     loss_fn = CachedTargetDQNLoss(q_actor, loss_function="l2", delay_value=True, double_dqn=True)
     loss_fn.make_value_estimator(gamma=cfg.gamma)
-    # theta~ <- theta every target_update_interval updates; TorchRL's HardUpdate copies on
-    # the (interval + 1)-th step, so ask it for one less.
-    target = HardUpdate(loss_fn, value_network_update_interval=cfg.target_update_interval - 1)
+    # theta~ <- theta every target_update_interval updates. TorchRL 0.14's HardUpdate copies on
+    # the (interval + 1)-th step, so it is asked for one less; 0.15 fixed that off-by-one and
+    # copies on the interval-th (torchrl/objectives/utils.py, HardUpdate._copy_due).
+    target = HardUpdate(loss_fn, value_network_update_interval=hard_update_interval(
+        cfg.target_update_interval))  # fmt: skip
     return q_actor, loss_fn, target, Adam(loss_fn.parameters(), lr=cfg.lr)
 
 
@@ -245,6 +247,20 @@ def pe_policy(sample, target: str, p_logits) -> torch.Tensor | None:
     greedy = nn.functional.one_hot(logits.argmax(-1), logits.shape[-1]).float()
     logged = sample.get(("next", "logged_action")).to(greedy.device).float()
     return torch.where(sample.get(("next", "logged")).to(greedy.device), logged, greedy)
+
+
+def hard_update_interval(updates: int) -> int:
+    """What to ask TorchRL's ``HardUpdate`` for, so that theta~ <- theta every ``updates`` steps.
+
+    TorchRL before 0.15 copied on the ``(interval + 1)``-th step; 0.15 copies on the
+    ``interval``-th. Read from the class, not the version string: ``_copy_due`` is the 0.15
+    rule's.
+
+    Examples:
+        >>> hard_update_interval(150) in (149, 150)
+        True
+    """
+    return updates if hasattr(HardUpdate, "_copy_due") else updates - 1
 
 
 def restart_penalty(sample, gamma: float):
