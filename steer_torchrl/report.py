@@ -120,9 +120,9 @@ def _drive_agent(
     threshold = rl_cfg.safety_threshold
     threshold = art["extra"]["threshold"] if threshold is None else threshold
     agent = (
-        SafeAgent.deployed(q, s, p, threshold, rl_cfg.safety_hold)
+        SafeAgent.deployed(q, s, p, threshold, rl_cfg.safety_hold, anchor=rl_cfg.anchor)
         if rl_cfg.uses_safety
-        else SafeAgent.deployed(q)
+        else SafeAgent.deployed(q, p_net=p, anchor=rl_cfg.anchor)
     )
     env = make_rl_env(rl_cfg, reward_net=r, keep_pixels=True)
     env.set_seed(4242)

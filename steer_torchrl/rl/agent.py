@@ -18,6 +18,7 @@ from steer_torchrl.models import (
     action_spec,
     freeze_all_but,
 )
+from steer_torchrl.rl.anchor import anchor_offset
 from steer_torchrl.transforms.learned_reward import run_frozen
 from steer_torchrl.transforms.safety_arbiter import (
     SCORE_KEY,
@@ -68,6 +69,11 @@ class SafeAgent(TensorDictModuleBase):
     place of the screens. Where P's first k blocks are that trunk (the IL arms: Q started as
     P and those blocks never learn), P's key costs only P's remaining layers on the features
     (its FC100 and head at k = 4), not a pass of its own.
+
+    With ``anchor`` = ``(tau, beta)`` (``rl.anchor_tau``, ``rl.anchor_beta``; the IL arms),
+    Q's greedy key is ``argmax_a Q(s, a) + anchor_offset(P(s))`` (:mod:`~steer_torchrl.rl.anchor`):
+    P runs at every decision, on the trunk's features where it shares them, else fused with Q
+    (no safety module) or on its own.
     """
 
     def __init__(
@@ -80,9 +86,13 @@ class SafeAgent(TensorDictModuleBase):
         hold: int = 0,
         compile: bool = False,
         trunk_layers: int = 0,
+        anchor: tuple[float, float] = (0.0, 0.0),
     ):
         super().__init__()
         self.trunk_layers = int(trunk_layers)
+        self.anchor = (float(anchor[0]), float(anchor[1]))
+        if self.anchoring and p_net is None:
+            raise ValueError("an anchor on P (anchor=) needs P (p_net=)")
         self.compile_networks = bool(compile)  # (nn.Module.compile is a method)
         self.in_keys = ["observation", "is_init"]
         self.out_keys = ["action", "action_value"]
@@ -126,10 +136,12 @@ class SafeAgent(TensorDictModuleBase):
         threshold: float = 0.0,
         hold: int = 0,
         trunk_layers: int = 0,
+        anchor: tuple[float, float] = (0.0, 0.0),
     ) -> SafeAgent:
         """The trained agent as it is deployed: greedy Q (epsilon 0) and, with ``safety_net``,
         the safety module; in eval mode, counting its ``decisions`` and ``takeovers``.
-        ``trunk_layers``: as the constructor's (the same keys, P's from the trunk's features).
+        ``trunk_layers``, ``anchor``: as the constructor's (``trunk_layers``: the same keys,
+        P's from the trunk's features).
 
         S and P act in Q's precision (``q.pt`` records ``rl.conv_dtype``), as they did beside
         it in training; their own artifacts say float32, and the fused pass needs one.
@@ -147,10 +159,16 @@ class SafeAgent(TensorDictModuleBase):
         for net in (safety_net, p_net):
             if isinstance(net, PaperCNN):
                 net.set_conv_dtype(q.cfg.conv_dtype)
-        agent = cls(q, 0.0, p_net, safety_net, threshold, hold, trunk_layers=trunk_layers)
+        agent = cls(q, 0.0, p_net, safety_net, threshold, hold, trunk_layers=trunk_layers,
+                    anchor=anchor)  # fmt: skip
         agent.eval()
         agent.counting = True
         return agent
+
+    @property
+    def anchoring(self) -> bool:
+        """Q's greedy step is anchored on P (``anchor`` is not (0, 0))."""
+        return self.anchor != (0.0, 0.0)
 
     @property
     def p_drives(self) -> bool:
@@ -206,7 +224,7 @@ class SafeAgent(TensorDictModuleBase):
         partner = None  # the fused partner's output: S's score, or P's logits (IL arms)
         features = None  # the trunk's, flat [B, c, h, w] (trunk_layers > 0)
         fused = self.fused is not None and (
-            self.safety_net is not None or self.p_drives or self.trunk_layers > 0
+            self.safety_net is not None or self.p_drives or self.trunk_layers > 0 or self.anchoring
         )
         net = self._networks(fused, obs)
         if fused:
@@ -224,7 +242,17 @@ class SafeAgent(TensorDictModuleBase):
             keys = self._p_keys(obs.reshape(-1, *obs.shape[-3:]), logits, features)
             td.set("action", keys.reshape(values.shape))
         else:
-            td.set("action", nn.functional.one_hot(values.argmax(-1), values.shape[-1]))
+            greedy = values
+            if self.anchoring:  # argmax of Q + P's offset (rl.anchor_tau / anchor_beta)
+                if self.p_shares_trunk:
+                    logits = self.p_net.from_features(features, self.trunk_layers)
+                elif self.safety_net is None and partner is not None:
+                    logits = partner  # P fused with Q
+                else:
+                    logits = run_frozen(self.p_net, obs.reshape(-1, *obs.shape[-3:]))
+                offset = anchor_offset(logits, *self.anchor)
+                greedy = values + offset.reshape(values.shape).to(values.device)
+            td.set("action", nn.functional.one_hot(greedy.argmax(-1), values.shape[-1]))
             td = self.explore(td)
         if self.safety_net is None:
             if self.counting:

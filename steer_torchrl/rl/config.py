@@ -54,6 +54,11 @@ class RLConfig:
             the paper's written loss), ``sarsa`` (the key P pressed at s', P's greedy key
             where none was logged) or ``expected`` (P's softmax at s'); see
             :func:`~steer_torchrl.rl.loss.pe_policy`.
+        anchor_tau, anchor_beta: IL arms, after policy evaluation: P as an anchor for Q's
+            greedy step, in acting and in the TD target's argmax (not in the paper; 0 and 0,
+            the default, are the paper): only keys with ``P(a|s) >= anchor_tau * max P``
+            (discrete BCQ), scored ``Q(s, a) + anchor_beta * log P(a|s)``
+            (:mod:`~steer_torchrl.rl.anchor`). Epsilon still explores all keys.
         frames_per_batch: collector batch; every other frame count must be a multiple.
         checkpoint_frames: frames between checkpoints (and at every epoch's end).
         safety_threshold: overrides ``safety.pt``'s threshold. safety_hold: decisions P keeps
@@ -126,6 +131,8 @@ class RLConfig:
     policy_eval_frames: int = 5000
     pe_margin: float = 0.8
     pe_target: str = "max"
+    anchor_tau: float = 0.0
+    anchor_beta: float = 0.0
     frames_per_batch: int = 50
     checkpoint_frames: int = 5000
     safety_threshold: float | None = None
@@ -197,6 +204,8 @@ class RLConfig:
         ("lr", 0.0, None, True, True, "Adam's step (0: Q stays as it starts)"),
         ("utd", 0.0, None, True, True, "updates per frame"),
         ("pe_margin", 0.0, None, True, True, "the margin"),
+        ("anchor_tau", 0.0, 1.0, True, True, "the anchor's share of P's best key"),
+        ("anchor_beta", 0.0, None, True, True, "the weight of log P"),
         ("q_dropout", 0.0, 1.0, True, False, "Q's dropout"),
         ("init_bound", 0.0, None, True, True, "the IL head's init bound"),
         ("safety_hold", 0, None, True, True, "decisions P holds"),
@@ -223,6 +232,17 @@ class RLConfig:
     def il_init(self) -> bool:
         """Q starts from P (and P drives first, for policy evaluation)."""
         return ARMS[self.arm].init == "policy"
+
+    @property
+    def anchor(self) -> tuple[float, float]:
+        """``(tau, beta)`` of P's anchor on Q's greedy step: the IL arms' only (a random
+        arm's Q learns without P's policy, by definition)."""
+        return (self.anchor_tau, self.anchor_beta) if self.il_init else (0.0, 0.0)
+
+    @property
+    def anchoring(self) -> bool:
+        """P anchors Q's greedy step in this arm."""
+        return self.anchor != (0.0, 0.0)
 
     @property
     def uses_safety(self) -> bool:

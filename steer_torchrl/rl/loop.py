@@ -37,6 +37,7 @@ from steer_torchrl.models import (
     init_q_from_policy,
 )
 from steer_torchrl.rl.agent import SafeAgent, set_policy_evaluation
+from steer_torchrl.rl.anchor import ANCHOR_KEY, anchor_offset
 from steer_torchrl.rl.collectors import (
     make_collector,
     push_policy_weights,
@@ -181,7 +182,8 @@ def _train_q(
                               reuse_sample_buffer=True, channels_last=q.cfg.channels_last,
                               transform=observation_transforms(cfg.env, offline=True))  # fmt: skip
     driver = SafeAgent(q, cfg.epsilon, p, s if cfg.uses_safety else None, threshold or 0.0,
-                       cfg.safety_hold, compile=cfg.compile, trunk_layers=k)  # fmt: skip
+                       cfg.safety_hold, compile=cfg.compile, trunk_layers=k,
+                       anchor=cfg.anchor)  # fmt: skip
 
     def q_values(sample):  # Q on a sample's s, as the loss reads it
         return q.from_features(sample["features"], k) if k else q(sample["observation"])
@@ -232,7 +234,7 @@ def _train_q(
         """Greedy evaluation of the agent now (rl.eval_every); q_best.pt by evaluation R."""
         t = time.perf_counter()
         agent = SafeAgent.deployed(q, s if cfg.uses_safety else None, p, threshold or 0.0,
-                                   cfg.safety_hold, trunk_layers=k)  # fmt: skip
+                                   cfg.safety_hold, trunk_layers=k, anchor=cfg.anchor)  # fmt: skip
         # the training's own seconds so far (evaluations excluded): learning per hour
         trained = sum(r["seconds_per_frame"] * (r["frames"] - (rows[i - 1]["frames"] if i else 0))
                       for i, r in enumerate(rows)) + epoch.get("seconds", 0.0)  # fmt: skip
@@ -318,6 +320,10 @@ def _train_q(
                         restart_penalty(sample, cfg.gamma)
                     if evaluating and cfg.pe_target != "max":  # the value of P, not of greedy Q
                         sample.set(PE_POLICY_KEY, pe_policy(sample, cfg.pe_target, p_next_logits))
+                    if not evaluating and cfg.anchoring:  # P anchors a' (rl.anchor_*)
+                        with torch.no_grad():
+                            offset = anchor_offset(p_next_logits(sample), *cfg.anchor)
+                        sample.set(ANCHOR_KEY, offset)
                     loss = td_loss = loss_fn(sample)["loss"]
                     if evaluating and cfg.pe_margin > 0:  # every stored key is P's (P drove)
                         loss = loss + margin_loss(q_values(sample), sample["action"],
@@ -357,7 +363,8 @@ def _train_q(
         bar.close()
     q.requires_grad_(True)
     metrics = {**(rows[-1] if rows else {}), "arm": cfg.arm, "conv_dtype": cfg.conv_dtype,
-               "device": str(dev), "frozen_layers": k}  # fmt: skip
+               "device": str(dev), "frozen_layers": k,
+               "anchor_tau": cfg.anchor[0], "anchor_beta": cfg.anchor[1]}  # fmt: skip
     path = save_network(
         q, out_dir / "q.pt", "rl", metrics, extra={"arm": cfg.arm, "frames": frames}
     )

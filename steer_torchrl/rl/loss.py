@@ -14,8 +14,10 @@ comparison), whatever changed them: ``HardUpdate``, a ``load_state_dict`` on res
 ``SoftUpdate`` (which defeats the cache, correctly). The loss, its gradients and the priority
 it writes are the same as ``DQNLoss``'s (``tests/test_rl.py``); only where the target values
 come from differs. ``forward`` mirrors ``DQNLoss.forward`` of torchrl 0.14 for the double-DQN
-case and falls back to it for a sample without ``index`` and while dropout is active in Q
-(``rl.q_dropout > 0``: each target pass is then a new draw).
+case (and takes two extensions: a fixed policy's value at s', :data:`PE_POLICY_KEY`, and P's
+anchor on the online argmax, :data:`~steer_torchrl.rl.anchor.ANCHOR_KEY`) and falls back to
+it for a sample without ``index`` and while dropout is active in Q (``rl.q_dropout > 0``: each
+target pass is then a new draw).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from torchrl.objectives import DQNLoss, HardUpdate
 from torchrl.objectives.utils import distance_loss
 
 from steer_torchrl.models import PaperCNN, make_qvalue_module
+from steer_torchrl.rl.anchor import ANCHOR_KEY
 from steer_torchrl.rl.replay import index_rows
 
 __all__ = [
@@ -139,10 +142,9 @@ class CachedTargetDQNLoss(DQNLoss):
         """The double-DQN loss of a replay sample (``DQNLoss.forward``, target values cached)."""
         ids = self._ids(tensordict)
         if ids is None or tensordict.batch_dims != 1 or self._stochastic():
-            if PE_POLICY_KEY in tensordict.keys(True):
-                raise ValueError(
-                    f"{PE_POLICY_KEY} needs a replay sample with 'index' and no dropout"
-                )
+            for key in (PE_POLICY_KEY, ANCHOR_KEY):
+                if key in tensordict.keys(True):
+                    raise ValueError(f"{key} needs a replay sample with 'index' and no dropout")
             return super().forward(tensordict)
         self._check_target()
         td_copy = tensordict.clone(False)
@@ -161,6 +163,13 @@ class CachedTargetDQNLoss(DQNLoss):
             ):  # the online network picks a' (double DQN)
                 self.value_network(step_td)
                 next_action = step_td.get(self.tensor_keys.action)
+            offset = tensordict.get(ANCHOR_KEY, None)
+            if offset is not None:  # P's anchor (rl.anchor): a' = argmax Q(s', .) + offset
+                online = step_td.get(self.tensor_keys.action_value) + offset.to(next_pred_val)
+                best = online.argmax(-1)
+                if self.action_space != "categorical":
+                    best = nn.functional.one_hot(best, online.shape[-1])
+                next_action = best.to(step_td.get(self.tensor_keys.action).dtype)
         if self.action_space == "categorical":
             if action.ndim != pred_val.ndim:
                 action = action.unsqueeze(-1)

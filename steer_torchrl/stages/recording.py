@@ -210,12 +210,15 @@ def record_watching_agent(
     q, _ = load_network(q_path, head="q", what=f"Q of arm {arm!r}")
     s = p = None
     threshold = 0.0
-    if RLConfig(arm=arm, frames_per_batch=1).uses_safety:
-        s, art = load_network(safety, head="safety")
+    rl_cfg = RLConfig(arm=arm, frames_per_batch=1, anchor_tau=cfg.rl.anchor_tau,
+                      anchor_beta=cfg.rl.anchor_beta)  # fmt: skip
+    if rl_cfg.uses_safety or rl_cfg.anchoring:
         p, _ = load_network(policy, head="policy")
+    if rl_cfg.uses_safety:
+        s, art = load_network(safety, head="safety")
         threshold = cfg.rl.safety_threshold
         threshold = art["extra"]["threshold"] if threshold is None else threshold
-    driver = SafeAgent.deployed(q, s, p, threshold, cfg.rl.safety_hold)
+    driver = SafeAgent.deployed(q, s, p, threshold, cfg.rl.safety_hold, anchor=rl_cfg.anchor)
     labeller = _agent_labeller(driver, who, cfg.record.explore, seed)
     info = _session(
         cfg, "reward-labels", path.parent, path.name, cfg.record.reward_frames,
