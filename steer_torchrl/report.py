@@ -195,6 +195,7 @@ def write_report(run_dir: str | Path, video_steps: int = 300) -> Path:
             lines.append(
                 f"| {ARM_NAMES.get(name, name)} | " + " | ".join(f"{c:.1f}" for c in cells) + " |"
             )
+        lines += evaluation_section(run_dir / "rl")
         main = {k: v for k, v in arms.items() if k in ("random", "il", "il_safety")}
         _plot(main, "avg_reward", out / "avg_reward.png", "Average reward (R)", p_reward)
         _plot(
@@ -264,6 +265,47 @@ def write_report(run_dir: str | Path, video_steps: int = 300) -> Path:
             log_video(log, f"agent_{arm}", frames, fps=10.0)
         close_logger(log)
     return path
+
+
+#: eval.csv's columns in the report, with their headings and digits.
+EVAL_COLUMNS = (
+    ("eval_avg_reward", "R", 3),
+    ("eval_lane_fraction", "lane fraction", 3),
+    ("eval_accidents_per_1k", "accidents / 1k", 2),
+    ("eval_restarts_stuck", "stuck restarts", 0),
+    ("eval_restarts_wrong_way", "wrong-way restarts", 0),
+    ("eval_takeover_fraction", "takeovers", 3),
+)
+
+
+def evaluation_section(rl_dir: Path) -> list[str]:
+    """Stage 5's greedy evaluations (``rl.eval_every``): each arm's last ``eval.csv`` row and
+    P's ``p_eval.json``, as report lines; none where the arms were not evaluated."""
+    evals = {
+        d.name: _rows(d / "eval.csv")
+        for d in sorted(rl_dir.glob("*/"))
+        if (d / "eval.csv").exists()
+    }
+    evals = {k: v for k, v in evals.items() if v}
+    if not evals:
+        return []
+    lines = ["", "## Greedy evaluation", "",
+             "Each arm's last evaluation (epsilon 0, no learning, the arm's safety module, the same "
+             "fixed starts for every arm and for P); `q_best.pt` is the evaluation with the best R.", "",
+             "| who | frames | decisions | " + " | ".join(h for _, h, _ in EVAL_COLUMNS) + " |",
+             "|---|---:|---:|" + "---:|" * len(EVAL_COLUMNS)]  # fmt: skip
+    for name, rows in evals.items():
+        last = rows[-1]
+        cells = [f"{last.get(k, float('nan')):.{d}f}" for k, _, d in EVAL_COLUMNS]
+        lines.append(f"| {ARM_NAMES.get(name, name)} | {last['frames']:.0f} | "
+                     f"{last['eval_decisions']:.0f} | " + " | ".join(cells) + " |")  # fmt: skip
+    p_path = next(iter(sorted(rl_dir.glob("*/p_eval.json"))), None)
+    if p_path is not None:
+        for mode, p in json.loads(p_path.read_text()).items():
+            keys = {k: k.replace("eval_", "p_") for k, _, _ in EVAL_COLUMNS}
+            cells = [f"{p[keys[k]]:.{d}f}" if keys[k] in p else "—" for k, _, d in EVAL_COLUMNS]
+            lines.append(f"| P, {mode} | | {p['p_decisions']} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _logger_of(run_dir: Path) -> LoggerConfig | None:

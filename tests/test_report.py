@@ -29,6 +29,10 @@ TINY = [
     "rl.batch_size=4",
     "rl.target_update_interval=5",
     "rl.p_reward_seconds=2",
+    "rl.eval_every=20",  # greedy evaluations (and P's own) into the report
+    "rl.eval_runs=1",
+    "rl.eval_seconds=2",
+    "rl.eval_p_decisions=20",
     "rl.parallel_arms=2",  # the two arms side by side, in two processes
     "dagger.rounds=1",
     "dagger.frames=40",
@@ -62,6 +66,11 @@ def test_report_from_a_tiny_quickstart(tmp_path, capsys):
     assert "## Table 1: accidents per epoch" in report
     assert "| Random |" in report and "| IL + Safety |" in report
     assert "P's own average reward" in report
+    # the greedy evaluations: each arm's last row of eval.csv, P's from p_eval.json
+    section = report.split("## Greedy evaluation")[1].split("##")[0]
+    last = _rows(tmp_path / "rl" / "il_safety" / "eval.csv")[-1]
+    assert f"| IL + Safety | 40 | {last['eval_decisions']:.0f} | {last['eval_avg_reward']:.3f} |" in section
+    assert "| Random | 40 |" in section and "| P, greedy | | 20 |" in section
     for png in (
         "avg_reward.png",
         "avg_action_value.png",

@@ -70,3 +70,42 @@ def test_compare_reads_each_runs_first_frames_only(tmp_path):
     rows = [ln for ln in text.splitlines() if ln.startswith(("| long", "| short"))]
     assert rows[0] == "| long | IL | [0, 1, 2] | 1.0 ± 0.0 |"  # epochs 6+ are past 4 500 frames
     assert rows[1].startswith("| short | IL | [0, 1, 2] | 4.0 ± 2.5")  # 4.303 * 1 / sqrt(3)
+
+
+EVAL_FIELDS = ["frames", "eval_runs", "eval_decisions", "eval_avg_reward", "eval_lane_fraction",
+               "eval_accidents_per_1k", "eval_takeover_fraction", "eval_accidents_warned_fraction"]  # fmt: skip
+
+
+def _write_eval(root, arm, seed, reward, lane, accidents):
+    path = root / arm / f"seed{seed}" / "eval.csv"
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, EVAL_FIELDS)
+        w.writeheader()
+        for frames, r in ((7500, reward - 0.5), (15000, reward)):
+            w.writerow({"frames": frames, "eval_runs": 2, "eval_decisions": 1200,
+                        "eval_avg_reward": r, "eval_lane_fraction": lane,
+                        "eval_accidents_per_1k": accidents, "eval_takeover_fraction": 0.1,
+                        "eval_accidents_warned_fraction": 0.5})  # fmt: skip
+    run = lambda i: {"decisions": 600, "accidents": i % 2, "mean_reward": 0.3 + 0.01 * i,  # noqa: E731
+                     "in_designated_lane": 0.6 + 0.01 * i}  # fmt: skip
+    p = {mode: {"p_runs": 10, "p_decisions": 6000, "runs_detail": [run(i) for i in range(10)]}
+         for mode in ("greedy", "epsilon")}  # fmt: skip
+    (path.parent / "p_eval.json").write_text(__import__("json").dumps(p))
+
+
+@pytest.mark.parametrize("better", [True, False])
+def test_evaluation_checks_the_agent_against_p(tmp_path, better):
+    from tools.table1 import evaluation
+
+    for seed in range(3):
+        _write(tmp_path, "il_safety", seed, [0, 12 + seed] + [1] * 18, pe_epochs=1)
+        reward = 0.6 + 0.01 * seed if better else 0.3 + 0.1 * seed
+        _write_eval(tmp_path, "il_safety", seed, reward, 0.8 if better else 0.62, 0.5)
+    text = evaluation(tmp_path)
+    # P's R: runs 0.30 .. 0.39 (mean 0.345); its accidents: 5 in 6000 decisions
+    assert "| P, greedy (10 starts) | | | 0.345 ± 0.022 |" in text
+    assert ("**Past the teacher** (met)" in text) is better
+    assert "| IL + Safety | 3 | 15000 |" in text  # the last evaluation, not the first
+    # the first Q-driven epoch had 12-14 accidents in 750 frames: a collapse against P's 0.83 / 1k
+    assert "**No collapse, IL + Safety** (not met)" in text
+    assert (tmp_path / "evaluation.png").stat().st_size > 1000

@@ -16,6 +16,12 @@ copies them, or any tree of that shape) and writes ``<dir>/table1.md``:
 * per period, whether IL + Safety < IL < Random holds in the means and whether the intervals
   are disjoint.
 
+Where the runs were greedily evaluated (``rl.eval_every``: ``eval.csv`` and ``p_eval.json``
+in each run), it also writes ``<dir>/evaluation.md`` and ``<dir>/evaluation.png``: each arm's
+evaluation at the last frame all its runs reached, against P's own (greedy, and with the
+training epsilon), and the checks "past the teacher", "no collapse" and "safety that prevents"
+(:func:`evaluation`).
+
 Examples:
     python tools/table1.py results/table1/paper_plus
 """
@@ -24,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import math
 import statistics
 import sys
@@ -178,6 +185,195 @@ def table(root: Path) -> str:
     return "\n".join(out) + "\n"
 
 
+EVAL_FIGURES = (
+    ("eval_avg_reward", "R", 3),
+    ("eval_lane_fraction", "lane fraction", 3),
+    ("eval_accidents_per_1k", "accidents / 1k decisions", 2),
+    ("eval_takeover_fraction", "takeover fraction", 3),
+    ("eval_accidents_warned_fraction", "accidents warned >= 5 ahead", 2),
+)
+
+
+def read_evals(root: Path) -> dict[str, dict[int, list[dict[str, float]]]]:
+    """``{arm: {seed: eval rows}}`` from ``root/<arm>/seed<k>/eval.csv``."""
+    runs: dict[str, dict[int, list[dict[str, float]]]] = {}
+    for path in sorted(root.glob("*/seed*/eval.csv")):
+        arm, seed = path.parent.parent.name, int(path.parent.name.removeprefix("seed"))
+        with path.open() as f:
+            rows = [{k: float(v) if v not in ("", "nan") else math.nan for k, v in r.items()}
+                    for r in csv.DictReader(f)]  # fmt: skip
+        if rows:
+            runs.setdefault(arm, {})[seed] = rows
+    return runs
+
+
+def p_figures(p_eval: dict, runs: int | None = None) -> dict[str, tuple[float, float, int]]:
+    """P's figures with 95% intervals: R and lane fraction over its evaluation runs (t), the
+    accident rate over its decisions (Poisson, normal approximation). ``runs``: only the first
+    this many runs (the starts the agents' evaluations share)."""
+    detail = p_eval["runs_detail"][:runs]
+    decisions = sum(d["decisions"] for d in detail)
+    accidents = sum(d["accidents"] for d in detail)
+    half = 1.96 * math.sqrt(max(accidents, 1)) * 1000 / decisions
+    return {
+        "eval_avg_reward": mean_ci([d["mean_reward"] for d in detail]),
+        "eval_lane_fraction": mean_ci([d["in_designated_lane"] for d in detail]),
+        "eval_accidents_per_1k": (1000 * accidents / decisions, half, len(detail)),
+        "decisions": (decisions, math.nan, len(detail)),
+    }
+
+
+def _disjoint_above(a: tuple[float, float, int], b: tuple[float, float, int]) -> bool:
+    return a[0] - a[1] > b[0] + b[1]
+
+
+def evaluation(root: Path) -> str | None:
+    """The greedy evaluations' table (``evaluation.md``), or None where no run has one."""
+    evals = read_evals(root)
+    p_files = sorted(root.glob("*/seed*/p_eval.json"))
+    if not evals or not p_files:
+        return None
+    p_eval = json.loads(p_files[0].read_text())
+    arms = [a for a in ORDER if a in evals] + sorted(set(evals) - set(ORDER))
+    last = {a: min(rows[-1]["frames"] for rows in evals[a].values()) for a in arms}
+    at = {a: [next(r for r in rows if r["frames"] == last[a]) for rows in evals[a].values()]
+          for a in arms}  # fmt: skip
+    stats = {a: {k: mean_ci([r[k] for r in at[a]]) for k, _, _ in EVAL_FIGURES} for a in arms}
+    n_runs = int(min(r["eval_runs"] for a in arms for r in at[a]))
+    decisions = int(min(r["eval_decisions"] for a in arms for r in at[a]))
+    out = [
+        f"# Greedy evaluation ({root})",
+        "",
+        f"Each run's last evaluation (the frames below): epsilon 0, no learning, the arm's "
+        f"safety module, {n_runs} fixed starts ({decisions} decisions) shared by every arm. "
+        "Cells: mean over seeds ± the 95% Student-t half-width. P does not learn: it is "
+        f"evaluated once, by the same protocol over {p_eval['greedy']['p_runs']} starts "
+        f"({p_eval['greedy']['p_decisions']} decisions; the first {n_runs} are the agents'), "
+        "greedy and with the training epsilon; its R and lane fraction carry a t interval over "
+        "its runs, its accident rate a Poisson interval over its decisions. R is the learned "
+        "reward, lane fraction and accidents are truth's.",
+        "",
+        "| who | seeds | frames | " + " | ".join(n for _, n, _ in EVAL_FIGURES) + " |",
+        "|---|---:|---:|" + "---:|" * len(EVAL_FIGURES),
+    ]
+    for a in arms:
+        cells = [_fmt(*stats[a][k][:2], d) for k, _, d in EVAL_FIGURES]
+        out.append(f"| {LABELS.get(a, a)} | {len(at[a])} | {last[a]:.0f} | " + " | ".join(cells)
+                   + " |")  # fmt: skip
+    p_all = {}
+    for mode in ("greedy", "epsilon"):
+        p_all[mode] = p_figures(p_eval[mode])
+        cells = [_fmt(*p_all[mode][k][:2], d) if k in p_all[mode] else "—"
+                 for k, _, d in EVAL_FIGURES]  # fmt: skip
+        out.append(f"| P, {mode} ({p_all[mode]['decisions'][2]} starts) | | | "
+                   + " | ".join(cells) + " |")  # fmt: skip
+    same = p_figures(p_eval["greedy"], n_runs)
+    cells = [_fmt(*same[k][:2], d) if k in same else "—" for k, _, d in EVAL_FIGURES]
+    out.append(f"| P, greedy, the agents' {n_runs} starts | | | " + " | ".join(cells) + " |")
+    out += ["", "## Checks", ""]
+    pg = p_all["greedy"]
+    if "il_safety" in stats:
+        s = stats["il_safety"]
+        r_ok = _disjoint_above(s["eval_avg_reward"], pg["eval_avg_reward"])
+        lane_ok = _disjoint_above(s["eval_lane_fraction"], pg["eval_lane_fraction"])
+        acc = s["eval_accidents_per_1k"]
+        acc_ok = acc[0] <= pg["eval_accidents_per_1k"][0] + pg["eval_accidents_per_1k"][1]
+        verdict = "met" if r_ok and lane_ok and acc_ok else "not met"
+        out.append(f"- **Past the teacher** ({verdict}): IL + Safety's R "
+                   f"{_fmt(*s['eval_avg_reward'][:2], 3)} against P's "
+                   f"{_fmt(*pg['eval_avg_reward'][:2], 3)} (disjoint above: {r_ok}); lane "
+                   f"{_fmt(*s['eval_lane_fraction'][:2], 3)} against "
+                   f"{_fmt(*pg['eval_lane_fraction'][:2], 3)} ({lane_ok}); accidents / 1k "
+                   f"{_fmt(*acc[:2], 2)} against P's {_fmt(*pg['eval_accidents_per_1k'][:2], 2)}"
+                   f" (mean within P's interval or below: {acc_ok}).")  # fmt: skip
+        paired = []
+        for rows in evals["il_safety"].values():
+            row = next(r for r in rows if r["frames"] == last["il_safety"])
+            paired.append(row["eval_avg_reward"] - same["eval_avg_reward"][0])
+        out.append(f"  On the same {n_runs} starts, IL + Safety's R minus P's: "
+                   f"{_fmt(*mean_ci(paired)[:2], 3)} over {len(paired)} seeds.")  # fmt: skip
+    metrics = read_runs(root)
+    pe = p_all["epsilon"]["eval_accidents_per_1k"]
+    for a in ("il_safety", "il"):
+        first = []
+        for rows in metrics.get(a, {}).values():
+            prev = 0.0
+            for row in rows:
+                if row.get("policy_evaluation_fraction", 1.0) == 0.0:
+                    first.append((row["accidents"] * 1000 / (row["frames"] - prev),
+                                  row["lane_fraction"]))  # fmt: skip
+                    break
+                prev = row["frames"]
+        if first:
+            acc = mean_ci([f[0] for f in first])
+            lane = mean_ci([f[1] for f in first])
+            acc_ok = acc[0] <= pe[0] + pe[1]
+            lane_ok = lane[0] >= p_all["epsilon"]["eval_lane_fraction"][0] - \
+                p_all["epsilon"]["eval_lane_fraction"][1]  # fmt: skip
+            out.append(f"- **No collapse, {LABELS[a]}** ({'met' if acc_ok and lane_ok else 'not met'}"
+                       f"): the first Q-driven epoch's training accidents / 1k "
+                       f"{_fmt(*acc[:2], 2)} against P with epsilon's {_fmt(*pe[:2], 2)}; "
+                       f"lane {_fmt(*lane[:2], 3)} against "
+                       f"{_fmt(*p_all['epsilon']['eval_lane_fraction'][:2], 3)}.")  # fmt: skip
+    if "random" in stats and "random_safety" in stats:
+        rs, r0 = (
+            stats["random_safety"]["eval_accidents_per_1k"],
+            stats["random"]["eval_accidents_per_1k"],
+        )
+        out.append(f"- **Safety that prevents, Random** ({'met' if rs[0] <= r0[0] / 2 else 'not met'}"
+                   f"): Random + Safety {_fmt(*rs[:2], 2)} accidents / 1k against Random's "
+                   f"{_fmt(*r0[:2], 2)} (at most half: {rs[0] <= r0[0] / 2}).")  # fmt: skip
+    if "il" in metrics and "il_safety" in metrics:
+        n_epochs = min(len(r) for seeds in metrics.values() for r in seeds.values())
+        spans = [(lo, hi) for lo, hi in periods(n_epochs)]
+        cmp = []
+        for lo, hi in spans:
+            s = {a: mean_ci([period_mean(r, "accidents", lo, hi) for r in metrics[a].values()])
+                 for a in ("il_safety", "il")}  # fmt: skip
+            cmp.append((lo, hi, s["il_safety"], s["il"]))
+        after = [c for c in cmp if c[1] > 1]  # periods that reach past the hand-off epoch
+        below = all(c[2][0] < c[3][0] for c in after)
+        disjoint = after[-1][2][0] + after[-1][2][1] < after[-1][3][0] - after[-1][3][1]
+        detail = "; ".join(f"epochs {lo:g}–{hi:g}: {_fmt(*a[:2], 1)} vs {_fmt(*b[:2], 1)}"
+                           for lo, hi, a, b in after)  # fmt: skip
+        out.append(f"- **Safety that prevents, IL** ({'met' if below and disjoint else 'not met'}"
+                   f"): training accidents per epoch, IL + Safety vs IL ({detail}); below in "
+                   f"every period: {below}; disjoint in the last: {disjoint}.")  # fmt: skip
+    _plot_evaluation(evals, arms, pg, root / "evaluation.png")
+    out += ["", "![greedy evaluation](evaluation.png)"]
+    return "\n".join(out) + "\n"
+
+
+def _plot_evaluation(evals, arms, pg, path: Path) -> None:
+    """Evaluation R and lane fraction against frames, mean and 95% band over seeds; P's line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for ax, (key, title) in zip(axes, (("eval_avg_reward", "R (learned reward)"),
+                                       ("eval_lane_fraction", "lane fraction (truth)"))):  # fmt: skip
+        for a in arms:
+            frames = sorted({r["frames"] for rows in evals[a].values() for r in rows})
+            pts = [(f, mean_ci([r[key] for rows in evals[a].values() for r in rows
+                                if r["frames"] == f])) for f in frames]  # fmt: skip
+            pts = [(f, m, 0.0 if math.isnan(h) else h) for f, (m, h, _) in pts]
+            xs, ms, hs = zip(*pts)
+            ax.plot(xs, ms, marker="o", label=LABELS.get(a, a))
+            ax.fill_between(xs, [m - h for m, h in zip(ms, hs)], [m + h for m, h in zip(ms, hs)],
+                            alpha=0.15)  # fmt: skip
+        m, h, _ = pg[key]
+        ax.axhspan(m - h, m + h, color="k", alpha=0.08)
+        ax.axhline(m, color="k", ls="--", label="P (greedy)")
+        ax.set_xlabel("frames")
+        ax.set_title(title)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("dirs", nargs="+", type=Path, help="<dir>/<arm>/seed<k>/metrics.csv")
@@ -190,6 +386,13 @@ def main(argv: list[str] | None = None) -> int:
         else:
             (root / "table1.md").write_text(text)
             print(f"wrote {root / 'table1.md'}")
+        ev = evaluation(root)
+        if ev is not None:
+            if args.stdout:
+                print(ev)
+            else:
+                (root / "evaluation.md").write_text(ev)
+                print(f"wrote {root / 'evaluation.md'}")
     return 0
 
 
