@@ -88,3 +88,18 @@ def test_the_stage_runs_policy_evaluation_with_each_target(target, k, tmp_path_f
     res = rl(RLConfig(arm="il", pe_target=target, frozen_layers=k, **tiny), out, **nets,
              progress=False)  # fmt: skip
     assert res["updates"] > 0 and res["td_loss"] >= 0
+
+
+def test_policy_evaluation_takes_its_own_updates_per_frame(tmp_path_factory):
+    nets = random_nets(tmp_path_factory.mktemp("nets"), threshold=2.0)
+    tiny = dict(frames=40, epoch_frames=20, frames_per_batch=10, checkpoint_frames=20,
+                policy_eval_frames=20, batch_size=4, learning_starts=10, utd=0.5,
+                target_update_interval=5)  # fmt: skip
+    updates = {}
+    for pe_utd in (None, 2.0):
+        out = tmp_path_factory.mktemp("run")
+        res = rl(RLConfig(arm="il", pe_utd=pe_utd, **tiny), out, **nets, progress=False)
+        updates[pe_utd] = [row["updates"] for row in res["rows"]]
+    # cumulative updates: PE's 20 frames at pe_utd (the credit from frame 0 is spent once
+    # learning starts at 10), then 20 frames at utd 0.5
+    assert updates[None] == [10, 20] and updates[2.0] == [40, 50]

@@ -48,6 +48,10 @@ class RLConfig:
             of P's keys (the learned reward is mostly negative) and leave the keys P never
             pressed at their initial ~0, so that Q rarely ranks P's key first and the epoch
             after the hand-off has more accidents (BENCHMARKS.md, "The hand-off from P to Q").
+        pe_utd: IL arms, policy evaluation only: gradient updates per collected frame while P
+            drives (not in the paper; ``None``, the default: ``utd``). P's transitions are a
+            fixed policy's, and with the fast path an update costs only Q's head, so policy
+            evaluation can run many more updates than the hand-off budget of frames gives.
         pe_target: IL arms, policy evaluation only: the TD target's a' (not in the paper's
             loss, which is double DQN's ``max``; its prose calls the phase an evaluation of
             P, "learning a critic ... while fixing the acting policy"): ``max`` (default,
@@ -131,6 +135,7 @@ class RLConfig:
     policy_eval_frames: int = 5000
     pe_margin: float = 0.8
     pe_target: str = "max"
+    pe_utd: float | None = None
     anchor_tau: float = 0.0
     anchor_beta: float = 0.0
     frames_per_batch: int = 50
@@ -178,6 +183,8 @@ class RLConfig:
                 f"conv_dtype must be one of {['auto', *sorted(CONV_DTYPES)]}, got {self.conv_dtype!r}"
             )
         self.conv_dtype = resolve_conv_dtype(self.conv_dtype)
+        if self.pe_utd is None:
+            self.pe_utd = self.utd
         self._check_ranges()
         for name in ("frames", "epoch_frames", "checkpoint_frames", "policy_eval_frames",
                      "eval_every"):  # fmt: skip
@@ -203,6 +210,7 @@ class RLConfig:
         ("epsilon", 0.0, 1.0, True, True, "the exploration probability"),
         ("lr", 0.0, None, True, True, "Adam's step (0: Q stays as it starts)"),
         ("utd", 0.0, None, True, True, "updates per frame"),
+        ("pe_utd", 0.0, None, True, True, "updates per frame in policy evaluation"),
         ("pe_margin", 0.0, None, True, True, "the margin"),
         ("anchor_tau", 0.0, 1.0, True, True, "the anchor's share of P's best key"),
         ("anchor_beta", 0.0, None, True, True, "the weight of log P"),

@@ -308,7 +308,7 @@ def _train_q(
             for key, value in batch_sums(batch, evaluating, p, p_features).items():
                 epoch[key] = epoch.get(key, 0) + value
             frames += batch.numel()
-            credit += cfg.utd * batch.numel()
+            credit += (cfg.pe_utd if evaluating else cfg.utd) * batch.numel()
             # the updates at the learner's thread count; acting (in-process) keeps its own
             with torch_threads(cfg.collector.learner_threads or 0):
                 while (
