@@ -238,14 +238,20 @@ def evaluation(root: Path) -> str | None:
     last = {a: min(rows[-1]["frames"] for rows in evals[a].values()) for a in arms}
     at = {a: [next(r for r in rows if r["frames"] == last[a]) for rows in evals[a].values()]
           for a in arms}  # fmt: skip
+    for a in arms:  # tools/eval_final.py's evaluation on P's starts, where every seed has one
+        finals = [root / a / f"seed{seed}" / "eval_final.json" for seed in evals[a]]
+        if all(f.exists() for f in finals):
+            at[a] = [json.loads(f.read_text()) for f in finals]
+            last[a] = min(r["frames"] for r in at[a])
     stats = {a: {k: mean_ci([r[k] for r in at[a]]) for k, _, _ in EVAL_FIGURES} for a in arms}
     n_runs = int(min(r["eval_runs"] for a in arms for r in at[a]))
     decisions = int(min(r["eval_decisions"] for a in arms for r in at[a]))
     out = [
         f"# Greedy evaluation ({root})",
         "",
-        f"Each run's last evaluation (the frames below): epsilon 0, no learning, the arm's "
-        f"safety module, {n_runs} fixed starts ({decisions} decisions) shared by every arm. "
+        f"Each run's last evaluation (the frames below; by `tools/eval_final.py` where it ran): "
+        f"epsilon 0, no learning, the arm's safety module, {n_runs} fixed starts "
+        f"({decisions} decisions) shared by every arm. "
         "Cells: mean over seeds ± the 95% Student-t half-width. P does not learn: it is "
         f"evaluated once, by the same protocol over {p_eval['greedy']['p_runs']} starts "
         f"({p_eval['greedy']['p_decisions']} decisions; the first {n_runs} are the agents'), "
@@ -286,11 +292,10 @@ def evaluation(root: Path) -> str | None:
                    f"{_fmt(*pg['eval_lane_fraction'][:2], 3)} ({lane_ok}); accidents / 1k "
                    f"{_fmt(*acc[:2], 2)} against P's {_fmt(*pg['eval_accidents_per_1k'][:2], 2)}"
                    f" (mean within P's interval or below: {acc_ok}).")  # fmt: skip
-        paired = []
-        for rows in evals["il_safety"].values():
-            row = next(r for r in rows if r["frames"] == last["il_safety"])
-            paired.append(row["eval_avg_reward"] - same["eval_avg_reward"][0])
-        out.append(f"  On the same {n_runs} starts, IL + Safety's R minus P's: "
+        n_il = int(at["il_safety"][0]["eval_runs"])
+        p_same = p_figures(p_eval["greedy"], n_il)["eval_avg_reward"][0]
+        paired = [row["eval_avg_reward"] - p_same for row in at["il_safety"]]
+        out.append(f"  On the same {n_il} starts, IL + Safety's R minus P's: "
                    f"{_fmt(*mean_ci(paired)[:2], 3)} over {len(paired)} seeds.")  # fmt: skip
     metrics = read_runs(root)
     pe = p_all["epsilon"]["eval_accidents_per_1k"]
