@@ -1,5 +1,6 @@
-"""The frozen-trunk comparison's table: greedy evaluation by setting and arm, at equal frames
-and at equal training time, from ``results/frozen/<setting>/<arm>/seed<k>/eval.csv``.
+"""A comparison of stage-5 settings: greedy evaluation by setting and arm, at equal frames
+and at equal training time, from ``<root>/<setting>/<arm>/seed<k>/eval.csv`` (the frozen-trunk
+comparison in ``results/frozen``, the screening of candidates in ``results/screen``).
 
 Each setting's runs come from ``tools/run_arms.py`` with ``eval_every`` on (one P, R, S; the
 same seeds and budget; only ``frozen_layers`` / ``utd`` differ). Per (setting, arm): the
@@ -8,8 +9,12 @@ training seconds it took (evaluations excluded); then every setting at the train
 the fastest setting's last evaluation (each run's last evaluation by then). P's own figures
 (``p_eval.json``, greedy and with the training epsilon) are the yardstick.
 
+At equal frames each row also gives the hand-off: the first Q-driven epoch's training
+accidents per 1 000 frames and lane fraction (``metrics.csv``), where P drove before it.
+
 Examples:
     python tools/frozen_table.py results/frozen --out results/frozen/table.md
+    python tools/frozen_table.py results/screen --frames-only --out results/screen/table.md
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from anywhere
 
-from tools.table1 import _fmt, mean_ci  # noqa: E402
+from tools.table1 import _fmt, mean_ci, read_runs  # noqa: E402
 
 FIGURES = (
     ("eval_avg_reward", "R", 3),
@@ -57,14 +62,36 @@ def _cells(rows: list[dict[str, float]]) -> list[str]:
     return cells
 
 
-def table(root: Path) -> str:
+def _handoff(root: Path, setting: str, arm: str) -> list[str]:
+    """The first Q-driven epoch's training accidents / 1k frames and lane fraction."""
+    first = []
+    for rows in read_runs(root / setting).get(arm, {}).values():
+        prev = 0.0
+        for row in rows:
+            if row.get("policy_evaluation_fraction", 1.0) == 0.0:
+                first.append(
+                    (1000 * row["accidents"] / (row["frames"] - prev), row["lane_fraction"])
+                )
+                break
+            prev = row["frames"]
+    if not first or not any(r.get("policy_evaluation_fraction", 0.0) == 1.0
+                            for rows in read_runs(root / setting)[arm].values() for r in rows):  # fmt: skip
+        return ["—", "—"]
+    return [
+        _fmt(*mean_ci([a for a, _ in first])[:2], 1),
+        _fmt(*mean_ci([b for _, b in first])[:2], 3),
+    ]
+
+
+def table(root: Path, frames_only: bool = False) -> str:
     runs = read(root)
     if not runs:
         raise SystemExit(f"error: no */<arm>/seed*/eval.csv under {root}: run tools/run_arms.py "
                          "with eval_every=... and --results first")  # fmt: skip
     head = "| setting | arm | seeds | frames | train s | " + " | ".join(n for _, n, _ in FIGURES)
     rule = "|---" * (5 + len(FIGURES)) + "|"
-    lines = ["## At equal frames (each run's last evaluation)", "", head + " |", rule]
+    lines = ["## At equal frames (each run's last evaluation)", "",
+             head + " | hand-off accidents / 1k | hand-off lane |", rule + "---|---|"]  # fmt: skip
     last_time = {}
     for setting, arms in runs.items():
         for arm, seeds in arms.items():
@@ -73,7 +100,10 @@ def table(root: Path) -> str:
             secs = statistics.median(r["train_seconds"] for r in at)
             last_time[setting, arm] = secs
             lines.append(f"| {setting} | {ARM_LABELS.get(arm, arm)} | {len(at)} | {frames:.0f} | "
-                         f"{secs:.0f} | " + " | ".join(_cells(at)) + " |")  # fmt: skip
+                         f"{secs:.0f} | " + " | ".join(_cells(at) + _handoff(root, setting, arm))
+                         + " |")  # fmt: skip
+    if frames_only:
+        return "\n".join(lines + _p_lines(root)) + "\n"
     lines += ["", "## At equal training time (the fastest setting's last evaluation)", ""]
     lines += [head + " |", rule]
     arms_all = sorted({arm for arms in runs.values() for arm in arms})
@@ -91,6 +121,11 @@ def table(root: Path) -> str:
             secs = statistics.median(r["train_seconds"] for r in at)
             lines.append(f"| {setting} | {ARM_LABELS.get(arm, arm)} | {len(at)} | {frames:.0f} | "
                          f"{secs:.0f} | " + " | ".join(_cells(at)) + " |")  # fmt: skip
+    return "\n".join(lines + _p_lines(root)) + "\n"
+
+
+def _p_lines(root: Path) -> list[str]:
+    lines = []
     p_files = sorted(root.glob("*/*/seed*/p_eval.json"))
     if p_files:
         p = json.loads(p_files[0].read_text())
@@ -104,15 +139,17 @@ def table(root: Path) -> str:
             half = 1.96 * math.sqrt(max(g["p_accidents"], 1)) * 1000 / n
             lines.append(f"| {name} | {n} | {g['p_avg_reward']:.3f} | {g['p_lane_fraction']:.3f} "
                          f"| {acc:.2f} ± {half:.2f} |")  # fmt: skip
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("root", type=Path, help="results/frozen (one folder per setting)")
     parser.add_argument("--out", type=Path, help="also write the table here")
+    parser.add_argument("--frames-only", action="store_true",
+                        help="only the equal-frames table (settings at one budget)")  # fmt: skip
     args = parser.parse_args(argv)
-    text = table(args.root)
+    text = table(args.root, args.frames_only)
     print(text)
     if args.out:
         args.out.write_text(text)
