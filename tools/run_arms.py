@@ -114,6 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         # P's evaluation is the same for every job (one P, the fixed starts, its own epsilon
         # generator): made once here, copied into each run, where the loop finds it done.
         shared = args.out / "p_eval.json"
+        args.out.mkdir(parents=True, exist_ok=True)  # a fresh --out: P's evaluation lands first
         if not shared.exists():
             from steer_torchrl.artifacts import load_network
             from steer_torchrl.atomic import write_json
