@@ -2,8 +2,8 @@
 
 A driving loop runs the game and batch-1 inference in one process: many small ops, which
 extra threads slow down (on a busy 2-core machine a small 2-thread op can take far longer
-than on one thread: BENCHMARKS.md). Training on batches is the opposite. So each loop picks its
-own count.
+than on one thread: BENCHMARKS.md, "One supervised training step"). Training on batches is
+the opposite. So each loop picks its own count.
 """
 
 from __future__ import annotations

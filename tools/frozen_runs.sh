@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Networks first: the two steer-torchrl commands in BENCHMARKS.md ("Learning at equal frames"), into runs/ft_nets.
+# Networks first: the two steer-torchrl commands in BENCHMARKS.md ("The frozen trunk: learning at equal frames"), into runs/ft_nets.
 # Resumable: rerun after a kill (each run checkpoints; finished ones are skipped).
 # Learning at equal frames: frozen_layers 0/2/4 (+ utd 1 at 4), IL+Safety and Random+Safety, 3 seeds.
 set -e

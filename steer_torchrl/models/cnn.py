@@ -174,7 +174,7 @@ def channels_last_like(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """``x`` (``[B, C, H, W]``) in channels-last where the convolution's ``weight`` is.
 
     oneDNN converts an NCHW input for an NHWC weight itself, at a higher cost than doing it
-    first (measured at conv1, batch 1: ``BENCHMARKS.md``, "Decision latency").
+    first (measured at conv1, batch 1: ``BENCHMARKS.md``, "What made the decision fast").
     """
     if x.dim() == 4 and weight.is_contiguous(memory_format=torch.channels_last):
         return x.contiguous(memory_format=torch.channels_last)

@@ -9,8 +9,8 @@ one convolution per layer too, with a block-diagonal weight (network i's input c
 only network i's outputs): oneDNN's dense kernels for so few channels cost about the same for
 the zeros, so S and Q's conv2..conv4 cost less than running them one after the other (a
 *grouped* convolution, the textbook way, was slower than separate ones). FC100 and the heads
-run per network. Measured by ``tools/bench_decision.py`` (``BENCHMARKS.md``, "Decision
-latency").
+run per network. Measured by ``tools/bench_decision.py`` (``BENCHMARKS.md``, "What made
+the decision fast").
 
 The weights are read from the networks at every call (the concatenation costs microseconds),
 so a network that learns (Q) is always up to date and nothing has to be synchronised.

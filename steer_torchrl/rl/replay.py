@@ -93,7 +93,7 @@ class FrameStorage(LazyTensorStorage):
 
     A sample reads 4 frames a transition (128 uint8 frames for a batch of 32). A TensorDict's
     ``storage[index]`` gathers them with advanced indexing, which on uint8 frames costs
-    several times what ``torch.index_select`` does (``BENCHMARKS.md``, "One frame path");
+    several times what ``torch.index_select`` does (``BENCHMARKS.md``, "The uint8 frame path");
     the values are the same. Every other read (slices, ints) is ``LazyTensorStorage``'s.
 
     Examples:

@@ -2,4 +2,4 @@
 backend: sync
 num_collectors: 1
 worker_threads: 1
-learner_threads: null  # the updates' threads (BENCHMARKS.md, "End to end"); null: rl.threads
+learner_threads: null  # the updates' threads (BENCHMARKS.md, "The goals against a fair SB3"); null: rl.threads
