@@ -69,7 +69,10 @@ def test_report_from_a_tiny_quickstart(tmp_path, capsys):
     # the greedy evaluations: each arm's last row of eval.csv, P's from p_eval.json
     section = report.split("## Greedy evaluation")[1].split("##")[0]
     last = _rows(tmp_path / "rl" / "il_safety" / "eval.csv")[-1]
-    assert f"| IL + Safety | 40 | {last['eval_decisions']:.0f} | {last['eval_avg_reward']:.3f} |" in section
+    assert (
+        f"| IL + Safety | 40 | {last['eval_decisions']:.0f} | {last['eval_avg_reward']:.3f} |"
+        in section
+    )
     assert "| Random | 40 |" in section and "| P, greedy | | 20 |" in section
     for png in (
         "avg_reward.png",
