@@ -28,7 +28,7 @@ def test_docstring_examples(name):
 
 
 def test_the_public_api_has_examples():
-    """The README's promise: each public class and function says how it is used."""
+    """docs/python-api.md's promise: each public class and function says how it is used."""
     missing = []
     for name in ("steer_torchrl.transforms", "steer_torchrl.models", "steer_torchrl.data"):
         module = importlib.import_module(name)

@@ -189,7 +189,7 @@ print(gym.make("steer_torchrl/nurburgring-v0").spec.id)
 
 
 def test_fresh_interpreter_registers_the_ids_by_import_or_module_prefix():
-    # What the README tells a gymnasium user: nothing is registered until steer_torchrl.game
+    # What docs/game.md tells a gymnasium user: nothing is registered until steer_torchrl.game
     # is imported, and "steer_torchrl.game:<id>" makes gymnasium import it.
     env = {**os.environ, "SDL_VIDEODRIVER": "offscreen"}
     out = subprocess.run(

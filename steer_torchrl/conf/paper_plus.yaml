@@ -1,4 +1,4 @@
-# The paper plus what this project measured to help here (README, "Additions to the paper"):
+# The paper plus what this project measured to help here (docs/recipes.md, "Additions to the paper"):
 # - DAgger after behavioural cloning (Ross et al. 2011): P drives, the scripted instructor's
 #   keys correct it, P retrains on demonstrations + corrections (replaces P downstream);
 # - DQfD's large-margin loss during policy evaluation (Hester et al. 2018), margin 0.8, so that

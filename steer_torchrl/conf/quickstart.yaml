@@ -1,4 +1,4 @@
-# Every stage on tiny budgets: the README's main job (under 15 minutes on 2 cores).
+# Every stage on tiny budgets: the README's main job (its time: BENCHMARKS.md, "The quickstart").
 defaults:
   - run_schema
   - /env: county
