@@ -25,7 +25,7 @@ topic    schema (schema encoding)                messages written
 
 Frames are stored raw (lossless, byte-identical) in chunks of 5 samples compressed with zstd
 level 1 (with zstd's checksum). Chosen by measurement (``tools/bench_record_io.py``, synthetic
-288x384 road renders; the figures: ``docs/recording-format.md``, "Cost (measured)") among
+288x384 road renders; the figures: ``BENCHMARKS.md``, "Encoding") among
 ``mcap``'s Writer with a protobuf RawImage (uncompressed, lz4, zstd level 3), a PNG
 CompressedImage or a base64 JSON RawImage, and our ``ChunkWriter`` with a hand-encoded
 RawImage (uncompressed, lz4, zstd level 3 or 1): zstd level 1 through ``ChunkWriter`` costs the
