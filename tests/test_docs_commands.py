@@ -69,6 +69,14 @@ MARKER = re.compile(r"\s#\s*(manual|tested):\s*(\S.*)$")
 SHELL = set("|&;<>$`*?(){}")  # what only bash can run
 
 
+def test_the_readme_stays_a_front_door_and_every_link_resolves():
+    assert len((ROOT / "README.md").read_text().splitlines()) <= 150  # the reference is docs/
+    for doc in [*DOCS, ROOT / "BENCHMARKS.md"]:
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", doc.read_text()):
+            if "://" not in target:
+                assert (doc.parent / target).exists(), f"{doc.name}: no {target}"
+
+
 def _unquoted(command: str) -> str:
     """``command`` with its quoted strings blanked, each character kept in place."""
     return re.sub(r"'[^']*'|\"[^\"]*\"", lambda m: " " * len(m.group()), command)
