@@ -35,7 +35,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 
-#: The quickstart at a tiny budget: every stage, one arm, the report with a short video.
+#: The quickstart at a tiny budget (tests/test_report.py's, one arm): every stage and the report.
 TINY = [
     "record.demos_frames=160",
     "record.reward_frames=120",
