@@ -4,31 +4,33 @@ A command is a line of a ```bash block (a trailing backslash continues it; whole
 are skipped). A command that needs what CI lacks ends with a visible comment and is counted,
 not run: ``# manual: <why>`` (a person at the keyboard, an X display, a GPU), or
 ``# tested: tests/<file>.py`` where another test runs it at a tiny budget. The rest run in one
-fresh directory, in document order (README first, then docs/ by name), so that a command may
-use what one before it wrote:
+fresh directory: README's first, in order, then each page of docs/ in order, two pages at a
+time, so that a command may use what README's or its own page's earlier commands wrote.
+
+Each runs in its own subprocess, in bash, with this interpreter's ``bin/`` first on ``PATH``
+(its ``python`` and the ``steer-torchrl`` it installed), as a reader would type it, except:
 
 - ``steer-torchrl run ...``: the README's main job, ``run quickstart``, runs at the tiny budget
-  ``TINY`` (every stage and the report, in seconds); every other ``run`` is checked by ``show``
-  with the same arguments, which composes the recipe and builds and validates every stage's
-  settings, as ``run`` does before its first stage, in a second rather than minutes;
-- any other ``steer-torchrl ...`` command runs as written, in this process;
+  ``TINY`` (every stage and the report, about a minute); every other ``run`` is checked by
+  ``show`` with the same arguments, which composes the recipe and builds and validates every
+  stage's settings, as ``run`` does before its first stage, in seconds rather than minutes;
 - the README's set-up chain (``python3 -m venv .venv && . .venv/bin/activate && pip install
   ... && CMD``): ``.ci/run`` makes that venv and installs; here CMD runs, as above;
-- ``python -m pytest ...`` is this suite, counted, not run;
-- any other command runs in bash as written, with this interpreter first on ``PATH``.
+- ``python -m pytest ...`` is this suite, counted, not run (README's is ``.ci/run``'s);
+- a command a page repeats runs once.
 """
 
 from __future__ import annotations
 
-import contextlib
-import io
 import os
 import re
-import runpy
 import shlex
+import signal
 import subprocess
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -66,15 +68,35 @@ TINY = [
 
 SETUP = re.compile(r"^python3 -m venv \.venv && \. \.venv/bin/activate && pip install -e \S+ && ")
 MARKER = re.compile(r"\s#\s*(manual|tested):\s*(\S.*)$")
+TIMEOUT_S = 600  # one command
 SHELL = set("|&;<>$`*?(){}")  # what only bash can run
+
+
+def _anchors(page: Path) -> set[str]:
+    """GitHub's anchors of ``page``'s headings: lower case, punctuation dropped, spaces as -."""
+    heads = re.findall(
+        r"^#+\s+(.+?)\s*$", re.sub(r"```.*?```", "", page.read_text(), flags=re.S), re.M
+    )
+    return {re.sub(r"[^\w\- ]", "", h.lower()).replace(" ", "-") for h in heads}
 
 
 def test_the_readme_stays_a_front_door_and_every_link_resolves():
     assert len((ROOT / "README.md").read_text().splitlines()) <= 150  # the reference is docs/
     for doc in [*DOCS, ROOT / "BENCHMARKS.md"]:
-        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", doc.read_text()):
-            if "://" not in target:
-                assert (doc.parent / target).exists(), f"{doc.name}: no {target}"
+        for target, anchor in re.findall(r"\]\(([^)#\s]*)(?:#([^)\s]*))?\)", doc.read_text()):
+            if "://" in target:
+                continue
+            page = doc.parent / target if target else doc
+            assert page.exists(), f"{doc.name}: no {target}"
+            if anchor and page.suffix == ".md":
+                assert anchor in _anchors(page), f"{doc.name}: no #{anchor} in {page.name}"
+
+
+def test_the_readme_tests_as_ci_does():
+    """README's test command is the one ``.ci/run`` ends with."""
+    readme = [c.text for c in documented_commands(ROOT / "README.md")]
+    ci = [line for line in (ROOT / ".ci" / "run").read_text().splitlines() if "pytest" in line]
+    assert ci and ci[-1].strip() in readme, (ci, readme)
 
 
 def _unquoted(command: str) -> str:
@@ -139,86 +161,93 @@ def test_the_docs_mark_their_commands():
             assert len(c.marker[1]) > 3, f"{c.doc}:{c.line}: say what it needs"
 
 
-def _in_process(run, argv0: str, args: list[str]) -> tuple[int, str]:
-    """``run()`` with ``sys.argv`` set, its output captured: no interpreter to start, no torch
-    to import again (a subprocess would spend most of its seconds there)."""
-    out, argv = io.StringIO(), sys.argv
-    sys.argv = [argv0, *args]
-    try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
-            code = run() or 0
-    except SystemExit as exit_:  # argparse's --help and --version
-        code = exit_.code or 0
-    finally:
-        sys.argv = argv
-    return code, out.getvalue()
-
-
-def _cli(argv: list[str]) -> tuple[int, str]:
-    from steer_torchrl.cli import main
-
-    return _in_process(lambda: main(argv), "steer-torchrl", argv)
-
-
-def _python(args: list[str]) -> tuple[int, str]:
-    """``python -m MODULE ...`` or ``python SCRIPT ...``, run as ``__main__`` in this process."""
-    if args[0] == "-m":
-        return _in_process(
-            lambda: runpy.run_module(args[1], run_name="__main__", alter_sys=True) and 0,
-            args[1],
-            args[2:],
-        )
-    return _in_process(
-        lambda: runpy.run_path(args[0], run_name="__main__") and 0, args[0], args[1:]
-    )
-
-
-def _run(command: str, cwd: Path) -> tuple[int, str]:
+def _as_run(command: str) -> str:
+    """What the test runs for ``command``: the command itself, except for ``run``'s budgets."""
     command = SETUP.sub("", command)
-    if not _needs_bash(command) and command.startswith("python ") and " -c " not in command:
-        return _python(shlex.split(command)[1:])
-    if not _needs_bash(command) and command.startswith("steer-torchrl"):
-        argv = shlex.split(command)[1:]
-        if argv[:1] == ["run"]:
-            if argv == ["run", "quickstart"]:  # the README's main job
-                return _cli([*argv, *TINY, "--quiet"])
-            argv = ["show", *[a for a in argv[1:] if a != "--quiet"]]
-            if "--from" in argv:
-                del argv[argv.index("--from") : argv.index("--from") + 2]
-        return _cli(argv)
+    if _needs_bash(command) or not command.startswith("steer-torchrl run "):
+        return command
+    argv = shlex.split(command)
+    if argv == ["steer-torchrl", "run", "quickstart"]:  # the README's main job
+        return shlex.join([*argv, *TINY, "--quiet"])
+    argv = ["steer-torchrl", "show", *[a for a in argv[2:] if a != "--quiet"]]
+    if "--from" in argv:
+        del argv[argv.index("--from") : argv.index("--from") + 2]
+    return shlex.join(argv)
+
+
+def _run(command: str, cwd: Path) -> tuple[int, str, float]:
+    """``command`` in bash, in a subprocess, this interpreter's ``bin/`` first on ``PATH`` (its
+    ``python`` and ``steer-torchrl``); the exit code, the output and the CPU seconds it took."""
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
-    done = subprocess.run(
-        ["bash", "-c", command], cwd=cwd, env=env, capture_output=True, text=True, timeout=300
+    proc = subprocess.Popen(
+        ["bash", "-c", command],
+        cwd=cwd,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
     )
-    return done.returncode, done.stdout + done.stderr
+    timer = threading.Timer(TIMEOUT_S, os.killpg, (proc.pid, signal.SIGKILL))
+    timer.start()
+    out = proc.stdout.read()
+    _, status, usage = os.wait4(proc.pid, 0)  # the usage of it and all it waited for
+    timer.cancel()
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    proc.stdout.close()
+    return proc.returncode, out, usage.ru_utime + usage.ru_stime
 
 
-def test_every_documented_command_runs(tmp_path, monkeypatch):
+def test_every_documented_command_runs(tmp_path):
+    """README's commands first, in order (its main job makes ``runs/quickstart``); then each
+    page of docs/ in order, two pages at a time (the commands are mostly single-threaded
+    interpreter start-ups and imports; a page's commands may use what the page's earlier ones
+    wrote, or README's, never another page's)."""
     for name in ("examples", "tools"):  # the commands run from the repository's root
         (tmp_path / name).symlink_to(ROOT / name)
-    monkeypatch.chdir(tmp_path)
-    monkeypatch.syspath_prepend(str(ROOT))
-    ran, marked, suite, failed, seconds = 0, 0, 0, [], {}
+    pages: dict[str, list[Command]] = {}
     for c in ALL:
-        if c.marker:
-            marked += 1
-            continue
-        if c.text.startswith("python -m pytest"):
-            suite += 1
-            continue
-        start = time.perf_counter()
-        code, out = _run(c.text, tmp_path)
-        seconds[f"{c.doc}:{c.line}"] = time.perf_counter() - start
-        ran += 1
-        if code != 0:
-            failed.append(f"{c.doc}:{c.line}: `{c.text}` exited {code}:\n{out[-2000:]}")
-    slowest = sorted(seconds.items(), key=lambda kv: -kv[1])[:4]
+        pages.setdefault(c.doc, []).append(c)
+    counts = {"marked": 0, "suite": 0, "repeats": 0}
+    failed, times, claimed, lock = [], [], set(), threading.Lock()
+
+    def run_page(commands: list[Command]) -> None:
+        for c in commands:
+            command = _as_run(c.text)
+            with lock:
+                kind = (
+                    "marked"
+                    if c.marker
+                    else "suite"
+                    if c.text.startswith("python -m pytest")
+                    else "repeats"
+                    if command in claimed
+                    else None
+                )
+                if kind:  # a repeat of a command another page ran: it passes or fails there
+                    counts[kind] += 1
+                    continue
+                claimed.add(command)
+            start = time.perf_counter()
+            code, out, cpu = _run(command, tmp_path)
+            with lock:
+                times.append((time.perf_counter() - start, cpu, f"{c.doc}:{c.line}"))
+                if code != 0:
+                    failed.append(f"{c.doc}:{c.line}: `{command}` exited {code}:\n{out[-2000:]}")
+
+    start = time.perf_counter()
+    run_page(pages.pop("README.md"))
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        list(pool.map(run_page, pages.values()))
+    wall, cpu = time.perf_counter() - start, sum(t[1] for t in times)
     print(
-        f"docs commands: {ran} ran in {sum(seconds.values()):.0f} s (slowest: "
-        + ", ".join(f"{k} {v:.1f} s" for k, v in slowest)
-        + f"), {marked} marked manual or tested elsewhere, {suite} the suite itself"
+        f"\ndocs commands: {len(times)} ran in {wall:.0f} s wall, {cpu:.0f} s CPU; "
+        f"{counts['marked']} marked manual or tested elsewhere, {counts['suite']} the suite itself, "
+        f"{counts['repeats']} repeats. Per command (wall s, CPU s):"
     )
+    for seconds, cpu_s, where in sorted(times, reverse=True):
+        print(f"  {seconds:6.1f} {cpu_s:6.1f}  {where}")
     assert not failed, "\n\n".join(failed)
-    assert ran + marked + suite == len(ALL) and ran >= 20
+    assert len(times) >= 20 and len(times) + sum(counts.values()) == len(ALL)
     assert (tmp_path / "runs" / "quickstart" / "report" / "report.md").is_file()
