@@ -1,9 +1,9 @@
 """A 2x2 / stride-2 max-pool whose inference pass is much faster than ``nn.MaxPool2d`` on CPU.
 
 Why (profiled with ``torch.profiler``, 1 thread; the figures: ``BENCHMARKS.md``, "What made
-the decision fast"): PyTorch's CPU ``max_pool2d`` computes an argmax index per output and vectorises over
-channels, of which the paper's CNN has only 6-16, so pooling conv1's 6x141x189 output was a
-large part of a batch-1 forward pass. Without autograd no index is needed, and the same pool as
+the decision fast"): PyTorch's CPU ``max_pool2d`` computes an argmax index per output and
+vectorises over channels, of which the paper's CNN has only 6-16, so pooling conv1's 6x141x189
+output was a large part of a batch-1 forward pass. Without autograd no index is needed, and the same pool as
 three element-wise ``maximum`` calls on strided views takes a small fraction of that time, with
 identical output.
 
