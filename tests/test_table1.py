@@ -109,3 +109,25 @@ def test_evaluation_checks_the_agent_against_p(tmp_path, better):
     # the first Q-driven epoch had 12-14 accidents in 750 frames: a collapse against P's 0.83 / 1k
     assert "**No collapse, IL + Safety** (not met)" in text
     assert (tmp_path / "evaluation.png").stat().st_size > 1000
+
+
+def test_evaluation_adds_the_best_checkpoint_where_every_seed_has_one(tmp_path):
+    import json
+
+    from tools.table1 import evaluation
+
+    for seed in range(3):
+        _write(tmp_path, "il_safety", seed, [0, 1] + [1] * 18, pe_epochs=1)
+        _write_eval(tmp_path, "il_safety", seed, 0.3, 0.6, 0.5)
+    best = {"frames": 4500, "eval_runs": 10, "eval_decisions": 6000, "eval_avg_reward": 0.5,
+            "eval_lane_fraction": 0.7, "eval_accidents_per_1k": 0.0,
+            "eval_takeover_fraction": 0.0, "eval_accidents_warned_fraction": 0.0}  # fmt: skip
+    for seed in range(2):  # one seed short: no row
+        (tmp_path / "il_safety" / f"seed{seed}" / "eval_final_best.json").write_text(
+            json.dumps(best)
+        )
+    assert "best by R" not in evaluation(tmp_path)
+    (tmp_path / "il_safety" / "seed2" / "eval_final_best.json").write_text(json.dumps(best))
+    text = evaluation(tmp_path)
+    assert "| IL + Safety, best by R (`q_best.pt`) | 3 | 4500 | 0.500 ± 0.000 |" in text
+    assert "Its `q_best.pt` (the best in-training evaluation by R): R 0.500 ± 0.000" in text

@@ -6,7 +6,9 @@ keep them cheap during training. For the final comparison with P this drives eac
 ``p_eval.json`` holds (``EVAL_SEED`` .. ``EVAL_SEED + n - 1``: P's starts exactly), with the
 arm's safety module and anchor, and writes ``eval_final.json`` beside it (and into
 ``--results``), which ``tools/table1.py`` prefers to the last ``eval.csv`` row. Runs that
-have one are skipped.
+have one are skipped. ``--best`` does the same for ``q_best.pt``, the checkpoint the loop kept
+for the best in-training evaluation by the learned reward R (never by truth), into
+``eval_final_best.json``; ``tools/table1.py`` adds it as a row of its own.
 
 Examples:
     python tools/eval_final.py runs/ft_nets --out runs/final --arms il_safety il \\
@@ -29,12 +31,14 @@ from steer_torchrl.rl import ARMS  # noqa: E402
 from tools.run_arms import artifacts, parse_overrides  # noqa: E402
 
 
-def evaluate_run(cfg, nets: dict[str, Path], run: Path, runs: int, progress: bool) -> dict:
+def evaluate_run(
+    cfg, nets: dict[str, Path], run: Path, runs: int, progress: bool, checkpoint: str = "q.pt"
+) -> dict:
     from steer_torchrl.artifacts import load_network
     from steer_torchrl.rl import SafeAgent
     from steer_torchrl.rl.evaluate import evaluate_agent
 
-    q, art = load_network(run / "q.pt", head="q", what=f"{run}'s Q")
+    q, art = load_network(run / checkpoint, head="q", what=f"{run}'s Q")
     r, _ = load_network(nets["reward"], head="reward")
     p, _ = load_network(nets["policy"], head="policy")
     s = threshold = None
@@ -57,6 +61,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--arms", nargs="+", default=["il_safety"], choices=list(ARMS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--results", type=Path, help="copy eval_final.json here too")
+    parser.add_argument("--best", action="store_true",
+                        help="evaluate q_best.pt (the best by the in-training evaluations' R) "
+                             "into eval_final_best.json instead of q.pt")  # fmt: skip
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("overrides", nargs="*", help="the runs' RLConfig overrides, key=value")
     args = parser.parse_intermixed_args(argv)
@@ -70,16 +77,19 @@ def main(argv: list[str] | None = None) -> int:
     for seed in args.seeds:
         for arm in args.arms:
             run = args.out / arm / f"seed{seed}"
-            done = run / "eval_final.json"
-            if not (run / "q.pt").exists():
-                print(f"skip {run}: no q.pt (train it first)")
+            checkpoint, name = ("q_best.pt", "eval_final_best.json") if args.best else \
+                ("q.pt", "eval_final.json")  # fmt: skip
+            done = run / name
+            if not (run / checkpoint).exists():
+                print(f"skip {run}: no {checkpoint} (train it first)")
                 continue
             if not done.exists():
                 cfg = rl_config(cfg_yaml, arm, seed, **overrides)
-                write_json(done, evaluate_run(cfg, nets, run, runs, not args.no_progress))
+                write_json(done, evaluate_run(cfg, nets, run, runs, not args.no_progress,
+                                              checkpoint))  # fmt: skip
                 print(f"wrote {done}")
             if args.results is not None:
-                dest = args.results / arm / f"seed{seed}" / "eval_final.json"
+                dest = args.results / arm / f"seed{seed}" / name
                 dest.parent.mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(done, dest)
     return 0

@@ -266,6 +266,17 @@ def evaluation(root: Path) -> str | None:
         cells = [_fmt(*stats[a][k][:2], d) for k, _, d in EVAL_FIGURES]
         out.append(f"| {LABELS.get(a, a)} | {len(at[a])} | {last[a]:.0f} | " + " | ".join(cells)
                    + " |")  # fmt: skip
+    best = {}  # tools/eval_final.py --best: q_best.pt (selected by R) on P's starts
+    for a in arms:
+        files = [root / a / f"seed{seed}" / "eval_final_best.json" for seed in evals[a]]
+        if all(f.exists() for f in files):
+            rows = [json.loads(f.read_text()) for f in files]
+            best[a] = {k: mean_ci([r[k] for r in rows]) for k, _, _ in EVAL_FIGURES}
+            cells = [_fmt(*best[a][k][:2], d) for k, _, d in EVAL_FIGURES]
+            frames = "–".join(f"{v:.0f}" for v in sorted({min(r["frames"] for r in rows),
+                                                            max(r["frames"] for r in rows)}))  # fmt: skip
+            out.append(f"| {LABELS.get(a, a)}, best by R (`q_best.pt`) | {len(rows)} | {frames} | "
+                       + " | ".join(cells) + " |")  # fmt: skip
     p_all = {}
     for mode in ("greedy", "epsilon"):
         p_all[mode] = p_figures(p_eval[mode])
@@ -292,6 +303,15 @@ def evaluation(root: Path) -> str | None:
                    f"{_fmt(*pg['eval_lane_fraction'][:2], 3)} ({lane_ok}); accidents / 1k "
                    f"{_fmt(*acc[:2], 2)} against P's {_fmt(*pg['eval_accidents_per_1k'][:2], 2)}"
                    f" (mean within P's interval or below: {acc_ok}).")  # fmt: skip
+        if "il_safety" in best:
+            b = best["il_safety"]
+            out.append(f"  Its `q_best.pt` (the best in-training evaluation by R): R "
+                       f"{_fmt(*b['eval_avg_reward'][:2], 3)}, lane "
+                       f"{_fmt(*b['eval_lane_fraction'][:2], 3)}, accidents / 1k "
+                       f"{_fmt(*b['eval_accidents_per_1k'][:2], 2)} (past P on R and lane, "
+                       f"disjoint: {_disjoint_above(b['eval_avg_reward'], pg['eval_avg_reward'])}"
+                       f", {_disjoint_above(b['eval_lane_fraction'], pg['eval_lane_fraction'])})."
+                       )  # fmt: skip
         n_il = int(at["il_safety"][0]["eval_runs"])
         p_same = p_figures(p_eval["greedy"], n_il)["eval_avg_reward"][0]
         paired = [row["eval_avg_reward"] - p_same for row in at["il_safety"]]
