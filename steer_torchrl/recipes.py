@@ -55,6 +55,8 @@ from omegaconf import DictConfig, OmegaConf
 from steer_torchrl.atomic import write_json
 from steer_torchrl.envs.make_env import EnvConfig
 from steer_torchrl.errors import UserError
+from steer_torchrl.models.cnn import CNNConfig
+from steer_torchrl.ranges import RangeError, check_ranges, ranged, ranged_as
 from steer_torchrl.rl.collectors import CollectorConfig
 from steer_torchrl.stage_graph import (
     ARTIFACTS,
@@ -65,6 +67,8 @@ from steer_torchrl.stage_graph import (
     expand,
     round_name,
 )
+from steer_torchrl.stages.reward_induction import RewardConfig
+from steer_torchrl.stages.safety import SafetyConfig
 from steer_torchrl.training import TrainConfig
 
 #: A user's recipe directories (``os.pathsep``-separated), searched before the built-in ones.
@@ -111,10 +115,12 @@ def schema_of(
         tp = hints[f.name]
         if isinstance(tp, types.UnionType):
             tp = typing.Union[tp.__args__]  # noqa: UP007
+        # The metadata travels with the field: its range (steer_torchrl.ranges) is checked
+        # on the recipe's key when the recipe loads.
         if f.default_factory is not dataclasses.MISSING:
-            default = dataclasses.field(default_factory=f.default_factory)
+            default = dataclasses.field(default_factory=f.default_factory, metadata=f.metadata)
         else:
-            default = dataclasses.field(default=f.default)
+            default = dataclasses.field(default=f.default, metadata=f.metadata)
         fields.append((f.name, tp, default))
     schema = dataclasses.make_dataclass(name, fields)
     schema.__doc__ = doc
@@ -148,9 +154,9 @@ def _record_schema() -> type:
             ("demos_from", list[str], files()),
             ("reward_from", list[str], files()),
             ("safety_from", list[str], files()),
-            ("demos_frames", int, dataclasses.field(default=3000)),
-            ("reward_frames", int, dataclasses.field(default=2000)),
-            ("safety_frames", int, dataclasses.field(default=2000)),
+            ("demos_frames", int, ranged(3000, ge=0, what="frames to record")),
+            ("reward_frames", int, ranged(2000, ge=0, what="frames to record")),
+            ("safety_frames", int, ranged(2000, ge=0, what="frames to record")),
         ],
     )
 
@@ -168,7 +174,7 @@ def _dagger_schema() -> type:
     ``warm_start``), the instructor ``record``, the seed the recipe's.
     """,
         exclude=("imitation", "record", "seed", "eval_runs", "eval_seconds"),
-        extra=[("epochs", int, dataclasses.field(default=3))],
+        extra=[("epochs", int, ranged_as(TrainConfig, "epochs", 3))],
     )
 
 
@@ -187,7 +193,7 @@ TrainSchema = schema_of(
 class ModelSchema:
     """The paper's CNN's free settings (the layer sizes are the paper's)."""
 
-    dropout: float = 0.2
+    dropout: float = ranged_as(CNNConfig, "dropout", 0.2)
 
 
 @dataclasses.dataclass
@@ -203,11 +209,12 @@ class StageSchema:
     reward: TrainSchema = dataclasses.field(default_factory=lambda: TrainSchema(epochs=4, lr=2e-3))
     safety: TrainSchema = dataclasses.field(default_factory=lambda: TrainSchema(epochs=4, lr=2e-3))
     use_encoder: bool = False
-    reward_ablation_fraction: float = 0.2
-    unsafe_recall: float = 0.95
-    required_accuracy: float = 0.9
-    eval_seconds: float = 60.0
-    eval_runs: int = 2
+    reward_ablation_fraction: float = ranged_as(RewardConfig, "data_fraction", 0.2)
+    unsafe_recall: float = ranged_as(SafetyConfig, "unsafe_recall", 0.95)
+    required_accuracy: float = ranged_as(SafetyConfig, "required_accuracy", 0.9)
+    #: P's evaluation (stage ``evaluate_policy``): game seconds per run, and runs
+    eval_seconds: float = ranged(60.0, gt=0.0, what="game seconds per evaluation run")
+    eval_runs: int = ranged(2, ge=1, what="evaluation runs")
 
 
 @dataclasses.dataclass
@@ -221,7 +228,7 @@ class InstructorSchema:
     """
 
     kind: str = "scripted"
-    scale: int = 2
+    scale: int = ranged(2, ge=1, what="the window's scale")
 
 
 def _logger_schema() -> type:
@@ -256,8 +263,8 @@ def _rl_schema() -> type:
         extra=[
             ("arms", list[str], dataclasses.field(default_factory=lambda: list(ARMS))),
             ("ablation_arm", Optional[str], dataclasses.field(default=None)),  # noqa: UP045
-            ("p_reward_seconds", float, dataclasses.field(default=60.0)),
-            ("parallel_arms", int, dataclasses.field(default=1)),
+            ("p_reward_seconds", float, ranged(60.0, gt=0.0, what="seconds P drives")),
+            ("parallel_arms", int, ranged(1, ge=1, what="arms trained side by side")),
         ],
     )
 
@@ -277,7 +284,7 @@ class RunSchema:
     device: str = "auto"
     stages: list[str] = dataclasses.field(default_factory=list)
     #: times stages 3 and 5 run: rounds 2.. label the states the previous round's agent visits
-    rounds: int = 1
+    rounds: int = ranged(1, ge=1, what="rounds of stages 3 and 5")
     #: whose Q drives while the instructor labels in rounds 2..; one of ``rl.arms``
     rounds_arm: str = "il_safety"
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
@@ -293,7 +300,7 @@ class RunSchema:
     #: is none yet); ``steer-torchrl report RUN_DIR`` writes it by hand
     report: bool = True
     #: decisions in the report's MP4 of the trained agent
-    report_video_steps: int = 300
+    report_video_steps: int = ranged(300, ge=1, what="decisions in the report's MP4")
 
 
 def builtin_conf_dir() -> Path:
@@ -434,6 +441,10 @@ def load_recipe(
         cfg = OmegaConf.merge(schema, cfg)
     except Exception as err:
         raise RecipeError(f"recipe {name!r}: {_explain(err, overrides)}") from None
+    try:  # every field's declared range, on the recipe's keys, before any other check
+        check_ranges(cfg)
+    except RangeError as err:
+        raise RecipeError(f"recipe {name!r}: {err}") from None
     cfg.name = cfg.name or name
     unknown = [s for s in cfg.stages if s not in STAGES]
     if unknown:
@@ -527,8 +538,6 @@ def stage_configs(cfg: DictConfig) -> dict[str, Any]:
 
 
 def _check_rounds(name: str, cfg: DictConfig) -> None:
-    if cfg.rounds < 1:
-        raise RecipeError(f"recipe {name!r}: bad value for 'rounds': {cfg.rounds}; at least 1")
     if cfg.rounds == 1:
         return
     missing = [s for s in ROUND_STAGES if s not in cfg.stages]
@@ -597,10 +606,6 @@ def _check_instructor(name: str, cfg: DictConfig) -> None:
             f"recipe {name!r}: stage 'dagger' takes its corrections from the scripted instructor, "
             "not from the keyboard; drop it from stages (recipe 'paper' has none) or use "
             "instructor=scripted"
-        )
-    if cfg.instructor.scale < 1:
-        raise RecipeError(
-            f"recipe {name!r}: bad value for 'instructor.scale': {cfg.instructor.scale}; at least 1"
         )
 
 

@@ -41,6 +41,7 @@ from steer_torchrl.instructors import (
     SafetyDriver,
     ScriptedDriver,
 )
+from steer_torchrl.ranges import check_ranges, ranged
 from steer_torchrl.threads import torch_threads
 from steer_torchrl.transforms import CruiseControl
 
@@ -69,14 +70,17 @@ class RecordConfig:
             policy always drives).
     """
 
-    demo_kmh: float = 60.0
-    label_kmh: float = 50.0
-    key_noise: float = 0.02
-    reaction_delay: int = 0
-    wander: float = 0.15
-    burst_prob: float = 0.02
-    explore: float = 0.03
-    beta: float = 0.0
+    demo_kmh: float = ranged(60.0, gt=0.0, what="the demonstrator's cruise speed")
+    label_kmh: float = ranged(50.0, gt=0.0, what="the labeller's cruise speed")
+    key_noise: float = ranged(0.02, ge=0.0, le=1.0, what="a probability")
+    reaction_delay: int = ranged(0, ge=0, what="decisions of reaction delay")
+    wander: float = ranged(0.15, ge=0.0, le=1.0, what="a fraction of the half width")
+    burst_prob: float = ranged(0.02, ge=0.0, le=1.0, what="a probability")
+    explore: float = ranged(0.03, ge=0.0, le=1.0, what="a probability")
+    beta: float = ranged(0.0, ge=0.0, le=1.0, what="a probability")
+
+    def __post_init__(self) -> None:
+        check_ranges(self, "record.")
 
 
 def make_instructor(kind: str, env, seed: int = 0, policy=None, config: RecordConfig | None = None):

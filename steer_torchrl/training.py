@@ -32,6 +32,7 @@ from steer_torchrl.checkpoint import load_artifact, save_atomic
 from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.devices import check_device, resolve_device, to_device
 from steer_torchrl.loggers import LoggerConfig, close_logger, log_row, make_logger
+from steer_torchrl.ranges import check_ranges, ranged
 
 __all__ = ["TrainConfig", "fit", "plot_curves", "seed_everything", "split"]
 
@@ -57,18 +58,19 @@ class TrainConfig:
             to the CPU when ``fit`` returns, so its artifact loads anywhere.
     """
 
-    epochs: int = 5
-    batch_size: int = 32
-    lr: float = 1e-3
-    weight_decay: float = 0.0
-    val_fraction: float = 0.2
-    block_len: int = 100
+    epochs: int = ranged(5, ge=1, what="the epochs")
+    batch_size: int = ranged(32, ge=1, what="the minibatch")
+    lr: float = ranged(1e-3, gt=0.0, what="Adam's step")
+    weight_decay: float = ranged(0.0, ge=0.0, what="the L2 penalty")
+    val_fraction: float = ranged(0.2, gt=0.0, lt=1.0, what="the validation fraction")
+    block_len: int = ranged(100, ge=1, what="samples per split block")
     seed: int = 0
     select: str = "accuracy"
-    threads: int = 0
+    threads: int = ranged(0, ge=0, what="torch threads (0: torch's default)")
     device: str = "auto"
 
     def __post_init__(self) -> None:
+        check_ranges(self)
         check_device(self.device)
 
 

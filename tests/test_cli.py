@@ -195,11 +195,7 @@ def test_keyboard_without_a_display_is_one_line_and_exit_2(tmp_path):
 @pytest.mark.parametrize(
     ("override", "says"),
     [
-        ("rl.epsilon=2", r"rl.epsilon=2(\.0)? is out of range"),
-        ("rl.gamma=1.5", "rl.gamma=1.5 is out of range"),
-        ("rl.lr=-1", r"rl.lr=-1(\.0)? is out of range"),
         ("rl.frames=-10", "rl.frames=-10 is out of range"),  # not "not a multiple"
-        ("rl.frozen_layers=5", "rl.frozen_layers must be 0-4"),
         ("rl.pe_target=mean", "rl.pe_target must be"),
     ],
 )
@@ -208,3 +204,64 @@ def test_out_of_range_stage_5_settings_are_one_line_at_show(override, says):
     assert res.returncode == 2, res.stderr
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and re.search(says, lines[0]) and "Traceback" not in res.stderr, lines
+
+
+def _ranged_keys(cls: type, prefix: str = "") -> list[tuple[str, type, object]]:
+    """(recipe key, field type, Range or None) of every numeric setting of a recipe."""
+    import dataclasses
+    import typing
+
+    out = []
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            out += _ranged_keys(tp, f"{prefix}{f.name}.")
+            continue
+        args = [a for a in typing.get_args(tp) if a is not type(None)] or [tp]
+        if args[0] in (int, float):
+            out.append((f"{prefix}{f.name}", args[0], f.metadata.get("range")))
+    return out
+
+
+def _recipe_keys():
+    from steer_torchrl.recipes import RunSchema
+
+    return _ranged_keys(RunSchema)
+
+
+def _bad_value(tp: type, span) -> object:
+    """A value just outside ``span``, above it where it has a top: an open bound itself, else
+    one past a closed bound."""
+    for bound, step in ((span.lt, 0), (span.le, 1), (span.gt, 0), (span.ge, -1)):
+        if bound is not None:
+            return tp(bound + step)
+    raise AssertionError(f"{span} has no bound")
+
+
+def test_every_numeric_recipe_setting_declares_its_range():
+    keys = _recipe_keys()
+    assert len(keys) > 80  # the walk found the recipe's settings
+    # Seeds take any integer; everything else a recipe sets has its range beside the field.
+    assert [k for k, _, span in keys if span is None and not k.endswith("seed")] == []
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [(k, _bad_value(tp, span)) for k, tp, span in _recipe_keys() if span is not None],
+)
+def test_a_value_out_of_its_range_is_one_line_naming_the_key_at_show(key, value, capsys):
+    assert cli.main(["show", "quickstart", f"{key}={value}"]) == 2
+    out = capsys.readouterr()
+    lines = out.err.strip().splitlines()
+    assert out.out == "" and len(lines) == 1, lines  # no config printed before the error
+    assert re.search(rf"{re.escape(key)}=\S+ is out of range: .*must be in [\[(]", lines[0]), lines
+
+
+@pytest.mark.parametrize("value", ["-inf", "inf", "-1", "1", "null"])
+def test_a_safety_threshold_may_be_infinite_or_null(value, capsys):
+    # -inf turns takeovers off (the TorchRL trainer example does), inf makes P drive always.
+    assert cli.main(["show", "quickstart", f"rl.safety_threshold={value}"]) == 0
+    assert f"safety_threshold: {value.replace('inf', '.inf') if 'inf' in value else value}" in (
+        capsys.readouterr().out
+    )

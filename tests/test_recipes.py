@@ -76,7 +76,7 @@ def test_bad_recipe_or_override_is_one_line_and_exit_2(args, expect):
 # names the choices from the table the stage itself reads.
 BAD_STAGE_SETTINGS = [
     ("collector.backend=rya", f"collector backend must be one of {BACKENDS}, got 'rya'"),
-    ("collector.num_collectors=0", "num_collectors must be at least 1, got 0"),
+    ("collector.num_collectors=0", "collector.num_collectors=0 is out of range"),
     ("rl.arms=[bogus]", f"arm must be one of {list(ARMS)}, got 'bogus'"),
     ("rl.frames=401", "frames=401 is not a multiple of frames_per_batch=50"),
 ]

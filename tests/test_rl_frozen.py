@@ -123,7 +123,7 @@ def test_resume_with_another_frozen_layers_is_a_user_error(nets, tmp_path):
 
 
 def test_bad_frozen_layers_is_refused():
-    with pytest.raises(ValueError, match="0-4"):
+    with pytest.raises(ValueError, match=r"rl.frozen_layers=5 is out of range: .* \[0, 4\]"):
         RLConfig(frozen_layers=5)
     with pytest.raises(ValueError, match="feature_dtype"):
         RLConfig(feature_dtype="int8")

@@ -16,6 +16,7 @@ from torchrl.envs.transforms import Compose
 
 from steer_torchrl.game import GameConfig, SteerGameEnv
 from steer_torchrl.game.dynamics import KeyDynamics
+from steer_torchrl.ranges import check_ranges, ranged
 from steer_torchrl.transforms import (
     CruiseControl,
     FramePair,
@@ -58,15 +59,18 @@ class EnvConfig:
     """
 
     game: GameConfig = field(default_factory=GameConfig)
-    cruise_kmh: float = 50.0
+    cruise_kmh: float = ranged(50.0, gt=0.0, what="the cruise speed")
     restart: bool = True
-    stuck_seconds: float = 2.0
-    wrong_way_seconds: float = 0.5
+    stuck_seconds: float = ranged(2.0, gt=0.0, what="seconds at zero speed before a restart")
+    wrong_way_seconds: float = ranged(0.5, gt=0.0, what="seconds the wrong way before a restart")
     network_input: bool = False
-    frame_gap: int = 5
-    input_height: int = 144
-    input_width: int = 192
+    frame_gap: int = ranged(5, ge=1, what="decisions between the paired frames")
+    input_height: int = ranged(144, ge=1, what="the network input's height")
+    input_width: int = ranged(192, ge=1, what="the network input's width")
     extra_transforms: list[dict[str, Any]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        check_ranges(self, "env.")
 
     @classmethod
     def from_mapping(cls, cfg: Mapping[str, Any]) -> EnvConfig:

@@ -28,6 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 
+from steer_torchrl.ranges import check_ranges, ranged
+
 STEER_NONE, STEER_LEFT, STEER_RIGHT = 0, 1, 2
 PEDAL_NONE, PEDAL_THROTTLE, PEDAL_BRAKE = 0, 1, 2
 STEER_KEYS = ("none", "left", "right")
@@ -38,14 +40,17 @@ PEDAL_KEYS = ("none", "throttle", "brake")
 class KeyDynamics:
     """Rates of the key-press dynamics (SI units: rad, rad/s, m/s^2, 1/s)."""
 
-    steer_rate: float = 0.8
-    recenter_rate: float = 1.0
-    max_steer: float = 0.35
-    throttle: float = 3.0
-    brake: float = 6.0
-    drag: float = 0.3
-    offroad_decel: float = 1.5
-    offroad_drag: float = 1.5
+    steer_rate: float = ranged(0.8, ge=0.0)
+    recenter_rate: float = ranged(1.0, ge=0.0)
+    max_steer: float = ranged(0.35, gt=0.0)
+    throttle: float = ranged(3.0, ge=0.0)
+    brake: float = ranged(6.0, ge=0.0)
+    drag: float = ranged(0.3, ge=0.0)
+    offroad_decel: float = ranged(1.5, ge=0.0)
+    offroad_drag: float = ranged(1.5, ge=0.0)
+
+    def __post_init__(self) -> None:
+        check_ranges(self, "env.game.keys.")
 
     def steer_update(self, steer: float, key: int, dt: float) -> float:
         """The steering angle after holding ``key`` for ``dt`` seconds."""

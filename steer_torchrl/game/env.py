@@ -52,6 +52,7 @@ from steer_torchrl.game import hud
 from steer_torchrl.game.dynamics import STEER_NONE, KeyboardCar, KeyDynamics
 from steer_torchrl.game.screen import Screen
 from steer_torchrl.game.tracks import Track, build_track
+from steer_torchrl.ranges import check_ranges, ranged
 
 TRUTH_KEYS = (
     "lane_index",
@@ -91,21 +92,22 @@ class GameConfig:
     """
 
     track: str = "county"
-    height: int = 288
-    width: int = 384
-    decision_hz: float = 10.0
-    sim_hz: float = 50.0
-    latency_ms: float = 0.0
-    duration: float = 600.0
-    traffic: int = 0
-    start_speed_kmh: float = 50.0
+    height: int = ranged(288, ge=1, what="the screen's height in pixels")
+    width: int = ranged(384, ge=1, what="the screen's width in pixels")
+    decision_hz: float = ranged(10.0, gt=0.0, what="decisions per second")
+    sim_hz: float = ranged(50.0, gt=0.0, what="physics steps per second")
+    latency_ms: float = ranged(0.0, ge=0.0, what="the action latency")
+    duration: float = ranged(600.0, ge=0.0, what="seconds per episode (0: never ends)")
+    traffic: int = ranged(0, ge=0, what="other vehicles")
+    start_speed_kmh: float = ranged(50.0, ge=0.0, what="the speed at reset")
     random_start: bool = True
-    start_lane: int = -1
-    start_heading_deg: float = 0.0
-    view_width_m: float = 96.0
+    start_lane: int = ranged(-1, ge=-1, what="the lane at reset (-1: random)")
+    start_heading_deg: float = ranged(0.0, ge=-180.0, le=180.0, what="the heading at reset")
+    view_width_m: float = ranged(96.0, gt=0.0, what="metres across the screen")
     keys: KeyDynamics = field(default_factory=KeyDynamics)
 
     def __post_init__(self) -> None:
+        check_ranges(self, "env.game.")
         substeps = self.sim_hz / self.decision_hz
         if abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
             raise ValueError(

@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from steer_torchrl.models.pool import MaxPool2x2
+from steer_torchrl.ranges import check_ranges, ranged
 
 __all__ = [
     "CNNConfig",
@@ -92,20 +93,21 @@ class CNNConfig:
     """
 
     head: Head | str = Head.POLICY
-    in_channels: int = 6
-    height: int = 144
-    width: int = 192
+    in_channels: int = ranged(6, ge=1)
+    height: int = ranged(144, ge=1)
+    width: int = ranged(192, ge=1)
     conv_channels: tuple[int, ...] = field(default=(6, 8, 16, 16))
-    kernel_size: int = 4
-    pool_size: int = 2
-    fc_units: int = 100
-    dropout: float = 0.5
-    out_features: int | None = None
+    kernel_size: int = ranged(4, ge=1)
+    pool_size: int = ranged(2, ge=1)
+    fc_units: int = ranged(100, ge=1)
+    dropout: float = ranged(0.5, ge=0.0, lt=1.0, what="the dropout rate")
+    out_features: int | None = ranged(None, ge=1, also=(None,))
     weight_init: str = "glorot"
     channels_last: bool = False
     conv_dtype: str = "float32"
 
     def __post_init__(self) -> None:
+        check_ranges(self)
         self.head = Head(self.head)
         self.conv_channels = tuple(self.conv_channels)
         if self.conv_dtype not in CONV_DTYPES:
@@ -114,8 +116,6 @@ class CNNConfig:
             )
         if self.weight_init not in ("glorot", "torch"):
             raise ValueError(f"weight_init must be 'glorot' or 'torch', got {self.weight_init!r}")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
 
     @classmethod
     def resolve(cls, cfg: CNNConfig | None = None, **overrides: object) -> CNNConfig:

@@ -78,6 +78,8 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
 
+from steer_torchrl.ranges import check_ranges, ranged
+
 __all__ = [
     "BACKENDS",
     "WORKER_ENV_VAR",
@@ -131,21 +133,22 @@ class CollectorConfig:
     """
 
     backend: str = "sync"
-    num_collectors: int = 1
-    worker_threads: int = 1
-    learner_threads: Optional[int] = None  # noqa: UP045
+    num_collectors: int = ranged(1, ge=1, what="the workers")
+    worker_threads: int = ranged(1, ge=0, what="each worker's torch threads (0: torch's default)")
+    learner_threads: Optional[int] = ranged(None, ge=1, also=(None,), what="the learner's threads")  # noqa: UP045
     ray_address: Optional[str] = None  # noqa: UP045
-    ray_num_cpus: Optional[int] = None  # noqa: UP045
+    ray_num_cpus: Optional[int] = ranged(None, ge=1, also=(None,), what="the local instance's CPUs")  # noqa: UP045
     ray_sync: bool = False
-    ray_worker_cpus: float = 1.0
-    ray_worker_memory_mb: Optional[int] = None  # noqa: UP045
+    ray_worker_cpus: float = ranged(1.0, ge=0.0, what="the CPUs each actor reserves")
+    ray_worker_memory_mb: Optional[int] = ranged(  # noqa: UP045
+        None, ge=1, also=(None,), what="the memory each actor reserves"
+    )
     ray_init: Dict[str, Any] = dataclasses.field(default_factory=dict)  # noqa: UP006
 
     def __post_init__(self) -> None:
+        check_ranges(self, "collector.")
         if self.backend not in BACKENDS:
             raise ValueError(f"collector backend must be one of {BACKENDS}, got {self.backend!r}")
-        if int(self.num_collectors) < 1:
-            raise ValueError(f"num_collectors must be at least 1, got {self.num_collectors}")
         if self.backend == "sync" and self.num_collectors != 1:
             raise ValueError(
                 f"backend 'sync' collects in this process with one env, got num_collectors="

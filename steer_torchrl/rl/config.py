@@ -14,6 +14,7 @@ from steer_torchrl.devices import check_device
 from steer_torchrl.envs import EnvConfig
 from steer_torchrl.models.cnn import CONV_DTYPES
 from steer_torchrl.models.precision import resolve_conv_dtype
+from steer_torchrl.ranges import INFINITIES, check_ranges, ranged
 from steer_torchrl.rl.arms import ARMS
 from steer_torchrl.rl.collectors import CollectorConfig
 
@@ -122,54 +123,57 @@ class RLConfig:
     """
 
     arm: str = "il_safety"
-    frames: int = 3_500_000
-    epoch_frames: int = 15_000
-    gamma: float = 0.9
-    epsilon: float = 0.05
-    memory_frames: int = 5000
-    target_update_interval: int = 1000
-    batch_size: int = 32
-    lr: float = 1e-4
-    utd: float = 0.25
-    learning_starts: int = 500
-    policy_eval_frames: int = 5000
-    pe_margin: float = 0.8
+    frames: int = ranged(3_500_000, ge=1, what="frames to collect")
+    epoch_frames: int = ranged(15_000, ge=1, what="frames per metrics row")
+    gamma: float = ranged(0.9, ge=0.0, lt=1.0, what="the discount")
+    epsilon: float = ranged(0.05, ge=0.0, le=1.0, what="the exploration probability")
+    memory_frames: int = ranged(5000, ge=1, what="the replay memory's frames")
+    target_update_interval: int = ranged(1000, ge=1, what="updates between target syncs")
+    batch_size: int = ranged(32, ge=1, what="the minibatch")
+    lr: float = ranged(1e-4, ge=0.0, what="Adam's step (0: Q stays as it starts)")
+    utd: float = ranged(0.25, ge=0.0, what="updates per frame")
+    learning_starts: int = ranged(500, ge=0, what="frames before the first update")
+    policy_eval_frames: int = ranged(5000, ge=0, what="policy evaluation's frames")
+    pe_margin: float = ranged(0.8, ge=0.0, what="the margin")
     pe_target: str = "max"
-    pe_utd: float | None = None
-    anchor_tau: float = 0.0
-    anchor_beta: float = 0.0
-    frames_per_batch: int = 50
-    checkpoint_frames: int = 5000
-    safety_threshold: float | None = None
-    safety_hold: int = 0
-    q_dropout: float = 0.0
-    init_bound: float = 1e-3
+    pe_utd: float | None = ranged(
+        None, ge=0.0, also=(None,), what="updates per frame in policy evaluation (None: utd)"
+    )
+    anchor_tau: float = ranged(0.0, ge=0.0, le=1.0, what="the anchor's share of P's best key")
+    anchor_beta: float = ranged(0.0, ge=0.0, what="the weight of log P")
+    frames_per_batch: int = ranged(50, ge=1, what="the collector's batch")
+    checkpoint_frames: int = ranged(5000, ge=1, what="frames between checkpoints")
+    # S is a tanh, in [-1, 1]; -inf turns takeovers off, inf makes P drive throughout.
+    safety_threshold: float | None = ranged(
+        None, ge=-1.0, le=1.0, also=(None, *INFINITIES), what="the safety threshold"
+    )
+    safety_hold: int = ranged(0, ge=0, what="decisions P holds")
+    q_dropout: float = ranged(0.0, ge=0.0, lt=1.0, what="Q's dropout")
+    init_bound: float = ranged(1e-3, ge=0.0, what="the IL head's init bound")
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     collector: CollectorConfig = dataclasses.field(default_factory=CollectorConfig)
     seed: int = 0
-    threads: int = 1
+    threads: int = ranged(1, ge=0, what="torch threads (0: torch's default)")
     channels_last: bool = True
     compile: bool = False
     conv_dtype: str = "auto"
     restart: str = "truncate"
     device: str = "auto"
-    frozen_layers: int = 0
+    frozen_layers: int = ranged(0, ge=0, le=4, what="conv blocks kept fixed")
     feature_dtype: str = "float16"
-    eval_every: int = 0
-    eval_runs: int = 2
-    eval_seconds: float = 100.0
-    eval_p_decisions: int = 10_000
+    eval_every: int = ranged(0, ge=0, what="frames between evaluations (0: none)")
+    eval_runs: int = ranged(2, ge=1, what="runs per evaluation")
+    eval_seconds: float = ranged(100.0, gt=0.0, what="game seconds per evaluation run")
+    eval_p_decisions: int = ranged(10_000, ge=1, what="P's evaluation decisions")
 
     def __post_init__(self) -> None:
+        # First, so that a value out of range is named as such, not as a divisibility error.
+        check_ranges(self, "rl.")
         if self.arm not in ARMS:
             raise ValueError(f"arm must be one of {list(ARMS)}, got {self.arm!r}")
         check_device(self.device)
         if self.pe_target not in ("max", "sarsa", "expected"):
             raise ValueError(f"rl.pe_target must be max, sarsa or expected, got {self.pe_target!r}")
-        if not 0 <= self.frozen_layers <= 4:
-            raise ValueError(
-                f"rl.frozen_layers must be 0-4 (conv blocks kept fixed), got {self.frozen_layers}"
-            )
         if self.feature_dtype not in ("float16", "bfloat16", "float32"):
             raise ValueError(
                 f"rl.feature_dtype must be float16, bfloat16 or float32, got {self.feature_dtype!r}"
@@ -185,7 +189,6 @@ class RLConfig:
         self.conv_dtype = resolve_conv_dtype(self.conv_dtype)
         if self.pe_utd is None:
             self.pe_utd = self.utd
-        self._check_ranges()
         for name in ("frames", "epoch_frames", "checkpoint_frames", "policy_eval_frames",
                      "eval_every"):  # fmt: skip
             if getattr(self, name) % self.frames_per_batch:
@@ -193,48 +196,6 @@ class RLConfig:
                     f"{name}={getattr(self, name)} is not a multiple of frames_per_batch="
                     f"{self.frames_per_batch}; pick values the collector's batches divide"
                 )
-
-    #: (field, lowest, highest, lowest allowed?, highest allowed?, what it is): checked first, so
-    #: that a value out of range is named as such, not as a divisibility error.
-    RANGES = (
-        ("frames", 1, None, True, True, "frames to collect"),
-        ("epoch_frames", 1, None, True, True, "frames per metrics row"),
-        ("checkpoint_frames", 1, None, True, True, "frames between checkpoints"),
-        ("frames_per_batch", 1, None, True, True, "the collector's batch"),
-        ("policy_eval_frames", 0, None, True, True, "policy evaluation's frames"),
-        ("learning_starts", 0, None, True, True, "frames before the first update"),
-        ("memory_frames", 1, None, True, True, "the replay memory's frames"),
-        ("target_update_interval", 1, None, True, True, "updates between target syncs"),
-        ("batch_size", 1, None, True, True, "the minibatch"),
-        ("gamma", 0.0, 1.0, True, False, "the discount"),
-        ("epsilon", 0.0, 1.0, True, True, "the exploration probability"),
-        ("lr", 0.0, None, True, True, "Adam's step (0: Q stays as it starts)"),
-        ("utd", 0.0, None, True, True, "updates per frame"),
-        ("pe_utd", 0.0, None, True, True, "updates per frame in policy evaluation"),
-        ("pe_margin", 0.0, None, True, True, "the margin"),
-        ("anchor_tau", 0.0, 1.0, True, True, "the anchor's share of P's best key"),
-        ("anchor_beta", 0.0, None, True, True, "the weight of log P"),
-        ("q_dropout", 0.0, 1.0, True, False, "Q's dropout"),
-        ("init_bound", 0.0, None, True, True, "the IL head's init bound"),
-        ("safety_hold", 0, None, True, True, "decisions P holds"),
-        ("eval_every", 0, None, True, True, "frames between evaluations (0: none)"),
-        ("eval_runs", 1, None, True, True, "runs per evaluation"),
-        ("eval_seconds", 0.0, None, False, True, "game seconds per evaluation run"),
-        ("eval_p_decisions", 1, None, True, True, "P's evaluation decisions"),
-        ("threads", 0, None, True, True, "torch threads (0: torch's default)"),
-    )
-
-    def _check_ranges(self) -> None:
-        for name, lo, hi, lo_ok, hi_ok, what in self.RANGES:
-            v = getattr(self, name)
-            bad = (lo is not None and (v < lo or (v == lo and not lo_ok))) or (
-                hi is not None and (v > hi or (v == hi and not hi_ok))
-            )
-            if bad:
-                left = "[" if lo_ok else "("
-                right = "]" if hi_ok else ")"
-                span = f"{left}{lo}, {hi if hi is not None else 'inf'}{right if hi is not None else ')'}"
-                raise ValueError(f"rl.{name}={v} is out of range: {what} must be in {span}")
 
     @property
     def il_init(self) -> bool:

@@ -39,6 +39,7 @@ from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.envs import EnvConfig
 from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig, make_policy_module
+from steer_torchrl.ranges import check_ranges, ranged
 from steer_torchrl.record import RecordConfig, record
 from steer_torchrl.stages.evaluate import drive_policy
 from steer_torchrl.stages.imitation import ImitationConfig, imitation
@@ -74,9 +75,9 @@ class DAggerConfig:
         eval_seconds: game time per evaluation run.
     """
 
-    rounds: int = 2
-    frames: int = 5000
-    beta: float = 0.0
+    rounds: int = ranged(2, ge=1, what="correct-and-retrain rounds")
+    frames: int = ranged(5000, ge=1, what="corrections per round")
+    beta: float = ranged(0.0, ge=0.0, le=1.0, what="a probability")
     warm_start: bool = True
     imitation: ImitationConfig = dataclasses.field(
         default_factory=lambda: ImitationConfig(
@@ -86,8 +87,11 @@ class DAggerConfig:
     )
     record: RecordConfig = dataclasses.field(default_factory=RecordConfig)
     seed: int = 0
-    eval_runs: int = 0
-    eval_seconds: float = 300.0
+    eval_runs: int = ranged(0, ge=0, what="evaluation runs per round (0: none)")
+    eval_seconds: float = ranged(300.0, gt=0.0, what="game seconds per evaluation run")
+
+    def __post_init__(self) -> None:
+        check_ranges(self, "dagger.")
 
 
 def policy_accuracy(policy: str | Path, data: FrameDataset, idx: torch.Tensor) -> float:

@@ -20,6 +20,7 @@ from steer_torchrl.artifacts import load_network, save_network
 from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig, PaperCNN, init_from
+from steer_torchrl.ranges import check_ranges, ranged
 from steer_torchrl.stages.node import StageDef, cnn_of, frames_of, logger_of, train_of
 from steer_torchrl.training import TrainConfig, fit, seed_everything, split
 
@@ -39,8 +40,11 @@ class ImitationConfig:
 
     train: TrainConfig = dataclasses.field(default_factory=lambda: TrainConfig(epochs=6))
     cnn: CNNConfig = dataclasses.field(default_factory=lambda: CNNConfig(head="policy"))
-    data_fraction: float = 1.0
+    data_fraction: float = ranged(1.0, gt=0.0, le=1.0, what="the fraction of training blocks")
     encoder_layers: tuple[str, ...] = ("features",)
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
 
 
 def policy_loss(model: torch.nn.Module, batch: TensorDict) -> tuple[torch.Tensor, dict[str, float]]:

@@ -22,6 +22,7 @@ from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.errors import UserError
 from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig, PaperCNN, init_from
+from steer_torchrl.ranges import check_ranges, ranged
 from steer_torchrl.stages.imitation import subsample_blocks
 from steer_torchrl.stages.node import (
     StageDef,
@@ -50,8 +51,11 @@ class RewardConfig:
 
     train: TrainConfig = dataclasses.field(default_factory=lambda: TrainConfig(epochs=6))
     cnn: CNNConfig = dataclasses.field(default_factory=lambda: CNNConfig(head="reward"))
-    data_fraction: float = 1.0
+    data_fraction: float = ranged(1.0, gt=0.0, le=1.0, what="the fraction of training blocks")
     init_layers: tuple[str, ...] = ("features", "fc")
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
 
 
 def label_loss(model: torch.nn.Module, batch: TensorDict) -> tuple[torch.Tensor, dict[str, float]]:

@@ -21,6 +21,7 @@ from steer_torchrl.artifacts import save_network
 from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig
+from steer_torchrl.ranges import ranged
 from steer_torchrl.stages.node import StageDef, cnn_of, frames_of, logger_of, train_of
 from steer_torchrl.stages.reward_induction import RewardConfig, train_label_network
 
@@ -37,8 +38,8 @@ class SafetyConfig(RewardConfig):
     """
 
     cnn: CNNConfig = dataclasses.field(default_factory=lambda: CNNConfig(head="safety"))
-    unsafe_recall: float = 0.95
-    required_accuracy: float = 0.9
+    unsafe_recall: float = ranged(0.95, ge=0.0, le=1.0, what="a fraction of unsafe states")
+    required_accuracy: float = ranged(0.9, ge=0.0, le=1.0, what="an accuracy")
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
