@@ -70,8 +70,8 @@ class RecordConfig:
             policy always drives).
     """
 
-    demo_kmh: float = ranged(60.0, gt=0.0, what="the demonstrator's cruise speed")
-    label_kmh: float = ranged(50.0, gt=0.0, what="the labeller's cruise speed")
+    demo_kmh: float = ranged(60.0, ge=0.0, what="the demonstrator's cruise speed")
+    label_kmh: float = ranged(50.0, ge=0.0, what="the labeller's cruise speed")
     key_noise: float = ranged(0.02, ge=0.0, le=1.0, what="a probability")
     reaction_delay: int = ranged(0, ge=0, what="decisions of reaction delay")
     wander: float = ranged(0.15, ge=0.0, le=1.0, what="a fraction of the half width")

@@ -208,9 +208,9 @@ def test_cli_help_and_config_errors(capsys, tmp_path):
 
 
 def test_arms_without_safety_ignore_a_given_safety_module(nets, tmp_path):
-    # A threshold of 2 would make the arbiter take over everywhere, were it installed.
+    # A threshold of inf would make the arbiter take over everywhere, were it installed.
     res = rl(
-        RLConfig(arm="il", safety_threshold=2.0, **{**TINY, "frames": 20}),
+        RLConfig(arm="il", safety_threshold=math.inf, **{**TINY, "frames": 20}),
         tmp_path,
         **nets,
         progress=False,

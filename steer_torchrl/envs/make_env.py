@@ -43,7 +43,7 @@ class EnvConfig:
 
     Attributes:
         game: the game's settings (track, screen size, latency, traffic, ...).
-        cruise_kmh: CruiseControl's target speed (paper: 50 km/h).
+        cruise_kmh: CruiseControl's target speed (paper: 50 km/h; 0: no cruise control).
         restart: end episodes with RestartDetector (stuck or wrong way).
         stuck_seconds, wrong_way_seconds: RestartDetector's patience.
         network_input: also build the network's ``observation`` (Preprocess,
@@ -59,10 +59,10 @@ class EnvConfig:
     """
 
     game: GameConfig = field(default_factory=GameConfig)
-    cruise_kmh: float = ranged(50.0, gt=0.0, what="the cruise speed")
+    cruise_kmh: float = ranged(50.0, ge=0.0, what="the cruise speed (0: none)")
     restart: bool = True
-    stuck_seconds: float = ranged(2.0, gt=0.0, what="seconds at zero speed before a restart")
-    wrong_way_seconds: float = ranged(0.5, gt=0.0, what="seconds the wrong way before a restart")
+    stuck_seconds: float = ranged(2.0, ge=0.0, what="seconds at zero speed before a restart")
+    wrong_way_seconds: float = ranged(0.5, ge=0.0, what="seconds the wrong way before a restart")
     network_input: bool = False
     frame_gap: int = ranged(5, ge=1, what="decisions between the paired frames")
     input_height: int = ranged(144, ge=1, what="the network input's height")
