@@ -22,6 +22,8 @@ Examples:
     ...
     steer_torchrl.ranges.RangeError: gamma=1.5 is out of range: the discount must be in [0, 1)
     >>> check_ranges(Discount(), prefix="rl.")  # in range: nothing to say
+    >>> str(Range(gt=0)), str(Range(ge=-1, le=1, also=(None, -math.inf, math.inf)))
+    ('> 0', 'in [-1, 1] or -inf or inf')
 """
 
 from __future__ import annotations
@@ -74,15 +76,22 @@ class Range:
         )
 
     def __str__(self) -> str:
-        lo = f"[{_num(self.ge)}" if self.ge is not None else (
-            f"({_num(self.gt)}" if self.gt is not None else "(-inf")  # fmt: skip
-        hi = f"{_num(self.le)}]" if self.le is not None else (
-            f"{_num(self.lt)})" if self.lt is not None else "inf)")  # fmt: skip
+        """What the message says after "must be": ``> 0``, ``>= 1`` where one side is open
+        to infinity, else ``in [0, 1)``; then the values allowed besides (``or -inf or inf``)."""
+        lower = (">=", self.ge) if self.ge is not None else (">", self.gt)
+        upper = ("<=", self.le) if self.le is not None else ("<", self.lt)
+        if lower[1] is not None and upper[1] is not None:
+            lo = f"[{_num(self.ge)}" if self.ge is not None else f"({_num(self.gt)}"
+            hi = f"{_num(self.le)}]" if self.le is not None else f"{_num(self.lt)})"
+            span = f"in {lo}, {hi}"
+        elif lower[1] is not None:
+            span = f"{lower[0]} {_num(lower[1])}"
+        elif upper[1] is not None:
+            span = f"{upper[0]} {_num(upper[1])}"
+        else:
+            span = "a number"
         extra = [_num(a) for a in self.also if a is not None]
-        span = f"{lo}, {hi}"
-        if extra:
-            span = ", ".join([span, *extra[:-1]]) + f" or {extra[-1]}"
-        return span
+        return " or ".join([span, *extra])
 
 
 def ranged(
@@ -146,9 +155,7 @@ def check_ranges(config: Any, prefix: str = "") -> None:
         if span is not None and value not in span:
             what = f"{span.what} " if span.what else ""
             shown = value if isinstance(value, numbers.Real | type(None)) else repr(value)
-            raise RangeError(
-                f"{prefix}{field.name}={shown} is out of range: {what}must be in {span}"
-            )
+            raise RangeError(f"{prefix}{field.name}={shown} is out of range: {what}must be {span}")
         check_ranges(value, f"{prefix}{field.name}.")
 
 

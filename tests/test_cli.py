@@ -195,7 +195,16 @@ def test_keyboard_without_a_display_is_one_line_and_exit_2(tmp_path):
 @pytest.mark.parametrize(
     ("override", "says"),
     [
-        ("rl.frames=-10", "rl.frames=-10 is out of range"),  # not "not a multiple"
+        # The cases, through the real command: -10 is not a multiple of the batch,
+        # and -50 is one, but what is wrong with both is the sign.
+        ("rl.frames=-10", r"rl\.frames=-10 is out of range: frames to collect must be > 0$"),
+        ("rl.frames=-50", r"rl\.frames=-50 is out of range: .*must be > 0$"),
+        ("rl.epsilon=2", r"rl\.epsilon=2(\.0)? is out of range: .*must be in \[0, 1\]$"),
+        (
+            "rl.safety_threshold=2",
+            r"rl\.safety_threshold=2(\.0)? is out of range: .*must be "
+            r"in \[-1, 1\] or -inf or inf$",
+        ),
         ("rl.pe_target=mean", "rl.pe_target must be"),
     ],
 )
@@ -255,7 +264,9 @@ def test_a_value_out_of_its_range_is_one_line_naming_the_key_at_show(key, value,
     out = capsys.readouterr()
     lines = out.err.strip().splitlines()
     assert out.out == "" and len(lines) == 1, lines  # no config printed before the error
-    assert re.search(rf"{re.escape(key)}=\S+ is out of range: .*must be in [\[(]", lines[0]), lines
+    assert re.search(
+        rf"{re.escape(key)}=\S+ is out of range: .*must be (in [\[(]|[<>])", lines[0]
+    ), lines
 
 
 @pytest.mark.parametrize("value", ["-inf", "inf", "-1", "1", "null"])

@@ -123,7 +123,7 @@ class RLConfig:
     """
 
     arm: str = "il_safety"
-    frames: int = ranged(3_500_000, ge=1, what="frames to collect")
+    frames: int = ranged(3_500_000, gt=0, what="frames to collect")
     epoch_frames: int = ranged(15_000, ge=1, what="frames per metrics row")
     gamma: float = ranged(0.9, ge=0.0, lt=1.0, what="the discount")
     epsilon: float = ranged(0.05, ge=0.0, le=1.0, what="the exploration probability")
