@@ -109,6 +109,23 @@ def test_il_initialisation_is_wired_into_the_stage(nets, tmp_path):
     assert q.cfg.dropout == 0.0
 
 
+def test_the_target_network_is_copied_every_target_update_interval_updates():
+    # TorchRL 0.14's HardUpdate copies on the (interval + 1)-th step, 0.15's on the interval-th
+    # (its off-by-one fix); make_learner asks for what gives rl.target_update_interval on either.
+    _, loss_fn, target, _ = make_learner(
+        RLConfig(target_update_interval=3), PaperCNN(head="q", dropout=0.0)
+    )
+    key = ("module", "0", "module", "head", "bias")
+    online = loss_fn.value_network_params[key]
+    theta_ = loss_fn.target_value_network_params[key]
+    copied = []
+    for _ in range(7):
+        online.data += 1.0  # an optimiser step
+        target.step()
+        copied.append(torch.equal(online.data, theta_.data))
+    assert copied == [False, False, True, False, False, True, False]
+
+
 def test_policy_evaluation_gives_gradients_to_the_last_two_fc_layers_only():
     q, p = PaperCNN(head="q", dropout=0.0), PaperCNN(head="policy")
     actor, loss_fn, _, _ = make_learner(RLConfig(), q)

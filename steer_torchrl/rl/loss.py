@@ -14,10 +14,12 @@ comparison), whatever changed them: ``HardUpdate``, a ``load_state_dict`` on res
 ``SoftUpdate`` (which defeats the cache, correctly). The loss, its gradients and the priority
 it writes are the same as ``DQNLoss``'s (``tests/test_rl.py``); only where the target values
 come from differs. ``forward`` mirrors ``DQNLoss.forward`` of torchrl 0.14 for the double-DQN
-case (and takes two extensions: a fixed policy's value at s', :data:`PE_POLICY_KEY`, and P's
-anchor on the online argmax, :data:`~steer_torchrl.rl.anchor.ANCHOR_KEY`) and falls back to
-it for a sample without ``index`` and while dropout is active in Q (``rl.q_dropout > 0``: each
-target pass is then a new draw).
+case, which 0.15's computes the same way (it only moved the action-value gather and the
+priority weights into helpers, ``_select_action_value`` and ``_maybe_get_priority_weight``).
+It takes two extensions, a fixed policy's value at s', :data:`PE_POLICY_KEY`, and P's anchor
+on the online argmax, :data:`~steer_torchrl.rl.anchor.ANCHOR_KEY`, and falls back to
+``DQNLoss.forward`` for a sample without ``index`` and while dropout is active in Q
+(``rl.q_dropout > 0``: each target pass is then a new draw).
 """
 
 from __future__ import annotations
