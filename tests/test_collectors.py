@@ -223,3 +223,21 @@ def test_worker_acts_with_pushed_channels_last_weights(setup):
         assert any(acted_with_q(b) for b in batches)
     finally:
         collector.shutdown()
+
+
+def test_worker_processes_name_torchrls_weight_sync():
+    # TorchRL 0.15 warns that SharedMemWeightSyncScheme's default becomes atomic=True in 0.16;
+    # the worker processes keep 0.14's in-place weights, asked for by name (no warning).
+    import inspect
+
+    from torchrl.weight_update import SharedMemWeightSyncScheme
+
+    from steer_torchrl.rl.collectors import _process_weight_sync
+
+    kwargs = _process_weight_sync()
+    if "atomic" not in inspect.signature(SharedMemWeightSyncScheme).parameters:  # 0.14
+        assert kwargs == {}
+        return
+    scheme = kwargs["weight_sync_schemes"]["policy"]
+    assert isinstance(scheme, SharedMemWeightSyncScheme)
+    assert scheme.atomic is False and scheme._warn_atomic_default is False

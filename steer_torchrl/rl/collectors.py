@@ -64,6 +64,7 @@ Examples:
 
 import dataclasses
 import importlib.util
+import inspect
 import os
 import random
 from collections.abc import Callable, Iterator, Mapping
@@ -77,6 +78,7 @@ from torchrl.collectors import BaseCollector, Collector
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
+from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from steer_torchrl.ranges import check_ranges, ranged
 
@@ -379,6 +381,7 @@ def make_collector(
             num_collectors=n,
             sync=lock_step,
             backend_options=options,
+            **_process_weight_sync(),
             **common,
         )
     else:
@@ -402,6 +405,21 @@ def make_collector(
         )
     push_policy_weights(collector)  # Ray connects its weight sync on the first push
     return collector
+
+
+def _process_weight_sync() -> dict[str, Any]:
+    """The worker processes' weight sync, named where TorchRL asks for a choice.
+
+    TorchRL 0.15's default for a policy module, ``SharedMemWeightSyncScheme()`` without
+    ``atomic``, warns (FutureWarning) that the default becomes ``atomic=True`` in 0.16. We keep
+    what 0.14 does and 0.15's default still does, ``atomic=False`` (the workers read the
+    learner's weights in place; :func:`push_policy_weights` after every batch is what the
+    stage relies on either way), and say so, so that the run does not change under 0.16.
+    0.14's scheme has no ``atomic``: there TorchRL's default is left as it is.
+    """
+    if "atomic" not in inspect.signature(SharedMemWeightSyncScheme).parameters:
+        return {}
+    return {"weight_sync_schemes": {"policy": SharedMemWeightSyncScheme(atomic=False)}}
 
 
 def push_policy_weights(collector: BaseCollector, policy: nn.Module | None = None) -> None:
