@@ -1,6 +1,7 @@
 """Stage 5 (double DQN on R): every arm, IL initialisation, policy evaluation, SIGKILL resume."""
 
 import csv
+import importlib.util
 import json
 import math
 import os
@@ -499,3 +500,34 @@ def test_resuming_another_arms_checkpoint_is_a_user_error(nets, tmp_path):
     save_atomic({"arm": "random"}, tmp_path / "checkpoint.pt")
     with pytest.raises(ArtifactError, match="holds a 'random' run; use another --out"):
         rl(RLConfig(arm="il", **TINY), tmp_path, **nets, progress=False)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(
+    importlib.util.find_spec("ray") is None, reason="needs ray (pip install -e '.[dev]')"
+)
+# ray_sync=True is left out: its first push timed out in TorchRL's gloo rendezvous (60 s,
+# "wait timeout ... keys: /weight-sync/.../0/1") on a loaded 2-core machine, twice; open.
+@pytest.mark.parametrize("ray_sync", [False], ids=["ray_async"])
+def test_il_safety_stage_on_ray_actors_with_daggers_channels_last_p(ray_sync, nets, tmp_path):
+    # Stage 5 as a recipe runs it: the IL + Safety arm's SafeAgent (Q, P, S, the fused pass)
+    # on Ray actors, its weights pushed over gloo after every batch. P comes as DAgger saves
+    # it, its conv weights channels-last (not contiguous), which gloo refuses to send.
+    from steer_torchrl.artifacts import save_network
+    from steer_torchrl.rl.collectors import CollectorConfig
+
+    torch.manual_seed(5)
+    nhwc = PaperCNN(head="policy", dropout=0.2, channels_last=True)
+    assert not nhwc.features.conv1.weight.is_contiguous()
+    policy = save_network(nhwc, tmp_path / "dagger_policy.pt", "dagger")
+    collector = CollectorConfig(backend="ray", num_collectors=2, ray_address="local",
+                                ray_num_cpus=2, ray_sync=ray_sync,
+                                ray_init={"log_to_driver": False})  # fmt: skip
+    cfg = RLConfig(arm="il_safety", collector=collector, **TINY)
+    out = tmp_path / "run"
+    res = rl(cfg, out, policy, nets["reward"], nets["safety"], progress=False)
+    rows = _rows(out / "metrics.csv")
+    assert [r["frames"] for r in rows] == ["10", "20", "30"] and res["updates"] > 0
+    assert res["takeover_fraction"] == 1.0  # S's threshold 2: P drove every state, on the actors
+    streams = load_artifact(out / "checkpoint.pt")["memory"]["streams"]
+    assert len(streams) == 2 and all(s["written"] > 0 for s in streams)

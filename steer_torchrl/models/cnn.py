@@ -307,6 +307,17 @@ class PaperCNN(nn.Module):
         self.features.to(memory_format=torch.channels_last)
         return self
 
+    def to_contiguous(self) -> PaperCNN:
+        """Convert the conv weights back to contiguous NCHW in place (undoes
+        :meth:`to_channels_last`, or a ``channels_last`` artifact's layout, e.g. DAgger's P).
+
+        For weights that travel as flat buffers: torch.distributed's gloo backend (the Ray
+        collectors' weight pushes) sends and receives contiguous tensors only. Returns ``self``.
+        """
+        self.cfg = replace(self.cfg, channels_last=False)
+        self.features.to(memory_format=torch.contiguous_format)
+        return self
+
     def set_conv_dtype(self, conv_dtype: str) -> PaperCNN:
         """Run the convolutions in ``conv_dtype`` from now on (see ``CNNConfig.conv_dtype``).
 

@@ -140,13 +140,16 @@ def _train_q(
     # Q: P's architecture without the softmax; IL initialisation copies P but the last layer.
     # NHWC convolutions (cfg.channels_last): R scores whole batches, S, P and Q act at batch
     # 1 and Q learns at batch 32, all faster so. Not for the networks a Ray collector
-    # receives: its weight transfer (gloo) takes contiguous tensors only. Worker processes
-    # (multiprocess, async) share the weights' memory, any layout.
+    # receives: its weight transfer (gloo) takes contiguous tensors only, so those are made
+    # NCHW even where their artifact stores NHWC (DAgger trains and saves P so). Worker
+    # processes (multiprocess, async) share the weights' memory, any layout.
     nhwc = cfg.channels_last
     ray = cfg.collector.backend == "ray"
     dev = resolve_device(cfg.device)  # the learner, R and the acting policy; envs stay on CPU
     for net, sent in ((r, False), (p, True), (s, True), (judge_net, False)):
-        if isinstance(net, PaperCNN) and nhwc and not (sent and ray):
+        if isinstance(net, PaperCNN) and sent and ray:
+            net.to_contiguous()
+        elif isinstance(net, PaperCNN) and nhwc:
             net.to_channels_last()
         if isinstance(net, PaperCNN):
             net.set_conv_dtype(cfg.conv_dtype).to(dev)
