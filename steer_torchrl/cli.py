@@ -2,8 +2,10 @@
 
 Errors a user can fix (a bad file, an unknown name: a :class:`~steer_torchrl.errors.UserError`)
 print one line and exit with code 2. A failed write (a full disk, an unwritable ``--out``)
-prints one line and exits with 1. Anything else is a bug in steer-torchrl: one line saying
-so, exit 1, and ``--debug`` shows its traceback.
+prints one line and exits with 1. A run stopped by a dead collector worker (exit 1), Ctrl-C
+(130) or SIGTERM (143) prints one line: where its checkpoint is, and that the same command
+resumes it. Anything else is a bug in steer-torchrl: one line saying so, exit 1, and
+``--debug`` shows its traceback.
 
 The SDL video driver is chosen where a window opens (:mod:`steer_torchrl.display`): a real
 one for ``--instructor keyboard`` on a desktop, an error without a display.
@@ -12,13 +14,14 @@ one for ``--instructor keyboard`` on a desktop, an error without a display.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import traceback
 from collections.abc import Callable, Sequence
 
 from steer_torchrl import __version__
 from steer_torchrl.display import use_video_driver
-from steer_torchrl.errors import UserError
+from steer_torchrl.errors import RunStopped, Terminated, UserError, sigterm_as_interrupt
 
 __all__ = ["UserError", "build_parser", "main"]
 
@@ -335,14 +338,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     if func is None:
         parser.print_help()
         return 2
+    # run: SIGTERM unwinds as Ctrl-C does (workers shut down, one line says where to resume)
+    stop = sigterm_as_interrupt() if args.command == "run" else contextlib.nullcontext()
     try:
-        return int(func(args) or 0)
+        with stop:
+            return int(func(args) or 0)
     except UserError as err:
         print(f"steer-torchrl {args.command}: error: {_one_line(err)}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except RunStopped as err:  # a dead worker, Ctrl-C or SIGTERM, the run saved: say where
+        print(f"steer-torchrl {args.command}: {_one_line(err)}", file=sys.stderr)
+        return err.exit_code
+    except KeyboardInterrupt as err:  # outside stage 5's loop (which says where it saved)
         print(f"steer-torchrl {args.command}: interrupted", file=sys.stderr)
-        return 130
+        return 143 if isinstance(err, Terminated) else 130
     except Exception as err:
         if _is_write_failure(err):
             keep = (

@@ -232,12 +232,13 @@ def test_worker_processes_name_torchrls_weight_sync():
 
     from torchrl.weight_update import SharedMemWeightSyncScheme
 
-    from steer_torchrl.rl.collectors import _process_weight_sync
+    from steer_torchrl.rl.collectors import _process_weight_sync, _WatchedSharedMemScheme
 
     kwargs = _process_weight_sync()
     if "atomic" not in inspect.signature(SharedMemWeightSyncScheme).parameters:  # 0.14
         assert kwargs == {}
         return
-    scheme = kwargs["weight_sync_schemes"]["policy"]
+    assert kwargs == {"atomic": False}
+    scheme = _WatchedSharedMemScheme(**kwargs)  # the scheme make_collector gives the workers
     assert isinstance(scheme, SharedMemWeightSyncScheme)
     assert scheme.atomic is False and scheme._warn_atomic_default is False

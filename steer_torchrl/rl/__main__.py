@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 from typing import Any
 
 from steer_torchrl.envs import EnvConfig
+from steer_torchrl.errors import RunStopped, sigterm_as_interrupt
 from steer_torchrl.models.cnn import CONV_DTYPES
 from steer_torchrl.rl.collectors import BACKENDS, CollectorConfig
 from steer_torchrl.rl.config import ARMS, RESTART_MODES, RLConfig
@@ -65,9 +67,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         )
     except ValueError as err:  # one line, exit 2, as argparse's own errors
         parser.error(str(err))
-    result = rl(
-        cfg, args["out"], args["policy"], args["reward"], args["safety"], not args["no_progress"]
-    )
+    try:  # SIGTERM unwinds as Ctrl-C does: the workers shut down, one line says where to resume
+        with sigterm_as_interrupt():
+            nets = (args["policy"], args["reward"], args["safety"])
+            result = rl(cfg, args["out"], *nets, not args["no_progress"])
+    except RunStopped as err:  # a dead worker, Ctrl-C or SIGTERM: one line, where to resume
+        print(f"{parser.prog}: {err}", file=sys.stderr)
+        raise SystemExit(err.exit_code) from None
     print(json.dumps({k: v for k, v in result.items() if k != "rows"}))
     return result
 

@@ -36,6 +36,11 @@ What the learner has to know:
   seeds derived from it.
 * **Threads.** Each worker runs ``worker_threads`` torch threads (1: batch-1 inference is many
   small ops that extra threads slow down, see :mod:`steer_torchrl.threads`).
+* **Faults.** A worker that dies (killed, out of memory, a lost Ray node) raises
+  :class:`WorkerDied` in the learner within seconds, naming the worker and its exit signal
+  or code: iterate :func:`watch_workers` ``(collector)`` rather than the collector, and push
+  with :func:`push_policy_weights`. TorchRL has no API that replaces one worker, so the
+  run stops there; stage 5 saves a checkpoint first.
 * **Checkpoints.** Workers only step envs and run the policy; the learner's loop (this process)
   is the one place that saves. Code that can run on both sides can ask :func:`is_learner`.
   Worker processes are *spawned* and import the main module as ``__mp_main__``: scripts must
@@ -66,7 +71,12 @@ import dataclasses
 import importlib.util
 import inspect
 import os
+import queue
 import random
+import re
+import signal
+import time
+import weakref
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any, Dict, Optional  # noqa: UP035 -- OmegaConf needs typing's Dict/Optional
 
@@ -87,12 +97,16 @@ __all__ = [
     "WORKER_ENV_VAR",
     "WORKER_KEY",
     "CollectorConfig",
+    "WorkerDied",
     "WorkerEnv",
     "WorkerTag",
+    "dead_worker",
     "is_learner",
     "make_collector",
     "push_policy_weights",
     "ray_init_config",
+    "shutdown_collector",
+    "watch_workers",
     "worker_batches",
     "worker_seed",
 ]
@@ -364,6 +378,7 @@ def make_collector(
             f"total_frames={total_frames} is not a multiple of frames_per_batch={frames_per_batch}"
         )
     env_fns = [WorkerEnv(create_env_fn, w, seed, cfg.worker_threads, cfg.remote) for w in range(n)]
+    scheme = None
     common = dict(frames_per_batch=frames_per_batch, total_frames=total_frames, **collector_kwargs)
     if cfg.backend == "sync":
         return Collector(env_fns[0], policy, **common)
@@ -374,16 +389,25 @@ def make_collector(
             options["num_threads"] = int(cfg.learner_threads)
         if lock_step:
             options["cat_results"] = "stack"
-        collector = Collector(
-            env_fns,
-            policy,
-            backend="process",
-            num_collectors=n,
-            sync=lock_step,
-            backend_options=options,
-            **_process_weight_sync(),
-            **common,
-        )
+        scheme = _WatchedSharedMemScheme(**_process_weight_sync())  # TorchRL's, but for its wait
+        try:
+            collector = Collector(
+                env_fns,
+                policy,
+                backend="process",
+                num_collectors=n,
+                sync=lock_step,
+                backend_options=options,
+                weight_sync_schemes={"policy": scheme},
+                **common,
+            )
+        except BaseException:
+            # A worker that dies starting up: left to the scheme's __del__, its shutdown runs
+            # at interpreter exit, where its Queue.put cannot start a feeder thread and
+            # waits for ever. Shut it down now, while threads still start.
+            scheme.shutdown()
+            raise
+        scheme.watch = _watcher(collector)
     else:
         if importlib.util.find_spec("ray") is None:
             raise ImportError(
@@ -408,7 +432,7 @@ def make_collector(
 
 
 def _process_weight_sync() -> dict[str, Any]:
-    """The worker processes' weight sync, named where TorchRL asks for a choice.
+    """The worker processes' weight-sync options, named where TorchRL asks for a choice.
 
     TorchRL 0.15's default for a policy module, ``SharedMemWeightSyncScheme()`` without
     ``atomic``, warns (FutureWarning) that the default becomes ``atomic=True`` in 0.16. We keep
@@ -419,7 +443,184 @@ def _process_weight_sync() -> dict[str, Any]:
     """
     if "atomic" not in inspect.signature(SharedMemWeightSyncScheme).parameters:
         return {}
-    return {"weight_sync_schemes": {"policy": SharedMemWeightSyncScheme(atomic=False)}}
+    return {"atomic": False}
+
+
+class WorkerDied(RuntimeError):
+    """A collector worker (a process or a Ray actor) died while the learner ran.
+
+    Attributes:
+        worker: its index (``None`` where Ray did not say which).
+        how: how it ended: ``"killed by SIGKILL"``, ``"exit code 1"``, or Ray's account.
+
+    Examples:
+        >>> str(WorkerDied(1, "killed by SIGKILL"))
+        'collector worker 1 died (killed by SIGKILL)'
+    """
+
+    def __init__(self, worker: int | None, how: str) -> None:
+        self.worker, self.how = worker, how
+        super().__init__(f"collector worker {'?' if worker is None else worker} died ({how})")
+
+    def __reduce__(self):  # one arm per process (rl.parallel_arms): it crosses a pickle
+        return (type(self), (self.worker, self.how))
+
+
+def _exit_text(code: int) -> str:
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit code {code}"
+
+
+def dead_worker(collector: BaseCollector) -> WorkerDied | None:
+    """The first dead worker process of a ``multiprocess`` or ``async`` collector, if any.
+
+    A worker that TorchRL itself terminated on seeing another one die (its own check
+    sends SIGTERM to the rest) is named only if no other died.
+    """
+    dead: list[WorkerDied] = []
+    for i, proc in enumerate(getattr(collector, "procs", ()) or ()):
+        try:
+            code = proc.exitcode
+        except ValueError:  # closed by TorchRL: one it terminated itself
+            continue
+        if code is not None:
+            dead.append(WorkerDied(i, _exit_text(code)))
+    first = [d for d in dead if d.how != "killed by SIGTERM"] or dead
+    return first[0] if first else None
+
+
+def _ray_fault(collector: BaseCollector, err: BaseException) -> WorkerDied | None:
+    """A Ray actor's death (``RayActorError``, directly or as the cause) as :class:`WorkerDied`."""
+    if importlib.util.find_spec("ray") is None:
+        return None
+    from ray.exceptions import RayActorError
+
+    while err is not None and not isinstance(err, RayActorError):
+        err = err.__cause__ or err.__context__
+    if err is None:
+        return None
+    worker = None
+    actor_id = getattr(err, "actor_id", None)
+    for i, actor in enumerate(getattr(collector, "_remote_collectors", ()) or ()):
+        if actor_id is not None and actor._actor_id.hex() == actor_id:
+            worker = i
+    text = " ".join(str(err).split())
+    pid = re.search(r"\bpid: (\d+)", text)
+    detail = re.search(
+        r"Worker exit detail: (.*?)(?: There are some potential| The actor never|$)", text
+    )
+    how = "Ray actor" + (f" pid {pid.group(1)}" if pid else "")
+    how += f": {detail.group(1).strip()}" if detail else ": its process is gone"
+    return WorkerDied(worker, how)
+
+
+def _fault(collector: BaseCollector, err: BaseException, grace: float = 3.0) -> WorkerDied | None:
+    """What ``err``, raised by the collector, says about a dead worker (``None``: nothing).
+
+    Reading a dead worker's last batch can fail before its exit code is known (a refused
+    connection to its shared memory): wait up to ``grace`` seconds for the code."""
+    if isinstance(err, WorkerDied):
+        return err
+    fault = _ray_fault(collector, err)
+    deadline = time.monotonic() + grace
+    while fault is None and getattr(collector, "procs", None):
+        fault = dead_worker(collector)
+        if fault is not None or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
+    return fault
+
+
+def _watcher(collector: BaseCollector) -> Callable[[], None]:
+    ref = weakref.ref(collector)  # the collector holds the scheme that holds this
+
+    def watch() -> None:
+        live = ref()
+        fault = dead_worker(live) if live is not None else None
+        if fault is not None:
+            raise fault
+
+    return watch
+
+
+class _WatchedSharedMemScheme(SharedMemWeightSyncScheme):
+    """TorchRL's default weight sync for worker processes, whose wait for the workers'
+    acknowledgements gives up on a dead worker.
+
+    TorchRL 0.14.1's ``SharedMemWeightSyncScheme`` waits for each ack with a
+    ``Queue.get()`` without timeout: a worker killed before it acknowledged hangs the
+    learner for ever in the weight push. Here the wait polls, and between polls
+    ``watch`` raises :class:`WorkerDied` for a dead worker. The rest is TorchRL's.
+    """
+
+    watch: Callable[[], None] | None = None
+
+    def _wait_for_ack(self, worker_ids=None, timeout=None) -> None:
+        if worker_ids is None:
+            targets = list(self._ack_queues)
+        else:
+            targets = [worker_ids] if isinstance(worker_ids, int) else list(worker_ids)
+        for idx in targets:
+            while True:
+                try:
+                    self._ack_queues[idx].get(timeout=0.25)
+                    break
+                except queue.Empty:
+                    if self.watch is not None:
+                        self.watch()
+
+    def __getstate__(self):  # the workers get the scheme; the watch stays with the learner
+        state = super().__getstate__()
+        state.pop("watch", None)
+        return state
+
+
+def watch_workers(collector: BaseCollector) -> Iterator[TensorDictBase]:
+    """Iterate ``collector``'s batches; a dead worker raises :class:`WorkerDied`.
+
+    TorchRL's iterators notice a dead worker themselves, but say so in ways that vary
+    with timing (its process check, a refused connection to the dead worker's shared
+    memory, a Ray ``ActorDiedError``): each becomes one :class:`WorkerDied` here.
+
+    Examples:
+        >>> for batch in watch_workers(collector):  # doctest: +SKIP
+        ...     push_policy_weights(collector)
+    """
+    batches = iter(collector)
+    while True:
+        try:
+            batch = next(batches)
+        except StopIteration:
+            return
+        except Exception as err:
+            fault = _fault(collector, err)
+            if fault is None:
+                raise
+            raise fault from err
+        yield batch
+
+
+def shutdown_collector(collector: BaseCollector, grace: float = 5.0) -> None:
+    """``collector.shutdown()``, and no worker process outlives it.
+
+    After a worker died, TorchRL may have terminated the others without waiting for them
+    (its async check closes them while they still run): each is waited for up to ``grace``
+    seconds, then killed, so that none is left an orphan."""
+    try:
+        collector.shutdown()
+    finally:
+        for proc in getattr(collector, "procs", ()) or ():
+            try:
+                proc.join(grace)
+                if proc.is_alive():
+                    proc.kill()
+                    proc.join(grace)
+            except (ValueError, AssertionError):  # closed by TorchRL, or not started
+                pass
 
 
 def push_policy_weights(collector: BaseCollector, policy: nn.Module | None = None) -> None:
@@ -430,15 +631,27 @@ def push_policy_weights(collector: BaseCollector, policy: nn.Module | None = Non
     collect their next batch with the new weights; ``async`` and async Ray may hand over one
     batch per worker that was already under way with the previous ones.
 
+    Raises:
+        WorkerDied: a worker is dead (before the push, or while the push waited for it).
+
     Examples:
         >>> push_policy_weights(collector)  # doctest: +SKIP
     """
     if type(collector) is Collector:  # in-process: it runs the learner's own module
         return
-    if policy is None:
-        collector.update_policy_weights_()
-    else:
-        collector.update_policy_weights_(policy)
+    fault = dead_worker(collector)
+    if fault is not None:
+        raise fault
+    try:
+        if policy is None:
+            collector.update_policy_weights_()
+        else:
+            collector.update_policy_weights_(policy)
+    except Exception as err:
+        fault = _fault(collector, err)
+        if fault is None:
+            raise
+        raise fault from err
 
 
 def worker_batches(batch: TensorDictBase) -> Iterator[tuple[int, TensorDictBase]]:

@@ -31,6 +31,7 @@ from steer_torchrl.atomic import write_json
 from steer_torchrl.checkpoint import ArtifactError, load_artifact, save_atomic
 from steer_torchrl.devices import resolve_device, to_device
 from steer_torchrl.envs import observation_transforms
+from steer_torchrl.errors import RunStopped, Terminated
 from steer_torchrl.loggers import LoggerConfig, close_logger, log_row, make_logger
 from steer_torchrl.models import (
     PaperCNN,
@@ -39,8 +40,11 @@ from steer_torchrl.models import (
 from steer_torchrl.rl.agent import SafeAgent, set_policy_evaluation
 from steer_torchrl.rl.anchor import ANCHOR_KEY, anchor_offset
 from steer_torchrl.rl.collectors import (
+    WorkerDied,
     make_collector,
     push_policy_weights,
+    shutdown_collector,
+    watch_workers,
     worker_batches,
 )
 from steer_torchrl.rl.config import RLConfig
@@ -227,7 +231,7 @@ def _train_q(
         epoch = ck["epoch"]
         torch.set_rng_state(ck["rng"]["torch"])  # exploration and replay sampling
         random.setstate(ck["rng"]["python"])
-    resumed_from = frames
+    resumed_from = saved = frames  # saved: the frames of the last checkpoint
     if rows:  # a kill between the checkpoint and the CSV must not lose or repeat a row
         _write_csv(rows, out_dir / "metrics.csv")
     if evals:
@@ -259,6 +263,7 @@ def _train_q(
         write_json(out_dir / "p_eval.json", evaluate_policy_p(p, cfg, r, progress, watch))
 
     def checkpoint() -> None:
+        nonlocal saved
         save_atomic(
             {
                 "arm": cfg.arm,
@@ -277,6 +282,7 @@ def _train_q(
             },
             ckpt_path,
         )
+        saved = frames
         if rows:
             _write_csv(rows, out_dir / "metrics.csv")
             plot_rl_curves(rows, out_dir / "rl_curves.png", f"RL ({cfg.arm})")
@@ -302,66 +308,96 @@ def _train_q(
         )  # fmt: skip
         log = make_logger(logger, out_dir, fresh=not rows)
         t0 = time.perf_counter()
-        for batch in collector:  # frames_per_batch decisions of the driver (and arbiter)
-            for worker, part in worker_batches(batch):  # each worker's frames in time order
-                learned_reward(part)  # ("next", "reward") = R(s_t), the only reward there is
-                memory.extend(part, worker)
-            if judge_reward is not None:  # for the metrics only: nothing learns from it
-                judge_reward(batch)
-            for key, value in batch_sums(batch, evaluating, p, p_features).items():
-                epoch[key] = epoch.get(key, 0) + value
-            frames += batch.numel()
-            credit += (cfg.pe_utd if evaluating else cfg.utd) * batch.numel()
-            # the updates at the learner's thread count; acting (in-process) keeps its own
-            with torch_threads(cfg.collector.learner_threads or 0):
-                while (
-                    credit >= 1 and frames >= cfg.learning_starts and len(memory) >= cfg.batch_size
+        fault = None  # a worker found dead at the weight push
+        try:
+            # watch_workers: a dead worker raises WorkerDied (collectors.py), within seconds
+            for batch in watch_workers(collector):  # frames_per_batch decisions of the driver
+                for worker, part in worker_batches(batch):  # each worker's frames in time order
+                    learned_reward(part)  # ("next", "reward") = R(s_t), the only reward there is
+                    memory.extend(part, worker)
+                if judge_reward is not None:  # for the metrics only: nothing learns from it
+                    judge_reward(batch)
+                for key, value in batch_sums(batch, evaluating, p, p_features).items():
+                    epoch[key] = epoch.get(key, 0) + value
+                frames += batch.numel()
+                credit += (cfg.pe_utd if evaluating else cfg.utd) * batch.numel()
+                # the updates at the learner's thread count; acting (in-process) keeps its own
+                with torch_threads(cfg.collector.learner_threads or 0):
+                    while (
+                        credit >= 1
+                        and frames >= cfg.learning_starts
+                        and len(memory) >= cfg.batch_size
+                    ):
+                        credit -= 1
+                        sample = to_device(
+                            memory.sample(cfg.batch_size), dev
+                        )  # (s, a, R(s), s') ~ B
+                        if cfg.restart == "penalty":
+                            restart_penalty(sample, cfg.gamma)
+                        if evaluating and cfg.pe_target != "max":  # the value of P, not of greedy Q
+                            sample.set(
+                                PE_POLICY_KEY, pe_policy(sample, cfg.pe_target, p_next_logits)
+                            )
+                        if not evaluating and cfg.anchoring:  # P anchors a' (rl.anchor_*)
+                            with torch.no_grad():
+                                offset = anchor_offset(p_next_logits(sample), *cfg.anchor)
+                            sample.set(ANCHOR_KEY, offset)
+                        loss = td_loss = loss_fn(sample)["loss"]
+                        if evaluating and cfg.pe_margin > 0:  # every stored key is P's (P drove)
+                            loss = loss + margin_loss(q_values(sample), sample["action"],
+                                                      cfg.pe_margin)  # fmt: skip
+                        optim.zero_grad(set_to_none=True)
+                        loss.backward()
+                        optim.step()
+                        target.step()  # theta~ <- theta once per iteration
+                        updates += 1
+                        epoch["loss"] = epoch.get("loss", 0.0) + td_loss.item()
+                        epoch["updates"] = epoch.get("updates", 0) + 1
+                try:
+                    push_policy_weights(collector)  # workers act with the new Q (no-op in-process)
+                except WorkerDied as err:  # this batch's accounting completes and is saved first
+                    fault = err
+                epoch["seconds"] = epoch.get("seconds", 0.0) + time.perf_counter() - t0
+                t0 = time.perf_counter()  # the seconds include collecting the batch
+                if frames % cfg.epoch_frames == 0 or frames == cfg.frames:
+                    rows.append(epoch_row(epoch, len(rows), frames, updates))
+                    epoch = {}
+                    log_row(log, rows[-1], by="frames")
+                if cfg.eval_every and (frames % cfg.eval_every == 0 or frames == cfg.frames):
+                    evaluate(log)
+                    t0 = time.perf_counter()  # an evaluation's time is not the training's
+                if (
+                    fault is not None
+                    or frames % cfg.checkpoint_frames == 0
+                    or frames % cfg.epoch_frames == 0
+                    or frames == cfg.frames
                 ):
-                    credit -= 1
-                    sample = to_device(memory.sample(cfg.batch_size), dev)  # (s, a, R(s), s') ~ B
-                    if cfg.restart == "penalty":
-                        restart_penalty(sample, cfg.gamma)
-                    if evaluating and cfg.pe_target != "max":  # the value of P, not of greedy Q
-                        sample.set(PE_POLICY_KEY, pe_policy(sample, cfg.pe_target, p_next_logits))
-                    if not evaluating and cfg.anchoring:  # P anchors a' (rl.anchor_*)
-                        with torch.no_grad():
-                            offset = anchor_offset(p_next_logits(sample), *cfg.anchor)
-                        sample.set(ANCHOR_KEY, offset)
-                    loss = td_loss = loss_fn(sample)["loss"]
-                    if evaluating and cfg.pe_margin > 0:  # every stored key is P's (P drove)
-                        loss = loss + margin_loss(q_values(sample), sample["action"],
-                                                  cfg.pe_margin)  # fmt: skip
-                    optim.zero_grad(set_to_none=True)
-                    loss.backward()
-                    optim.step()
-                    target.step()  # theta~ <- theta once per iteration
-                    updates += 1
-                    epoch["loss"] = epoch.get("loss", 0.0) + td_loss.item()
-                    epoch["updates"] = epoch.get("updates", 0) + 1
-            push_policy_weights(collector)  # workers act with the new Q (no-op in-process)
-            epoch["seconds"] = epoch.get("seconds", 0.0) + time.perf_counter() - t0
-            t0 = time.perf_counter()  # the seconds include collecting the batch
-            if frames % cfg.epoch_frames == 0 or frames == cfg.frames:
-                rows.append(epoch_row(epoch, len(rows), frames, updates))
-                epoch = {}
-                log_row(log, rows[-1], by="frames")
-            if cfg.eval_every and (frames % cfg.eval_every == 0 or frames == cfg.frames):
-                evaluate(log)
-                t0 = time.perf_counter()  # an evaluation's time is not the training's
-            if (
-                frames % cfg.checkpoint_frames == 0
-                or frames % cfg.epoch_frames == 0
-                or frames == cfg.frames
-            ):
+                    checkpoint()
+                if fault is not None:
+                    raise fault
+                evaluating = cfg.il_init and frames < cfg.policy_eval_frames
+                set_policy_evaluation(q, driver, evaluating, k)
+                if bar is not None:
+                    bar.update(batch.numel())
+                    live = epoch_row(epoch, len(rows), frames, updates) if epoch else rows[-1]
+                    bar.set_postfix({k: live[k] for k in LIVE}, refresh=False)
+        except WorkerDied as err:
+            if fault is None:  # found between batches: the last batch is whole, save it
                 checkpoint()
-            evaluating = cfg.il_init and frames < cfg.policy_eval_frames
-            set_policy_evaluation(q, driver, evaluating, k)
-            if bar is not None:
-                bar.update(batch.numel())
-                live = epoch_row(epoch, len(rows), frames, updates) if epoch else rows[-1]
-                bar.set_postfix({k: live[k] for k in LIVE}, refresh=False)
-        collector.shutdown()
-        close_logger(log)
+            raise RunStopped(
+                f"{err} at {frames} of {cfg.frames} frames; saved the run to {ckpt_path}: "
+                "rerun the same command to resume from it"
+            ) from err
+        except KeyboardInterrupt as err:  # Ctrl-C, or SIGTERM (Terminated) from the CLI
+            what, code = ("SIGTERM", 143) if isinstance(err, Terminated) else ("Ctrl-C", 130)
+            where = (f"the last checkpoint, at {saved} frames, is {ckpt_path}: rerun the same "
+                     "command to resume from it" if ckpt_path.exists()
+                     else "no checkpoint yet: rerun the same command to start again")  # fmt: skip
+            raise RunStopped(f"stopped by {what} at {frames} of {cfg.frames} frames; {where}",
+                             code) from err  # fmt: skip
+        finally:  # workers stop here, whatever ended the loop: no orphan, no leaked semaphore
+            shutdown_collector(collector)
+            close_logger(log)
     if bar is not None:
         bar.close()
     q.requires_grad_(True)

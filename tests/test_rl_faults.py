@@ -1,0 +1,194 @@
+"""Stage 5 through faults (issue 24): a collector worker killed with SIGKILL, the learner
+stopped by SIGINT or SIGTERM. Each run is a subprocess under a hard timeout: a hang fails.
+
+The learner's children are its workers (and multiprocessing's resource tracker): the tests
+find them with ``ps``, kill one, and check that none outlives the learner.
+"""
+
+import csv
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+from conftest import TINY_RL, random_nets
+
+from steer_torchrl.checkpoint import load_artifact
+
+PROC_BACKENDS = ("multiprocess", "async")
+FRAMES = 60
+WAIT = 300  # seconds to the first checkpoint: 2 workers start in ~20 s, longer on a busy machine
+
+
+@pytest.fixture(scope="module")
+def nets(tmp_path_factory):
+    return random_nets(tmp_path_factory.mktemp("nets"), threshold=2.0)
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "SDL_VIDEODRIVER": "offscreen"}
+
+
+def _cmd(out, nets, backend) -> list[str]:
+    cmd = [sys.executable, "-m", "steer_torchrl.rl", "--out", str(out), "--arm", "il_safety",
+           "--policy", nets["policy"], "--reward", nets["reward"], "--safety", nets["safety"],
+           "--no-progress", "--collector", backend, "--num-collectors", "2"]  # fmt: skip
+    for key, value in {**TINY_RL, "frames": FRAMES}.items():
+        cmd += [f"--{key.replace('_', '-')}", str(value)]
+    return cmd
+
+
+def _children(pid: int) -> dict[int, str]:
+    ps = subprocess.run(["ps", "-o", "pid=,args=", "--ppid", str(pid)], capture_output=True,
+                        text=True).stdout  # fmt: skip
+    return {int(line.split(None, 1)[0]): line.split(None, 1)[1] for line in ps.splitlines()}
+
+
+def _workers(pid: int) -> list[int]:
+    return sorted(p for p, args in _children(pid).items() if "resource_tracker" not in args)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    with open(f"/proc/{pid}/stat") as f:  # a zombie is dead, only not yet reaped
+        return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def _start_and_wait_for_checkpoint(cmd, out):
+    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)  # fmt: skip
+    deadline = time.monotonic() + WAIT
+    while not (out / "checkpoint.pt").exists() or len(_workers(proc.pid)) < 2:
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            pytest.fail(f"no checkpoint within {WAIT} s: {proc.communicate()[1][-2000:]}")
+        time.sleep(0.05)
+    return proc
+
+
+def _stderr_lines(text: str) -> list[str]:
+    return [line for line in text.splitlines() if line.strip()]
+
+
+def _resume_exactly(cmd, out, at: int) -> None:
+    done = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=400)
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result["resumed_from"] == at and result["frames"] == FRAMES
+    with open(out / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["epoch"]) for r in rows] == list(range(FRAMES // 10))
+    assert [int(r["frames"]) for r in rows] == list(range(10, FRAMES + 1, 10))
+
+
+_PUSH_TO_A_DEAD_WORKER = """
+import os, signal, sys, time
+from functools import partial
+from steer_torchrl.models import PaperCNN, make_qvalue_module
+from steer_torchrl.rl import RLConfig, make_rl_env
+from steer_torchrl.rl.collectors import (CollectorConfig, WorkerDied, make_collector,
+                                         push_policy_weights, watch_workers)
+
+if __name__ == "__main__":
+    env_fn = partial(make_rl_env, RLConfig(), PaperCNN(head="reward"))
+    policy = make_qvalue_module(PaperCNN(head="q"))
+    cfg = CollectorConfig(backend=sys.argv[1], num_collectors=2)
+    collector = make_collector(cfg, env_fn, policy, 4, -1, seed=0)
+    next(watch_workers(collector))  # the learner has a batch; it updates Q, then pushes
+    os.kill(collector.procs[0].pid, signal.SIGKILL)
+    time.sleep(0.5)
+    t0 = time.monotonic()
+    try:
+        push_policy_weights(collector)
+    except WorkerDied as err:
+        print(f"{err} after {time.monotonic() - t0:.1f} s")
+    collector.shutdown()
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", PROC_BACKENDS)
+def test_a_weight_push_to_a_dead_worker_raises_rather_than_waits_for_ever(backend, tmp_path):
+    # The hang of issue 24: TorchRL 0.14.1's shared-memory weight sync waits for each
+    # worker's acknowledgement with no timeout; a worker killed while the learner updated
+    # Q never acknowledges, and the learner sat in Queue.get() for ever.
+    script = tmp_path / "push.py"
+    script.write_text(textwrap.dedent(_PUSH_TO_A_DEAD_WORKER))
+    done = subprocess.run([sys.executable, str(script), backend], env=_env(),
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    said = re.fullmatch(r"collector worker 0 died \(killed by SIGKILL\) after ([\d.]+) s\n",
+                        done.stdout)  # fmt: skip
+    assert said and float(said.group(1)) < 5, done.stdout + done.stderr[-2000:]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", PROC_BACKENDS)
+def test_a_killed_worker_stops_the_run_in_one_line_and_the_rerun_resumes(backend, nets, tmp_path):
+    out = tmp_path / "run"
+    cmd = _cmd(out, nets, backend)
+    proc = _start_and_wait_for_checkpoint(cmd, out)
+    workers = _workers(proc.pid)
+    os.kill(workers[1], signal.SIGKILL)
+    try:  # seconds on a quiet machine (~20 at a load of 12 on 2 cores, 45 at worst seen)
+        _, err = proc.communicate(timeout=90)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail("the learner did not stop within 90 s of its worker's death")
+    lines = _stderr_lines(err)
+    assert proc.returncode == 1 and len(lines) == 1, err[-3000:]
+    said = re.fullmatch(
+        r"python -m steer_torchrl\.rl: collector worker [01] died \(killed by SIGKILL\) at (\d+) "
+        rf"of {FRAMES} frames; saved the run to (.+): rerun the same command to resume from it",
+        lines[0],
+    )
+    assert said and said.group(2) == str(out / "checkpoint.pt"), lines[0]
+    at = int(said.group(1))
+    assert 10 <= at < FRAMES and load_artifact(out / "checkpoint.pt")["frames"] == at
+    assert not any(_alive(w) for w in workers), "a worker outlived the learner"
+    _resume_exactly(cmd, out, at)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "sig, code, name",
+    [(signal.SIGTERM, 143, "SIGTERM"), (signal.SIGINT, 130, "Ctrl-C")],
+    ids=["sigterm", "sigint"],
+)
+def test_a_signal_on_the_learner_is_one_line_no_orphan_and_a_resume(
+    sig, code, name, nets, tmp_path
+):
+    out = tmp_path / "run"
+    cmd = _cmd(out, nets, "multiprocess")
+    proc = _start_and_wait_for_checkpoint(cmd, out)
+    workers = _workers(proc.pid)
+    if sig == signal.SIGINT:  # Ctrl-C: the terminal signals the whole process group
+        for pid in (proc.pid, *workers):
+            os.kill(pid, sig)
+    else:
+        proc.send_signal(sig)
+    try:
+        _, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail(f"the learner did not stop within 60 s of {name}")
+    lines = _stderr_lines(err)
+    assert proc.returncode == code and len(lines) == 1, err[-3000:]  # no leaked-semaphore warning
+    said = re.fullmatch(
+        rf"python -m steer_torchrl\.rl: stopped by {name} at (\d+) of {FRAMES} frames; the last "
+        r"checkpoint, at (\d+) frames, is (.+): rerun the same command to resume from it",
+        lines[0],
+    )
+    assert said and said.group(3) == str(out / "checkpoint.pt"), lines[0]
+    at = int(said.group(2))
+    assert load_artifact(out / "checkpoint.pt")["frames"] == at
+    assert not any(_alive(w) for w in workers), "a worker outlived the learner"
+    _resume_exactly(cmd, out, at)
