@@ -128,6 +128,32 @@ def test_an_internal_error_is_exit_1_with_a_hint_and_debug_shows_the_traceback(m
         assert "Traceback (most recent call last)" in err and "buggy" in err, argv
 
 
+def test_a_stopped_run_is_one_line_with_its_exit_code_and_sigterm_is_an_interrupt(
+    monkeypatch, capsys
+):
+    # rl/loop.py raises RunStopped (a dead worker: 1; Ctrl-C: 130; SIGTERM: 143) with where
+    # the checkpoint is; `run` turns SIGTERM into an interrupt while it runs, and only then.
+    import signal
+
+    from steer_torchrl.errors import RunStopped
+
+    def stopped(args):
+        raise RunStopped("collector worker 0 died (killed by SIGKILL) at 10 of 60 frames", 1)
+
+    def sigterm(args):
+        assert signal.getsignal(signal.SIGTERM) not in (signal.SIG_DFL, None)
+        signal.raise_signal(signal.SIGTERM)  # outside stage 5's loop: "interrupted"
+
+    before = signal.getsignal(signal.SIGTERM)
+    for func, code, says in ((stopped, 1, "run: collector worker 0 died (killed by SIGKILL)"),
+                             (sigterm, 143, "run: interrupted")):  # fmt: skip
+        monkeypatch.setattr(cli, "_cmd_run", func)
+        assert cli.main(["run", "quickstart"]) == code
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"steer-torchrl {says}"), err
+        assert signal.getsignal(signal.SIGTERM) is before
+
+
 @pytest.mark.parametrize(
     "argv, expect",
     [
