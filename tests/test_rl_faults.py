@@ -123,7 +123,7 @@ def test_a_weight_push_to_a_dead_worker_raises_rather_than_waits_for_ever(backen
     script = tmp_path / "push.py"
     script.write_text(textwrap.dedent(_PUSH_TO_A_DEAD_WORKER))
     done = subprocess.run([sys.executable, str(script), backend], env=_env(),
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+                          capture_output=True, text=True, timeout=WAIT)  # fmt: skip
     assert done.returncode == 0, done.stderr[-2000:]
     said = re.fullmatch(r"collector worker 0 died \(killed by SIGKILL\) after ([\d.]+) s\n",
                         done.stdout)  # fmt: skip
