@@ -131,3 +131,21 @@ def test_evaluation_adds_the_best_checkpoint_where_every_seed_has_one(tmp_path):
     text = evaluation(tmp_path)
     assert "| IL + Safety, best by R (`q_best.pt`) | 3 | 4500 | 0.500 ± 0.000 |" in text
     assert "Its `q_best.pt` (the best in-training evaluation by R): R 0.500 ± 0.000" in text
+
+
+def test_pe_curve_sets_q_at_the_hand_off_against_ps_value(tmp_path):
+    from tools.frozen_table import pe_curve
+
+    path = tmp_path / "utd4" / "il_safety" / "seed0" / "metrics.csv"
+    path.parent.mkdir(parents=True)
+    fields = ["epoch", "frames", "accidents", "avg_reward", "avg_action_value", "updates",
+              "q_p_agreement", "policy_evaluation_fraction"]  # fmt: skip
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fields)
+        w.writeheader()
+        w.writerow(dict(zip(fields, [0, 750, 0, 0.5, 2.5, 3000, 0.8, 1.0], strict=True)))
+        w.writerow(dict(zip(fields, [1, 1500, 2, 0.3, 4.0, 3187, 0.9, 0.0], strict=True)))
+    # P's value in its epoch: 0.5 / (1 - 0.9) = 5; Q reached half of it
+    assert "| utd4 | IL + Safety | 0 | 3000 | 2.50 | 5.00 | 0.50 | 0.80 → 0.90 | 2 |" in pe_curve(
+        tmp_path
+    )

@@ -12,9 +12,15 @@ the fastest setting's last evaluation (each run's last evaluation by then). P's 
 At equal frames each row also gives the hand-off: the first Q-driven epoch's training
 accidents per 1 000 frames and lane fraction (``metrics.csv``), where P drove before it.
 
+``--pe-curve`` reads ``metrics.csv`` only (runs without evaluations): for each setting and seed,
+Q's average value at the end of policy evaluation (the last epoch P drove) against P's own
+value under R in that epoch, R̄ / (1 - gamma), with the updates it took and the first
+Q-driven epoch's agreement with P and accidents: how far policy evaluation got.
+
 Examples:
     python tools/frozen_table.py results/frozen --out results/frozen/table.md
     python tools/frozen_table.py results/screen --frames-only --out results/screen/table.md
+    python tools/frozen_table.py results/screen/pe_curve --pe-curve
 """
 
 from __future__ import annotations
@@ -142,14 +148,43 @@ def _p_lines(root: Path) -> list[str]:
     return lines
 
 
+def pe_curve(root: Path, gamma: float = 0.9) -> str:
+    """Q at the end of policy evaluation against P's value, per ``<setting>/<arm>/seed<k>``."""
+    lines = [
+        f"| setting | arm | seed | updates | Q at the hand-off | P's value "
+        f"R̄/(1-{gamma:g}) | ratio | agreement with P, last PE epoch → first Q epoch | "
+        "first Q epoch's accidents |",
+        "|---|---|---:|---:|---:|---:|---:|---|---:|",
+    ]
+    for path in sorted(root.glob("*/*/seed*/metrics.csv")):
+        with path.open() as f:
+            rows = [{k: float(v) for k, v in r.items() if v not in ("", "nan")}
+                    for r in csv.DictReader(f)]  # fmt: skip
+        pe = [r for r in rows if r.get("policy_evaluation_fraction", 0.0) > 0.0]
+        if not pe or len(rows) <= len(pe):
+            continue
+        last, first_q = pe[-1], rows[len(pe)]
+        value = last["avg_reward"] / (1.0 - gamma)
+        arm, setting = path.parent.parent.name, path.parent.parent.parent.name
+        lines.append(
+            f"| {setting} | {ARM_LABELS.get(arm, arm)} | {path.parent.name.removeprefix('seed')} "
+            f"| {last['updates']:.0f} | {last['avg_action_value']:.2f} | {value:.2f} | "
+            f"{last['avg_action_value'] / value:.2f} | {last['q_p_agreement']:.2f} → "
+            f"{first_q['q_p_agreement']:.2f} | {first_q['accidents']:.0f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("root", type=Path, help="results/frozen (one folder per setting)")
     parser.add_argument("--out", type=Path, help="also write the table here")
     parser.add_argument("--frames-only", action="store_true",
                         help="only the equal-frames table (settings at one budget)")  # fmt: skip
+    parser.add_argument("--pe-curve", action="store_true",
+                        help="Q at the end of policy evaluation against P's value (metrics.csv)")  # fmt: skip
     args = parser.parse_args(argv)
-    text = table(args.root, args.frames_only)
+    text = pe_curve(args.root) if args.pe_curve else table(args.root, args.frames_only)
     print(text)
     if args.out:
         args.out.write_text(text)
