@@ -7,15 +7,20 @@
 #   hand-off, the replay stores their features, the learner trains FC100 and the head. 5.4x the
 #   frames per hour of the full network on 2 cores, and no worse per frame at 6 000 frames x 3
 #   seeds (BENCHMARKS.md, "The frozen-trunk fast path"). Table 1's paper_plus runs in results/
-#   predate it (frozen_layers=0).
+#   predate it (frozen_layers=0);
+# - P as an anchor for Q's greedy step after the hand-off (rl.anchor_tau=0.8: only the keys to
+#   which P gives at least 0.8 of its top probability, discrete BCQ), in acting and in the TD
+#   target's argmax. It removes the collapse at the hand-off (BENCHMARKS.md, "Stage 5 against
+#   its teacher"); Table 1's paper_plus runs in results/ predate it.
 # Everything else is recipe `paper`.
 defaults:
   - paper
   - _self_
 
-description: the paper plus DAgger, DQfD's margin in policy evaluation and the frozen-trunk fast path (the additions measured to help)
+description: the paper plus DAgger, DQfD's margin in policy evaluation, P as an anchor for Q's greedy step, and the frozen-trunk fast path (the additions measured to help)
 stages: [record_demos, imitation, dagger, evaluate_policy, record_reward, reward_induction, reward_ablation, record_safety, safety, rl]
 dagger: {rounds: 2, frames: 5000, epochs: 3}
 rl:
   pe_margin: 0.8
   frozen_layers: 4
+  anchor_tau: 0.8
