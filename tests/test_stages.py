@@ -80,7 +80,8 @@ def test_reward_induction_starts_from_p_and_reports_sign_accuracy(recordings, tm
         tmp_path / "il",
         progress=False,
     )
-    cfg = RewardConfig(train=TrainConfig(**{**TINY, "lr": 0.0}))  # lr 0: R must equal P's trunk
+    # a step too small to move a weight (lr must be > 0): R must come out as P's trunk
+    cfg = RewardConfig(train=TrainConfig(**{**TINY, "lr": 1e-20}))
     res = reward_induction(
         cfg,
         recordings["reward-labels"],
@@ -91,7 +92,7 @@ def test_reward_induction_starts_from_p_and_reports_sign_accuracy(recordings, tm
     p, _ = load_network(tmp_path / "il" / "policy.pt")
     r, _ = load_network(tmp_path / "r" / "reward.pt", head="reward")
     for name in ("features.conv1.weight", "features.conv4.bias", "fc.weight"):
-        assert torch.equal(p.state_dict()[name], r.state_dict()[name])
+        assert torch.allclose(p.state_dict()[name], r.state_dict()[name], rtol=0, atol=1e-12)
     assert res["initialised_from_policy"] and 0 <= res["accuracy"] <= 1
     small = reward_induction(
         RewardConfig(train=TrainConfig(**TINY), data_fraction=0.2),
@@ -141,7 +142,7 @@ def test_unsupervised_encoder_initialises_imitation(recordings, tmp_path):
     )
     assert res["val_reconstruction_mse"] > 0
     il = imitation(
-        ImitationConfig(train=TrainConfig(**{**TINY, "lr": 0.0})),
+        ImitationConfig(train=TrainConfig(**{**TINY, "lr": 1e-20})),  # no weight moves
         recordings["demos"],
         tmp_path / "il",
         encoder=tmp_path / "u" / "encoder.pt",
@@ -150,8 +151,11 @@ def test_unsupervised_encoder_initialises_imitation(recordings, tmp_path):
     enc, _ = load_network(tmp_path / "u" / "encoder.pt")
     p, _ = load_network(tmp_path / "il" / "policy.pt")
     assert il["initialised_from_encoder"]
-    assert torch.equal(
-        enc.state_dict()["features.conv1.weight"], p.state_dict()["features.conv1.weight"]
+    assert torch.allclose(
+        enc.state_dict()["features.conv1.weight"],
+        p.state_dict()["features.conv1.weight"],
+        rtol=0,
+        atol=1e-12,
     )
 
 
@@ -192,7 +196,7 @@ def test_corrections_join_the_demonstrations_without_moving_their_split(recordin
 def test_imitation_can_start_from_a_previous_policy(recordings, tmp_path):
     cfg = ImitationConfig(train=TrainConfig(**TINY))
     first = imitation(cfg, recordings["demos"], tmp_path / "a", progress=False)
-    frozen = ImitationConfig(train=TrainConfig(**{**TINY, "lr": 0.0}))
+    frozen = ImitationConfig(train=TrainConfig(**{**TINY, "lr": 1e-20}))  # no weight moves
     res = imitation(
         frozen, recordings["demos"], tmp_path / "b", progress=False, init=first["artifact"]
     )
@@ -200,7 +204,7 @@ def test_imitation_can_start_from_a_previous_policy(recordings, tmp_path):
     a, _ = load_network(first["artifact"])
     b, _ = load_network(res["artifact"])
     for (n, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
-        assert torch.equal(x, y), n  # lr 0: the start is what comes out
+        assert torch.allclose(x.float(), y.float(), rtol=0, atol=1e-12), n  # the start comes out
 
 
 def test_dagger_round_records_corrections_and_retrains_p(recordings, tmp_path):
