@@ -489,8 +489,11 @@ def dead_worker(collector: BaseCollector) -> WorkerDied | None:
             continue
         if code is not None:
             dead.append(WorkerDied(i, _exit_text(code)))
-    first = [d for d in dead if d.how != "killed by SIGTERM"] or dead
-    return first[0] if first else None
+    # the cause first: a signal other than TorchRL's SIGTERM, then an error exit, then the
+    # workers TorchRL stopped (SIGTERM, or a clean exit 0 after it shut the rest down)
+    rank = {"killed by SIGTERM": 2, "exit code 0": 3}
+    dead.sort(key=lambda d: rank.get(d.how, 1 if d.how.startswith("exit code") else 0))
+    return dead[0] if dead else None
 
 
 def _ray_fault(collector: BaseCollector, err: BaseException) -> WorkerDied | None:
