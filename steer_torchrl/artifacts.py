@@ -21,6 +21,7 @@ __all__ = [
     "learned_reward_from_artifact",
     "load_network",
     "safety_arbiter_from_artifacts",
+    "safety_threshold",
     "save_network",
 ]
 
@@ -74,6 +75,24 @@ def load_network(
     return model.eval(), art
 
 
+def safety_threshold(art: dict, override: float | None = None, path: str | Path = "") -> float:
+    """The safety module's threshold: ``override`` where one is given, else the one stage 4
+    chose (``safety.pt``'s ``extra``, ``art`` as :func:`load_network` returns it).
+
+    Examples:
+        >>> safety_threshold({"extra": {"threshold": 0.1}}), safety_threshold({}, 0.5)
+        (0.1, 0.5)
+    """
+    if override is not None:
+        return float(override)
+    if "threshold" not in art.get("extra", {}):
+        raise ArtifactError(
+            f"{path or 'the safety network'}: no threshold in the safety network's artifact; "
+            "give one (threshold=...) or re-run stage 4, which stores it"
+        )
+    return float(art["extra"]["threshold"])
+
+
 def learned_reward_from_artifact(
     path: str | Path, in_key: str = "observation", out_key: str = "reward"
 ) -> LearnedReward:
@@ -118,11 +137,5 @@ def safety_arbiter_from_artifacts(
     """
     s, art = load_network(safety, head="safety", what="safety network")
     p, _ = load_network(policy, head="policy", what="policy network")
-    if threshold is None:
-        if "threshold" not in art.get("extra", {}):
-            raise ArtifactError(
-                f"{safety}: no threshold in the safety network's artifact; give one "
-                "(threshold=...) or re-run stage 4, which stores it"
-            )
-        threshold = float(art["extra"]["threshold"])
+    threshold = safety_threshold(art, threshold, safety)
     return SafetyArbiter(s, p, threshold, hold=hold, in_key=in_key, action_key=action_key)

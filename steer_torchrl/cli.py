@@ -163,7 +163,7 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
-    from steer_torchrl.recipes import builtin_conf_dir, list_recipes, recipe_paths
+    from steer_torchrl.pipeline import builtin_conf_dir, list_recipes, recipe_paths
 
     paths = recipe_paths(args.recipes)
     for name, desc in list_recipes(args.recipes).items():
@@ -175,7 +175,7 @@ def _cmd_list(args: argparse.Namespace) -> int:
 def _cmd_show(args: argparse.Namespace) -> int:
     from omegaconf import OmegaConf
 
-    from steer_torchrl.recipes import graph, load_recipe, run_dir_of
+    from steer_torchrl.pipeline import graph, load_recipe, run_dir_of
 
     cfg = load_recipe(args.recipe, args.overrides, args.recipes)
     print(OmegaConf.to_yaml(cfg), end="")
@@ -188,7 +188,7 @@ def _cmd_show(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from steer_torchrl.recipes import run_dir_of, run_recipe
+    from steer_torchrl.pipeline import run_dir_of, run_recipe
 
     summary = run_recipe(
         args.recipe,
@@ -197,7 +197,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         recipe_dirs=args.recipes,
     )
-    from steer_torchrl.recipes import load_recipe
+    from steer_torchrl.pipeline import load_recipe
 
     run_dir = run_dir_of(load_recipe(args.recipe, args.overrides, args.recipes))
     ran = sum(1 for v in summary.values() if v["status"] == "ran")
@@ -206,7 +206,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from steer_torchrl.report import write_report
+    from steer_torchrl.pipeline import write_report
 
     path = write_report(args.run_dir, video_steps=args.video_steps)
     print(f"report: {path}")

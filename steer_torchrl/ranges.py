@@ -132,7 +132,7 @@ def check_ranges(config: Any, prefix: str = "") -> None:
     """Raise :class:`RangeError` for the first field of ``config`` out of its range.
 
     ``config``: a dataclass instance, or an OmegaConf node of a structured config (what
-    :func:`steer_torchrl.recipes.load_recipe` composes); nested configs are checked too, their
+    :func:`steer_torchrl.pipeline.load_recipe` composes); nested configs are checked too, their
     keys written ``prefix + "section.field"``.
     """
     if dataclasses.is_dataclass(config) and not isinstance(config, type):

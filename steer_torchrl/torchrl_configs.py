@@ -34,7 +34,7 @@ one, process-wide ConfigStore (and is slow to import), and our transforms are im
 stage and worker; a user's own Hydra app with a ``logger/csv.yaml`` would then be validated
 against TorchRL's schema merely because it imported a transform. So nothing happens until
 :func:`register` is called; our recipes compose against their own store either way
-(``steer_torchrl.recipes``).
+(:mod:`steer_torchrl.pipeline.loading`).
 
 Examples:
     >>> from hydra.core.config_store import ConfigStore

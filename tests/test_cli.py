@@ -260,7 +260,7 @@ def _ranged_keys(cls: type, prefix: str = "") -> list[tuple[str, type, object]]:
 
 
 def _recipe_keys():
-    from steer_torchrl.recipes import RunSchema
+    from steer_torchrl.pipeline import RunSchema
 
     return _ranged_keys(RunSchema)
 

@@ -12,7 +12,7 @@ import torch
 from omegaconf import OmegaConf
 
 from steer_torchrl.models import PaperCNN, make_qvalue_module
-from steer_torchrl.recipes import builtin_conf_dir
+from steer_torchrl.pipeline import builtin_conf_dir
 from steer_torchrl.rl import RLConfig, make_rl_env
 from steer_torchrl.rl.collectors import (
     BACKENDS,

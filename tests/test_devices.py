@@ -6,7 +6,7 @@ import torch
 from steer_torchrl import cli
 from steer_torchrl.devices import DeviceError, check_device, module_device, resolve_device
 from steer_torchrl.models import PaperCNN
-from steer_torchrl.recipes import load_recipe
+from steer_torchrl.pipeline import load_recipe
 from steer_torchrl.rl import RLConfig
 from steer_torchrl.training import TrainConfig
 from steer_torchrl.transforms import LearnedReward

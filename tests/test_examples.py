@@ -5,7 +5,7 @@ from torchrl.envs.utils import check_env_specs
 
 from examples import torchrl_dqn
 from steer_torchrl.envs import EnvConfig, make_env
-from steer_torchrl.recipes import load_recipe
+from steer_torchrl.pipeline import load_recipe
 
 OVERRIDE = "env.extra_transforms=[{_target_: examples.external_features.RoadEdges, threshold: 60}]"
 

@@ -10,7 +10,8 @@ from omegaconf import OmegaConf
 
 from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import PaperCNN
-from steer_torchrl.recipes import RecipeError, _hash, graph, list_recipes, load_recipe, run_recipe
+from steer_torchrl.pipeline import RecipeError, graph, list_recipes, load_recipe, run_recipe
+from steer_torchrl.pipeline.runner import _hash
 from steer_torchrl.rl import RLConfig, rl
 
 EventAccumulator = pytest.importorskip(

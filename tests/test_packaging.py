@@ -12,7 +12,7 @@ import pytest
 
 import steer_torchrl
 from steer_torchrl.cli import main
-from steer_torchrl.recipes import (
+from steer_torchrl.pipeline import (
     RECIPES_ENV_VAR,
     RecipeError,
     builtin_conf_dir,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 from steer_torchrl.models.precision import BF16_FLAGS, cpu_bf16_flags, resolve_conv_dtype
-from steer_torchrl.recipes import load_recipe
+from steer_torchrl.pipeline import load_recipe
 from steer_torchrl.rl import RLConfig
 
 

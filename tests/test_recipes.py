@@ -8,7 +8,7 @@ import pytest
 
 from steer_torchrl.cli import main
 from steer_torchrl.errors import UserError
-from steer_torchrl.recipes import RecipeError, list_recipes, load_recipe, run_recipe
+from steer_torchrl.pipeline import RecipeError, list_recipes, load_recipe, run_recipe
 from steer_torchrl.rl import ARMS
 from steer_torchrl.rl.collectors import BACKENDS
 
@@ -110,7 +110,7 @@ import json
 from hydra import compose, initialize
 from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
-from steer_torchrl.recipes import list_recipes, load_recipe
+from steer_torchrl.pipeline import list_recipes, load_recipe
 
 def every_recipe():
     out = {n: OmegaConf.to_container(load_recipe(n), resolve=True) for n in list_recipes()}
@@ -190,20 +190,20 @@ def test_missing_upstream_stage_is_named(tmp_path):
 
 
 def _schemas():
-    from steer_torchrl import recipes
     from steer_torchrl.loggers import LoggerConfig
+    from steer_torchrl.pipeline import schema
     from steer_torchrl.record import RecordConfig
     from steer_torchrl.rl import RLConfig
     from steer_torchrl.stages.dagger import DAggerConfig
     from steer_torchrl.training import TrainConfig
 
     return [  # (recipe section schema, the stage's config, what the recipe sets elsewhere)
-        (recipes.RLSchema, RLConfig, {"arm", "env", "seed", "collector", "device"}),
-        (recipes.RecordSchema, RecordConfig, {"label_kmh", "beta"}),
-        (recipes.DaggerSchema, DAggerConfig,
+        (schema.RLSchema, RLConfig, {"arm", "env", "seed", "collector", "device"}),
+        (schema.RecordSchema, RecordConfig, {"label_kmh", "beta"}),
+        (schema.DaggerSchema, DAggerConfig,
          {"imitation", "record", "seed", "eval_runs", "eval_seconds"}),
-        (recipes.TrainSchema, TrainConfig, {"seed", "device"}),
-        (recipes.LoggerSchema, LoggerConfig, {"run_dir"}),
+        (schema.TrainSchema, TrainConfig, {"seed", "device"}),
+        (schema.LoggerSchema, LoggerConfig, {"run_dir"}),
     ]  # fmt: skip
 
 
@@ -262,7 +262,7 @@ def test_show_expands_the_rounds(capsys):
 
 def test_two_rounds_label_the_agents_states_cache_and_rerun_from_a_round(tmp_path):
     from steer_torchrl.data import summarize
-    from steer_torchrl.report import rounds_section
+    from steer_torchrl.pipeline.report import rounds_section
 
     quiet = {"progress": False, "log": lambda *_: None}
     over = [*ROUNDS_TINY, f"run_dir={tmp_path}"]
@@ -322,7 +322,7 @@ def test_record_tracks_make_one_file_per_track_each_split_on_its_own(tmp_path):
     from steer_torchrl.data import summarize
     from steer_torchrl.data.frames import FrameDataset
     from steer_torchrl.envs import EnvConfig
-    from steer_torchrl.stage_graph import recordings
+    from steer_torchrl.pipeline.paths import recordings
     from steer_torchrl.training import TrainConfig, split
 
     over = [*TINY, f"run_dir={tmp_path}", "stages=[record_demos,imitation]",
@@ -397,7 +397,7 @@ def test_bad_instructor_settings_fail_at_load(over, message):
 
 
 def test_keyboard_sessions_are_the_recording_stages_with_a_budget():
-    from steer_torchrl.recipes import keyboard_sessions
+    from steer_torchrl.pipeline import keyboard_sessions
 
     assert keyboard_sessions(load_recipe("quickstart")) == []
     stages = (

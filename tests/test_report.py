@@ -4,8 +4,8 @@ import av
 import cv2
 
 from steer_torchrl.cli import main
-from steer_torchrl.recipes import run_recipe
-from steer_torchrl.report import _rows, periods
+from steer_torchrl.pipeline import run_recipe
+from steer_torchrl.pipeline.report import _rows, periods
 
 TINY = [
     "record.demos_frames=160",

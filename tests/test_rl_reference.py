@@ -18,9 +18,8 @@ import math
 import os
 from pathlib import Path
 
-from steer_torchrl.recipes import load_recipe
+from steer_torchrl.pipeline import load_recipe, rl_config
 from steer_torchrl.rl import rl
-from steer_torchrl.stage_graph import rl_config
 from tests.conftest import random_nets
 
 REFERENCE = Path(__file__).parent / "data" / "rl_reference_metrics.csv"

@@ -8,7 +8,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from steer_torchrl.data import summarize  # noqa: E402
-from steer_torchrl.recipes import run_recipe  # noqa: E402
+from steer_torchrl.pipeline import run_recipe  # noqa: E402
 from tests.test_recipes import ROUNDS_TINY  # noqa: E402
 from tools.run_rounds import main  # noqa: E402
 

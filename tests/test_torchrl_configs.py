@@ -66,7 +66,7 @@ ALONE = """
 import json, sys
 from omegaconf import OmegaConf
 from hydra.core.config_store import ConfigStore
-from steer_torchrl.recipes import list_recipes, load_recipe
+from steer_torchrl.pipeline import list_recipes, load_recipe
 import steer_torchrl.envs, steer_torchrl.rl.replay, steer_torchrl.rl.trainer
 import steer_torchrl.torchrl_configs as ours
 from steer_torchrl.envs import SteerGameEnvConfig

@@ -25,8 +25,8 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from steer_torchrl.rl import ARMS
-from steer_torchrl.stage_graph import ARTIFACTS, rl_config, run_arms
+from steer_torchrl.pipeline import ARTIFACTS, rl_config
+from steer_torchrl.rl import ARMS, run_arms
 
 
 def artifacts(run_dir: Path) -> dict[str, Path]:
@@ -116,14 +116,14 @@ def main(argv: list[str] | None = None) -> int:
         shared = args.out / "p_eval.json"
         args.out.mkdir(parents=True, exist_ok=True)  # a fresh --out: P's evaluation lands first
         if not shared.exists():
-            from steer_torchrl.artifacts import load_network
+            from steer_torchrl.artifacts import load_network, safety_threshold
             from steer_torchrl.atomic import write_json
             from steer_torchrl.rl.evaluate import evaluate_policy_p
 
             p, _ = load_network(nets["policy"], head="policy")
             r, _ = load_network(nets["reward"], head="reward")
             s, art = load_network(nets["safety"], head="safety")  # S watches P (false alarms)
-            watch = (s, first.safety_threshold or float(art["extra"]["threshold"]))
+            watch = (s, safety_threshold(art, first.safety_threshold, nets["safety"]))
             write_json(shared, evaluate_policy_p(p, first, r, not args.no_progress, watch))
         for job in jobs:
             job[1].mkdir(parents=True, exist_ok=True)

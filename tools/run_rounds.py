@@ -40,14 +40,9 @@ from omegaconf import DictConfig, OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from anywhere
 from steer_torchrl.atomic import write_json  # noqa: E402
-from steer_torchrl.rl import ARMS  # noqa: E402
-from steer_torchrl.stage_graph import (  # noqa: E402
-    ARTIFACTS,
-    record_watching_agent,
-    reward_from_rounds,
-    rl_config,
-    run_arms,
-)
+from steer_torchrl.pipeline import ARTIFACTS, rl_config  # noqa: E402
+from steer_torchrl.pipeline.rounds import record_watching_agent, reward_from_rounds  # noqa: E402
+from steer_torchrl.rl import ARMS, run_arms  # noqa: E402
 from tools.run_arms import artifacts, parse_overrides  # noqa: E402
 
 

@@ -9,6 +9,7 @@
 * :mod:`~steer_torchrl.rl.loss`: the paper's double-DQN loss, the margin, the restart penalty;
 * :mod:`~steer_torchrl.rl.metrics`: ``metrics.csv``'s rows and the curves;
 * :mod:`~steer_torchrl.rl.loop`: :func:`rl`, the training loop, resumable;
+* :mod:`~steer_torchrl.rl.parallel`: :func:`run_arms`, several arms side by side;
 * :mod:`~steer_torchrl.rl.trainer`: the same stage as a TorchRL ``Trainer``;
 * ``python -m steer_torchrl.rl``: stage 5 alone from the command line.
 """
@@ -29,6 +30,7 @@ _WHERE = {
     "set_policy_evaluation": "agent",
     "make_rl_env": "env",
     "rl": "loop",
+    "run_arms": "parallel",
     "make_learner": "loss",
     "margin_loss": "loss",
     "restart_penalty": "loss",

@@ -24,6 +24,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from steer_torchrl.models import make_policy_module, make_reward_module
+from steer_torchrl.stages.evaluate import drive_policy
 
 __all__ = ["EVAL_SEED", "EpsilonKeys", "evaluate_agent", "evaluate_policy_p", "pool_runs"]
 
@@ -130,8 +131,6 @@ def evaluate_agent(agent, cfg, reward_net: nn.Module, progress: bool = False) ->
 
     ``agent``: :meth:`SafeAgent.deployed` (epsilon 0, the arm's safety module, eval mode).
     """
-    from steer_torchrl.stages.evaluate import drive_policy  # stages import rl: not at import time
-
     seeds = range(EVAL_SEED, EVAL_SEED + cfg.eval_runs)
     runs = drive_policy(agent, cfg.env, cfg.eval_seconds, seeds, make_reward_module(reward_net),
                         progress, desc="greedy evaluation")  # fmt: skip
@@ -152,8 +151,6 @@ def evaluate_policy_p(
     Returns ``{"greedy": {...}, "epsilon": {...}}``, each :func:`pool_runs`' figures
     (``p_`` prefix), with its runs.
     """
-    from steer_torchrl.stages.evaluate import drive_policy
-
     per_run = int(round(cfg.eval_seconds * cfg.env.game.decision_hz))
     n = max(cfg.eval_runs, math.ceil(cfg.eval_p_decisions / max(1, per_run)))
     seeds = range(EVAL_SEED, EVAL_SEED + n)

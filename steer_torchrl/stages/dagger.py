@@ -43,17 +43,9 @@ from steer_torchrl.ranges import check_ranges, ranged
 from steer_torchrl.record import RecordConfig, record
 from steer_torchrl.stages.evaluate import drive_policy
 from steer_torchrl.stages.imitation import ImitationConfig, imitation
-from steer_torchrl.stages.node import (
-    StageDef,
-    env_of,
-    frames_of,
-    logger_of,
-    record_config_of,
-    train_of,
-)
 from steer_torchrl.training import TrainConfig, split
 
-__all__ = ["DAggerConfig", "dagger", "dagger_config_of", "policy_accuracy"]
+__all__ = ["DAggerConfig", "dagger", "policy_accuracy"]
 
 
 @dataclasses.dataclass
@@ -228,30 +220,3 @@ def dagger(
         shutil.copyfile(current, tmp)
     metrics = {k: v for k, v in res.items() if k != "artifact"}
     return {"artifact": str(final), **metrics, "rounds": rows}
-
-
-def dagger_config_of(cfg) -> DAggerConfig:
-    """The stage's :class:`DAggerConfig` from a resolved recipe: its ``dagger`` section (the
-    schema derived from this class), retraining with ``stage.imitation`` for
-    ``dagger.epochs`` epochs, the recipe's instructor settings and seed."""
-    from steer_torchrl.models import CNNConfig
-    from steer_torchrl.stages import ImitationConfig
-
-    d = cfg.dagger
-    train = dataclasses.replace(train_of(cfg, "imitation"), epochs=d.epochs, threads=1)
-    cnn = CNNConfig(head="policy", dropout=cfg.model.dropout, channels_last=True)
-    own = {f.name: d[f.name] for f in dataclasses.fields(DAggerConfig) if f.name in d}
-    return DAggerConfig(**own, imitation=ImitationConfig(train=train, cnn=cnn),
-                        record=record_config_of(cfg), seed=cfg.seed)  # fmt: skip
-
-
-def _dagger(cfg, out, inputs, progress):
-    dcfg = dagger_config_of(cfg)
-    data = frames_of(cfg, inputs["demos"], progress)
-    res = dagger(dcfg, data, inputs["policy"], out, env_of(cfg), progress, logger=logger_of(cfg))
-    return {k: v for k, v in res.items() if k != "rounds"} | {"rounds": len(res["rounds"])}
-
-
-NODE = StageDef(_dagger, ("demos", "policy"), ("corrected_policy",),
-                ("env", "model", "stage.imitation", "record", "dagger", "seed", "device"),
-                "DAgger: P drives, the instructor's keys correct it, P retrains (replaces P downstream)")  # fmt: skip

@@ -7,7 +7,6 @@ across restarts until the game time is used up, as the paper's agent kept drivin
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable
 from typing import Any
 
@@ -17,7 +16,6 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from steer_torchrl.envs import EnvConfig, make_env
-from steer_torchrl.stages.node import StageDef, env_of
 from steer_torchrl.threads import torch_threads
 
 __all__ = ["drive_policy", "lead_times"]
@@ -187,25 +185,3 @@ def _score(reward, pending: list[torch.Tensor], rewards: list[float]) -> None:
         obs = TensorDict(observation=torch.stack(pending), batch_size=[len(pending)])
         rewards.extend(reward(obs)["reward"].reshape(-1).tolist())
         pending.clear()
-
-
-def _evaluate(cfg, out, inputs, progress):
-    from steer_torchrl.artifacts import load_network
-    from steer_torchrl.models import make_policy_module
-
-    p, _ = load_network(inputs["policy"], head="policy")
-    seeds = range(1000 + cfg.seed, 1000 + cfg.seed + cfg.stage.eval_runs)
-    runs = drive_policy(
-        make_policy_module(p), env_of(cfg), cfg.stage.eval_seconds, seeds, progress=progress
-    )
-    (out / "runs.json").write_text(json.dumps(runs, indent=1))
-    clean = sum(r["accidents"] == 0 for r in runs)
-    return {
-        "runs": len(runs),
-        "runs_without_accident": clean,
-        "accidents": [r["accidents"] for r in runs],
-    }
-
-
-NODE = StageDef(_evaluate, ("policy",), (), ("env", "stage.eval_seconds", "stage.eval_runs", "seed"),
-                "P drives the track; accidents counted from truth")  # fmt: skip

@@ -21,7 +21,6 @@ from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig, PaperCNN, init_from
 from steer_torchrl.ranges import check_ranges, ranged
-from steer_torchrl.stages.node import StageDef, cnn_of, frames_of, logger_of, train_of
 from steer_torchrl.training import TrainConfig, fit, seed_everything, split
 
 __all__ = ["ImitationConfig", "imitation", "policy_loss", "subsample_blocks"]
@@ -125,15 +124,3 @@ def imitation(
     }
     path = save_network(model, out_dir / "policy.pt", "imitation", metrics)
     return {"artifact": str(path), **metrics}
-
-
-def _imitation(cfg, out, inputs, progress):
-    icfg = ImitationConfig(train=train_of(cfg, "imitation"), cnn=cnn_of(cfg, "policy"))
-    encoder = inputs.get("encoder") if cfg.stage.use_encoder else None
-    data = frames_of(cfg, inputs["demos"], progress)
-    return imitation(icfg, data, out, encoder=encoder, progress=progress, logger=logger_of(cfg))
-
-
-NODE = StageDef(_imitation, ("demos", "encoder?"), ("policy",),
-                ("env", "model", "stage.imitation", "stage.use_encoder", "seed", "device"),
-                "stage 2: the policy P from demonstrations (NLL)")  # fmt: skip

@@ -9,12 +9,10 @@ experiment with 20% of the labels (66% validation accuracy there).
 from __future__ import annotations
 
 import dataclasses
-import os
 from pathlib import Path
 from typing import Any
 
 import torch
-from omegaconf import DictConfig
 from tensordict import TensorDict
 
 from steer_torchrl.artifacts import load_network, save_network
@@ -24,15 +22,6 @@ from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig, PaperCNN, init_from
 from steer_torchrl.ranges import check_ranges, ranged
 from steer_torchrl.stages.imitation import subsample_blocks
-from steer_torchrl.stages.node import (
-    StageDef,
-    cnn_of,
-    env_of,
-    frames_of,
-    logger_of,
-    recordings,
-    train_of,
-)
 from steer_torchrl.training import TrainConfig, fit, seed_everything, split
 
 __all__ = ["RewardConfig", "label_loss", "labelled_split", "reward_induction"]
@@ -151,57 +140,3 @@ def reward_induction(
     )
     path = save_network(model, out_dir / "reward.pt", "reward_induction", metrics)
     return {"artifact": str(path), **metrics}
-
-
-def _reward(fraction_key: str | None, artifact: str):
-    def run(cfg, out, inputs, progress):
-        fraction = cfg.stage[fraction_key] if fraction_key else 1.0
-        rcfg = RewardConfig(
-            train=train_of(cfg, "reward"),
-            cnn=cnn_of(cfg, "reward"),
-            data_fraction=fraction,
-        )
-        data = frames_of(cfg, inputs["reward_labels"], progress)
-        res = reward_induction(rcfg, data, out, inputs["policy"], progress, logger=logger_of(cfg))
-        if artifact != "reward.pt":
-            os.replace(out / "reward.pt", out / artifact)
-        return res
-
-    return run
-
-
-def reward_from_rounds(
-    cfg: DictConfig, out: Path, label_artifacts: list[Path], policy: Path, progress: bool = True
-) -> dict[str, Any]:
-    """R trained on the labels of several rounds together, from P's trunk: a round's
-    ``reward_induction`` (also ``tools/run_rounds.py``'s); ``cfg.seed`` seeds it."""
-    from steer_torchrl.data.frames import FrameDataset
-
-    paths = recordings(list(label_artifacts))
-    data = FrameDataset.from_recordings(paths, env_of(cfg), progress=progress, scratch_dir=out)
-    rcfg = RewardConfig(train=train_of(cfg, "reward"), cnn=cnn_of(cfg, "reward"))
-    res = reward_induction(rcfg, data, out, policy, progress, logger=logger_of(cfg))
-    return {**res, "union_samples": len(data), "label_recordings": [str(p) for p in paths]}
-
-
-def _reward_union(k: int):
-    def run(cfg: DictConfig, out: Path, inputs: dict[str, Any], progress: bool) -> dict[str, Any]:
-        return reward_from_rounds(cfg, out, inputs["reward_labels"], inputs["policy"], progress)
-
-    return run
-
-
-NODES = {
-    "reward_induction": StageDef(_reward(None, "reward.pt"), ("reward_labels", "policy"), ("reward",),
-                                 ("env", "model", "stage.reward", "seed", "device"), "stage 3: R(s) from the labels (MSE)"),
-    "reward_ablation": StageDef(_reward("reward_ablation_fraction", "reward_ablation.pt"), ("reward_labels", "policy"),
-                                ("reward_ablation",), ("env", "model", "stage.reward", "stage.reward_ablation_fraction", "seed", "device"),
-                                "stage 3 on a fraction of the labels (paper: 20%)"),
-}  # fmt: skip
-
-
-def round_node(k: int) -> StageDef:
-    """``round_k/reward_induction``: R from the labels of rounds ``1..k`` together."""
-    return StageDef(_reward_union(k), ("reward_labels*", "policy"), ("reward",),
-                    NODES["reward_induction"].settings,
-                    f"round {k}: R(s) from the labels of rounds 1-{k} (MSE), from P's trunk")  # fmt: skip

@@ -22,7 +22,6 @@ from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig
 from steer_torchrl.ranges import ranged
-from steer_torchrl.stages.node import StageDef, cnn_of, frames_of, logger_of, train_of
 from steer_torchrl.stages.reward_induction import RewardConfig, train_label_network
 
 __all__ = ["SafetyConfig", "choose_threshold", "safety", "wilson_interval"]
@@ -119,17 +118,3 @@ def safety(
         model, out_dir / "safety.pt", "safety", metrics, extra={"threshold": threshold}
     )
     return {"artifact": str(path), **metrics}
-
-
-def _safety(cfg, out, inputs, progress):
-    scfg = SafetyConfig(
-        train=train_of(cfg, "safety"), cnn=cnn_of(cfg, "safety"),
-        unsafe_recall=cfg.stage.unsafe_recall, required_accuracy=cfg.stage.required_accuracy,
-    )  # fmt: skip
-    data = frames_of(cfg, inputs["safety_labels"], progress)
-    return safety(scfg, data, out, inputs["policy"], progress, logger=logger_of(cfg))
-
-
-NODE = StageDef(_safety, ("safety_labels", "policy"), ("safety",),
-                ("env", "model", "stage.safety", "stage.unsafe_recall", "stage.required_accuracy", "seed", "device"),
-                "stage 4: S(s) and its threshold")  # fmt: skip

@@ -17,7 +17,6 @@ from steer_torchrl.artifacts import save_network
 from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig, ConvAutoencoder
-from steer_torchrl.stages.node import StageDef, cnn_of, frames_of, logger_of, train_of
 from steer_torchrl.training import TrainConfig, fit, seed_everything, split
 
 __all__ = ["UnsupervisedConfig", "unsupervised"]
@@ -73,16 +72,3 @@ def unsupervised(
     }
     path = save_network(model, out_dir / "encoder.pt", "unsupervised", metrics)
     return {"artifact": str(path), **metrics}
-
-
-# The graph's node: the stage from a resolved recipe.
-
-
-def _unsupervised(cfg, out, inputs, progress):
-    ucfg = UnsupervisedConfig(train=train_of(cfg, "unsupervised"), cnn=cnn_of(cfg, "policy"))
-    data = frames_of(cfg, inputs["demos"], progress)
-    return unsupervised(ucfg, data, out, progress, logger=logger_of(cfg))
-
-
-NODE = StageDef(_unsupervised, ("demos",), ("encoder",), ("env", "model", "stage.unsupervised", "seed", "device"),
-                "stage 1: a convolutional autoencoder on the recorded frames (F0)")  # fmt: skip

@@ -25,6 +25,8 @@ import torch
 
 from steer_torchrl.checkpoint import ArtifactError
 from steer_torchrl.loggers import LoggerConfig, close_logger, log_images, log_video, make_logger
+from steer_torchrl.pipeline.configs import rl_config
+from steer_torchrl.pipeline.paths import ARTIFACTS, downstream_policy, q_path
 from steer_torchrl.rl.arms import ARMS
 
 __all__ = ["PAPER_PERIODS", "periods", "rounds_section", "write_report"]
@@ -102,23 +104,20 @@ def _drive_agent(
     """
     from omegaconf import OmegaConf
 
-    from steer_torchrl.artifacts import load_network
+    from steer_torchrl.artifacts import load_network, safety_threshold
     from steer_torchrl.data.video import Mp4Writer
     from steer_torchrl.rl import SafeAgent, make_rl_env
-    from steer_torchrl.stage_graph import ARTIFACTS, rl_config
     from steer_torchrl.threads import torch_threads
 
     cfg = OmegaConf.load(run_dir / "config.yaml")
-    policy = run_dir / ARTIFACTS["corrected_policy"]
-    if not policy.exists():
-        policy = run_dir / ARTIFACTS["policy"]
-    q, _ = load_network(run_dir / "rl" / arm / "q.pt", head="q")
+    made = {k for k, v in ARTIFACTS.items() if (run_dir / v).exists()}
+    policy = run_dir / ARTIFACTS[downstream_policy(made, cfg.stages)]
+    q, _ = load_network(q_path(run_dir / ARTIFACTS["q"], arm), head="q")
     r, _ = load_network(run_dir / ARTIFACTS["reward"], head="reward")
     s, art = load_network(run_dir / ARTIFACTS["safety"], head="safety")
     p, _ = load_network(policy, head="policy")
     rl_cfg = rl_config(cfg, arm)
-    threshold = rl_cfg.safety_threshold
-    threshold = art["extra"]["threshold"] if threshold is None else threshold
+    threshold = safety_threshold(art, rl_cfg.safety_threshold, run_dir / ARTIFACTS["safety"])
     agent = (
         SafeAgent.deployed(q, s, p, threshold, rl_cfg.safety_hold, anchor=rl_cfg.anchor)
         if rl_cfg.uses_safety
@@ -179,10 +178,12 @@ def write_report(run_dir: str | Path, video_steps: int = 300) -> Path:
             img = out / f"{name}_learning_curve.png"
             img.write_bytes((run_dir / name / "learning_curve.png").read_bytes())
             lines += ["", f"![{name} learning curve]({img.name})"]
-    arm_dirs = sorted(p.parent for p in (run_dir / "rl").glob("*/metrics.csv"))
+    arm_dirs = sorted(p.parent for p in (run_dir / ARTIFACTS["q"]).glob("*/metrics.csv"))
     if arm_dirs:
         arms = {d.name: _rows(d / "metrics.csv") for d in arm_dirs}
-        p_reward = json.loads((run_dir / "rl" / "arms.json").read_text()).get("policy_avg_reward")
+        p_reward = json.loads((run_dir / ARTIFACTS["q"] / "arms.json").read_text()).get(
+            "policy_avg_reward"
+        )
         n = min(len(r) for r in arms.values())
         lines += ["", "## Table 1: accidents per epoch", "",
                   "Averaged number of accidents per epoch, over the paper's periods scaled to this run's "
@@ -195,7 +196,7 @@ def write_report(run_dir: str | Path, video_steps: int = 300) -> Path:
             lines.append(
                 f"| {ARM_NAMES.get(name, name)} | " + " | ".join(f"{c:.1f}" for c in cells) + " |"
             )
-        lines += evaluation_section(run_dir / "rl")
+        lines += evaluation_section(run_dir / ARTIFACTS["q"])
         main = {k: v for k, v in arms.items() if k in ("random", "il", "il_safety")}
         _plot(main, "avg_reward", out / "avg_reward.png", "Average reward (R)", p_reward)
         _plot(
@@ -352,10 +353,10 @@ def rounds_section(run_dir: str | Path) -> list[str]:
     for k, base in [(1, run_dir), *rounds]:
         rec = _stage_metrics(base / "record_reward")
         rew = _stage_metrics(base / "reward_induction")
-        arms_json = base / "rl" / "arms.json"
+        arms_json = base / ARTIFACTS["q"] / "arms.json"
         arms = json.loads(arms_json.read_text()) if arms_json.exists() else {}
         per_arm = {}
-        for csv_path in sorted((base / "rl").glob("*/metrics.csv")):
+        for csv_path in sorted((base / ARTIFACTS["q"]).glob("*/metrics.csv")):
             epochs = _rows(csv_path)
             if epochs:
                 per_arm[csv_path.parent.name] = (
