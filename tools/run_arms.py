@@ -26,16 +26,15 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from steer_torchrl.pipeline import ARTIFACTS, rl_config
+from steer_torchrl.pipeline.paths import downstream_policy, existing
 from steer_torchrl.rl import ARMS, run_arms
 
 
 def artifacts(run_dir: Path) -> dict[str, Path]:
     """P (DAgger's where the run had it, as the recipe hands it on), R and S of a run."""
-    policy = run_dir / ARTIFACTS["corrected_policy"]
-    if not policy.exists():
-        policy = run_dir / ARTIFACTS["policy"]
+    stages = OmegaConf.load(run_dir / "config.yaml").stages
     found = {
-        "policy": policy,
+        "policy": run_dir / ARTIFACTS[downstream_policy(existing(run_dir), stages)],
         "reward": run_dir / ARTIFACTS["reward"],
         "safety": run_dir / ARTIFACTS["safety"],
     }

@@ -58,6 +58,10 @@ class StageDef:
     settings: tuple[str, ...]
     help: str
 
+    def input_marks(self) -> list[tuple[str, str]]:
+        """``inputs`` read: ``(artifact key, mark)``, the mark ``""``, ``"?"``, ``"<"`` or ``"*"``."""
+        return [(need.rstrip("?<*"), need[len(need.rstrip("?<*")) :]) for need in self.inputs]
+
 
 def frames_of(cfg: DictConfig, artifact: Path | list[Path], progress: bool):
     """A recording stage's artifact (or several rounds') as the network sees it."""

@@ -20,7 +20,15 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-__all__ = ["ARTIFACTS", "downstream_policy", "q_path", "recordings", "round_name", "run_dir_of"]
+__all__ = [
+    "ARTIFACTS",
+    "downstream_policy",
+    "existing",
+    "q_path",
+    "recordings",
+    "round_name",
+    "run_dir_of",
+]
 
 #: Artifact key -> its path under the run directory (round 1's; :func:`round_name` for others).
 ARTIFACTS = {
@@ -50,6 +58,11 @@ def round_name(name: str, k: int) -> str:
 def q_path(rl_dir: str | Path, arm: str) -> Path:
     """Arm ``arm``'s Q in stage 5's artifact (its directory, ``rl/`` or ``round_k/rl/``)."""
     return Path(rl_dir) / arm / "q.pt"
+
+
+def existing(run_dir: str | Path) -> dict[str, Path]:
+    """Round 1's artifacts found under ``run_dir``, by key."""
+    return {k: Path(run_dir) / v for k, v in ARTIFACTS.items() if (Path(run_dir) / v).exists()}
 
 
 def downstream_policy(made: Mapping[str, object], stages: Collection[str]) -> str:

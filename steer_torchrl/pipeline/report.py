@@ -26,7 +26,7 @@ import torch
 from steer_torchrl.checkpoint import ArtifactError
 from steer_torchrl.loggers import LoggerConfig, close_logger, log_images, log_video, make_logger
 from steer_torchrl.pipeline.configs import rl_config
-from steer_torchrl.pipeline.paths import ARTIFACTS, downstream_policy, q_path
+from steer_torchrl.pipeline.paths import ARTIFACTS, downstream_policy, existing, q_path
 from steer_torchrl.rl.arms import ARMS
 
 __all__ = ["PAPER_PERIODS", "periods", "rounds_section", "write_report"]
@@ -110,8 +110,7 @@ def _drive_agent(
     from steer_torchrl.threads import torch_threads
 
     cfg = OmegaConf.load(run_dir / "config.yaml")
-    made = {k for k, v in ARTIFACTS.items() if (run_dir / v).exists()}
-    policy = run_dir / ARTIFACTS[downstream_policy(made, cfg.stages)]
+    policy = run_dir / ARTIFACTS[downstream_policy(existing(run_dir), cfg.stages)]
     q, _ = load_network(q_path(run_dir / ARTIFACTS["q"], arm), head="q")
     r, _ = load_network(run_dir / ARTIFACTS["reward"], head="reward")
     s, art = load_network(run_dir / ARTIFACTS["safety"], head="safety")

@@ -62,16 +62,15 @@ class Node:
         if self.round == 1:
             return list(self.sdef.inputs)
         k, out = self.round, []
-        for need in self.sdef.inputs:
-            key = need.rstrip("?<*")
-            if need.endswith("*"):
+        for key, mark in self.sdef.input_marks():
+            if mark == "*":
                 out.append(f"{key} (rounds 1-{k})")
-            elif need.endswith("<"):
+            elif mark == "<":
                 out.append(f"{key} (round {k - 1})")
             elif STAGE_OF[key] in ROUND_STAGES:
                 out.append(f"{key} (round {k})")
             else:
-                out.append(need)
+                out.append(key + mark)
         return out
 
 

@@ -27,7 +27,13 @@ from omegaconf import DictConfig, OmegaConf
 from steer_torchrl.atomic import write_json
 from steer_torchrl.pipeline.loading import RecipeError, graph, keyboard_sessions, load_recipe
 from steer_torchrl.pipeline.nodes import STAGE_OF
-from steer_torchrl.pipeline.paths import ARTIFACTS, downstream_policy, round_name, run_dir_of
+from steer_torchrl.pipeline.paths import (
+    ARTIFACTS,
+    downstream_policy,
+    existing,
+    round_name,
+    run_dir_of,
+)
 from steer_torchrl.pipeline.report import write_report
 from steer_torchrl.pipeline.rounds import Node
 from steer_torchrl.pipeline.schema import RECORDED_FROM
@@ -102,7 +108,7 @@ def run_recipe(
         )
     forced = set(names[names.index(from_stage) :]) if from_stage else set()
     # Round 1's artifacts may come from an earlier run; a round's only from its own stages.
-    made = {k: run_dir / v for k, v in ARTIFACTS.items() if (run_dir / v).exists()}
+    made = existing(run_dir)
     summary: dict[str, Any] = {}
     for node in nodes:
         sdef = node.sdef
@@ -149,26 +155,25 @@ def _inputs(node: Node, made: dict[str, Path], stages: list[str]) -> dict[str, A
     """A node's inputs by name: ``key`` the latest round's, ``key<`` the previous round's,
     ``key*`` every round's up to the node's (a list), ``key?`` only if the recipe makes it."""
     inputs: dict[str, Any] = {}
-    for need in node.sdef.inputs:
-        key = need.rstrip("?<*")
+    for key, mark in node.sdef.input_marks():
         k = node.round
         if key == "policy" and node.name != "dagger":
             source = downstream_policy(made, stages)
             if source != key:
                 inputs[key] = made[source]
                 continue
-        if need.endswith("*"):
+        if mark == "*":
             rounds = list(range(1, k + 1))
-        elif need.endswith("<"):
+        elif mark == "<":
             rounds = [k - 1]
         else:
             rounds = [next((j for j in range(k, 0, -1) if round_name(key, j) in made), 1)]
         have = [made.get(round_name(key, j)) for j in rounds]
         if all(p is not None for p in have):
-            if need.endswith("?") and STAGE_OF[key] not in stages:
+            if mark == "?" and STAGE_OF[key] not in stages:
                 continue
-            inputs[key] = have if need.endswith("*") else have[0]
-        elif not need.endswith("?"):
+            inputs[key] = have if mark == "*" else have[0]
+        elif mark != "?":
             producer = round_name(STAGE_OF[key], rounds[0])
             raise RecipeError(
                 f"stage {node.name!r} needs {key!r} ({round_name(ARTIFACTS[key], rounds[0])}); add stage {producer!r} before it in the recipe"
