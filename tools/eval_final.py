@@ -34,7 +34,7 @@ from tools.run_arms import artifacts, parse_overrides  # noqa: E402
 def evaluate_run(
     cfg, nets: dict[str, Path], run: Path, runs: int, progress: bool, checkpoint: str = "q.pt"
 ) -> dict:
-    from steer_torchrl.artifacts import load_network
+    from steer_torchrl.artifacts import load_network, safety_threshold
     from steer_torchrl.rl import SafeAgent
     from steer_torchrl.rl.evaluate import evaluate_agent
 
@@ -44,8 +44,7 @@ def evaluate_run(
     s = threshold = None
     if cfg.uses_safety:
         s, s_art = load_network(nets["safety"], head="safety")
-        threshold = cfg.safety_threshold
-        threshold = float(s_art["extra"]["threshold"]) if threshold is None else threshold
+        threshold = safety_threshold(s_art, cfg.safety_threshold, nets["safety"])
     k = int(art["metrics"].get("frozen_layers", 0))
     agent = SafeAgent.deployed(q, s, p, threshold or 0.0, cfg.safety_hold, trunk_layers=k,
                                anchor=cfg.anchor)  # fmt: skip
@@ -67,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("overrides", nargs="*", help="the runs' RLConfig overrides, key=value")
     args = parser.parse_intermixed_args(argv)
-    from steer_torchrl.stage_graph import rl_config
+    from steer_torchrl.pipeline import rl_config
 
     cfg_yaml = OmegaConf.load(args.run_dir / "config.yaml")
     nets = artifacts(args.run_dir)

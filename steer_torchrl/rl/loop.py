@@ -26,7 +26,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from steer_torchrl.artifacts import load_network, save_network
+from steer_torchrl.artifacts import load_network, safety_threshold, save_network
 from steer_torchrl.atomic import write_json
 from steer_torchrl.checkpoint import ArtifactError, load_artifact, save_atomic
 from steer_torchrl.devices import resolve_device, to_device
@@ -139,7 +139,7 @@ def _train_q(
     if cfg.uses_safety and threshold is None:
         if isinstance(safety, nn.Module):
             raise ValueError("give cfg.safety_threshold with a safety network (or pass safety.pt)")
-        threshold = float(load_network(safety, head="safety")[1]["extra"]["threshold"])
+        threshold = safety_threshold(load_network(safety, head="safety")[1], None, safety)
 
     # Q: P's architecture without the softmax; IL initialisation copies P but the last layer.
     # NHWC convolutions (cfg.channels_last): R scores whole batches, S, P and Q act at batch
