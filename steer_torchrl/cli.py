@@ -18,6 +18,7 @@ import contextlib
 import sys
 import traceback
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from steer_torchrl import __version__
 from steer_torchrl.display import use_video_driver
@@ -188,8 +189,19 @@ def _cmd_show(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from steer_torchrl.pipeline import run_dir_of, run_recipe
+    from steer_torchrl.pipeline import load_recipe, run_dir_of, run_recipe
+    from steer_torchrl.pipeline.sweep import collect_results, grid, sweep
 
+    if args.multirun:
+        points = sweep(
+            args.recipe, args.overrides, from_stage=args.from_stage, progress=not args.quiet,
+            recipe_dirs=args.recipes, results=args.results,
+        )  # fmt: skip
+        ran = sum(v["status"] == "ran" for summary in points.values() for v in summary.values())
+        n = len(points) - ("shared" in points)
+        where = run_dir_of(load_recipe(args.recipe, grid(args.overrides)[0], args.recipes))
+        print(f"done: {n} point(s), {ran} stage run(s); points in {where / 'sweep'}/")
+        return 0
     summary = run_recipe(
         args.recipe,
         args.overrides,
@@ -197,9 +209,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         recipe_dirs=args.recipes,
     )
-    from steer_torchrl.pipeline import load_recipe
-
-    run_dir = run_dir_of(load_recipe(args.recipe, args.overrides, args.recipes))
+    cfg = load_recipe(args.recipe, args.overrides, args.recipes)
+    run_dir = run_dir_of(cfg)
+    if args.results is not None:
+        collect_results(run_dir, cfg, [], args.results)
     ran = sum(1 for v in summary.values() if v["status"] == "ran")
     print(f"done: {ran} stage(s) ran, {len(summary) - ran} up to date; results in {run_dir}/")
     return 0
@@ -236,6 +249,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("overrides", nargs="*", help="Hydra overrides key=value")
     p.add_argument("--from", dest="from_stage", default=None, help="rerun from this stage on")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument(
+        "-m",
+        "--multirun",
+        action="store_true",
+        help="sweep, as Hydra's --multirun: `-m rl.seed=0,1,2` runs a point per value, in "
+        "<run_dir>/sweep/<key=value>/, sharing the stages no swept key reaches",
+    )
+    p.add_argument(
+        "--results",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="copy stage 5's metrics to DIR/<arm>/seed<k>/ (what tools/table1.py reads)",
+    )
     p.set_defaults(func=_cmd_run)
     p = sub.add_parser(
         "report",

@@ -219,10 +219,15 @@ def test_each_recipe_section_is_derived_from_its_stage_config(schema, config, el
         return out
 
     stage, section = defaults(config), defaults(schema)
+    # rl.seed: stage 5's own seed, whose default (null) is the recipe's seed
+    from steer_torchrl.pipeline.schema import RLSchema
+
+    own = {"seed"} if schema is RLSchema else set()
     assert set(stage) - elsewhere <= set(section)  # every stage setting is a recipe key
     for name in set(stage) - elsewhere:
         assert section[name] == stage[name], name
-    assert not elsewhere & set(section)  # and nothing set elsewhere is one twice
+    assert all(section[name] is None for name in own)
+    assert not (elsewhere - own) & set(section)  # and nothing else set elsewhere is one twice
 
 
 ROUNDS_TINY = [

@@ -117,8 +117,8 @@ def dagger_config_of(cfg: DictConfig) -> DAggerConfig:
 
 def rl_config(cfg: DictConfig, arm: str, seed: int | None = None, **overrides: Any):
     """Stage 5's :class:`~steer_torchrl.rl.RLConfig` of ``arm`` in a resolved recipe
-    (``rl``, ``env``, ``collector`` and ``device``; ``seed`` defaults to the run's), with
-    ``overrides``."""
+    (``rl``, ``env``, ``collector`` and ``device``; ``seed`` defaults to ``rl.seed``, else the
+    run's), with ``overrides``."""
     from steer_torchrl.rl import RLConfig
 
     settings = OmegaConf.to_container(cfg.rl, resolve=True)
@@ -127,7 +127,8 @@ def rl_config(cfg: DictConfig, arm: str, seed: int | None = None, **overrides: A
     return RLConfig(
         **(settings | overrides), arm=arm, env=env_of(cfg),
         collector=CollectorConfig.from_mapping(cfg.collector),
-        seed=cfg.seed if seed is None else seed, device=cfg.device,
+        seed=next(s for s in (seed, cfg.rl.get("seed"), cfg.seed) if s is not None),
+        device=cfg.device,
     )  # fmt: skip
 
 

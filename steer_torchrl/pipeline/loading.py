@@ -123,6 +123,8 @@ def _explain(err: Exception, overrides: Sequence[str]) -> str:
         return f"unknown key {key!r}; allowed keys{' of ' + parent if parent else ''}: {allowed}"
     if key:
         return f"bad value for {key!r}: {msg}"
+    if msg.startswith("Ambiguous value for argument"):  # a sweep's syntax, without -m
+        return f"{msg}; to sweep it, add -m (steer-torchrl run RECIPE -m key=a,b)"
     return msg
 
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -87,10 +87,15 @@ def run_recipe(
     progress: bool = True,
     log=print,
     recipe_dirs: Sequence[str | Path] = (),
+    only: Collection[str] | None = None,
 ) -> dict[str, Any]:
     """Run a recipe's stages in order (rounds expanded); returns ``{node: {"status", "metrics"}}``.
 
     ``recipe_dirs``: more directories of recipes and config groups (see :func:`load_recipe`).
+    ``only``: run these nodes alone, and no report (a sweep's shared stages,
+    :mod:`~steer_torchrl.pipeline.sweep`). A stage directory that is a link (a sweep point's
+    shared stage) is replaced by a directory of its own where the stage must run, so a run
+    never writes into another's.
     """
     cfg = load_recipe(name, overrides, recipe_dirs)
     if keyboard_sessions(cfg):  # no display: one line now, not after hours of training
@@ -107,6 +112,8 @@ def run_recipe(
             f"--from {from_stage!r} is not a stage of recipe {name!r}; its stages: {names}"
         )
     forced = set(names[names.index(from_stage) :]) if from_stage else set()
+    if only is not None:
+        nodes = [n for n in nodes if n.name in only]
     # Round 1's artifacts may come from an earlier run; a round's only from its own stages.
     made = existing(run_dir)
     summary: dict[str, Any] = {}
@@ -123,6 +130,8 @@ def run_recipe(
                 summary[node.name] = {"status": "cached", "metrics": info["metrics"]}
                 _register(made, node, run_dir)
                 continue
+        if out.is_symlink():  # another run's stage (a sweep's shared one): not to be written
+            out.unlink()
         previous = json.loads(info_path.read_text()) if info_path.exists() else {}
         if out.exists() and (node.name in forced or previous.get("hash") != digest):
             for ckpt in out.glob("**/checkpoint.pt"):
@@ -145,7 +154,11 @@ def run_recipe(
         summary[node.name] = {"status": "ran", "metrics": metrics}
     write_json(run_dir / "summary.json", summary)
     report = run_dir / "report" / "report.md"
-    if cfg.report and (not report.exists() or any(v["status"] == "ran" for v in summary.values())):
+    if (
+        only is None
+        and cfg.report
+        and (not report.exists() or any(v["status"] == "ran" for v in summary.values()))
+    ):
         log("[report] Table 1, curves, frames with R and S, the agent's MP4")
         log(f"[report] {write_report(run_dir, video_steps=cfg.report_video_steps)}")
     return summary

@@ -193,6 +193,9 @@ _RL_STAGE_ONLY = [
     ("ablation_arm", Optional[str], dataclasses.field(default=None)),  # noqa: UP045
     ("p_reward_seconds", float, ranged(60.0, gt=0.0, what="seconds P drives")),
     ("parallel_arms", int, ranged(1, ge=1, what="arms trained side by side")),
+    # stage 5's own seed (null: the run's ``seed``): ``-m rl.seed=0,1,2`` sweeps stage 5 alone,
+    # on the same P, R and S (pipeline.sweep)
+    ("seed", Optional[int], ranged(None, ge=0, also=(None,), what="stage 5's seed")),  # noqa: UP045
 ]
 RL_STAGE_ONLY = tuple(name for name, _, _ in _RL_STAGE_ONLY)
 
@@ -204,9 +207,10 @@ def _rl_schema() -> type:
         RLConfig,
         "RLSchema",
         """Stage 5 in a recipe: :class:`~steer_torchrl.rl.RLConfig`'s fields and defaults (the
-    arm, env, seed and collector come from the recipe), after which arms to run, the arm
+    arm, env and collector come from the recipe), after which arms to run, the arm
     repeated with the 20%-label reward, how long P drives to measure its own average reward,
-    and how many arms train side by side (one process each, ``rl.threads`` torch threads).
+    how many arms train side by side (one process each, ``rl.threads`` torch threads) and
+    stage 5's seed (``null``: the recipe's ``seed``).
     """,
         exclude=("arm", "env", "seed", "collector", "device"),
         extra=_RL_STAGE_ONLY,

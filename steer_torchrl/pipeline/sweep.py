@@ -1,0 +1,211 @@
+"""Sweeps: a recipe over a grid of settings, each point a cached run, sharing what it can.
+
+``steer-torchrl run RECIPE -m KEY=a,b,c ...`` (Hydra's ``--multirun`` syntax: ``a,b,c``,
+``range(0,5)``, ``choice(...)``; several swept keys make their product) runs one point per
+combination. The evidence for Table 1 is stage 5 over seeds on one P, R and S::
+
+    steer-torchrl run paper -m rl.seed=0,1,2,3,4 --results results/table1/paper
+
+* The stages no swept key reaches (none of their settings, nor any stage they read from) run
+  once, in the recipe's own run directory, cached as ever. ``rl.seed`` reaches stage 5 alone,
+  so the supervised stages are shared; ``seed`` reaches every stage, so each point is a whole
+  run of its own.
+* Each point runs in ``<run_dir>/sweep/<key=value,...>/``, its shared stages links to the
+  run directory's: a point is an ordinary run directory (``config.yaml``, ``report/``, what
+  ``steer-torchrl report`` and ``tools/eval_final.py`` read), cached and resumed per stage.
+* Where every swept key is ``rl.seed``, P's own evaluation (``p_eval.json``, which no seed
+  changes) is made by the first point and copied into the others, as ``tools/run_arms.py``
+  did.
+* ``--results DIR`` copies each arm's ``metrics.csv`` (and ``eval.csv``, ``p_eval.json``,
+  ``eval_final.json``) to ``DIR/[<other keys>/][round_<k>/]<arm>/seed<s>/``: the layout
+  ``tools/table1.py`` reads, ``s`` the point's stage-5 seed. With ``rounds > 1`` each round's
+  arms go under ``round_<k>/``, as ``tools/run_rounds.py`` wrote them.
+
+Examples:
+    >>> from steer_torchrl.pipeline.sweep import grid, point_name
+    >>> fixed, points = grid(["rl.frames=300", "rl.seed=0,1", "rl.arms=[il,il_safety]"])
+    >>> fixed, [point_name(p) for p in points]
+    (['rl.frames=300', 'rl.arms=[il,il_safety]'], ['rl.seed=0', 'rl.seed=1'])
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import shutil
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from steer_torchrl.pipeline.loading import RecipeError, graph, load_recipe
+from steer_torchrl.pipeline.paths import ARTIFACTS, round_name, run_dir_of
+from steer_torchrl.pipeline.rounds import Node
+from steer_torchrl.pipeline.runner import run_recipe
+
+__all__ = ["RESULT_FILES", "SEED_KEYS", "collect_results", "grid", "point_name", "reached", "sweep"]
+
+#: The keys whose value is a point's stage-5 seed, in the order they decide it.
+SEED_KEYS = ("rl.seed", "seed")
+#: What a stage-5 arm's directory holds that ``tools/table1.py`` reads.
+RESULT_FILES = ("metrics.csv", "eval.csv", "p_eval.json", "eval_final.json")
+
+
+def grid(overrides: Sequence[str]) -> tuple[list[str], list[list[str]]]:
+    """``overrides`` split into the fixed ones and the sweep's points (each a list of
+    ``key=value``, one per swept key, in the order given; the product of the swept values)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    try:
+        parsed = OverridesParser.create().parse_overrides(list(overrides))
+    except Exception as err:  # Hydra's grammar errors
+        raise RecipeError(f"bad override: {' '.join(str(err).split())}") from None
+    fixed, axes = [], []
+    for text, ov in zip(overrides, parsed):
+        if not ov.is_sweep_override():
+            fixed.append(text)
+            continue
+        if ov.key_or_group in ("run_dir", "name", "hydra") or ov.key_or_group.startswith("hydra."):
+            raise RecipeError(f"{ov.key_or_group!r} cannot be swept: each point has its own")
+        key = ov.get_key_element()
+        axes.append([f"{key}={value}" for value in ov.sweep_string_iterator()])
+    return fixed, [list(point) for point in itertools.product(*axes)] if axes else []
+
+
+def point_name(point: Sequence[str]) -> str:
+    """A point's directory name: its overrides joined by commas (Hydra's ``override_dirname``)."""
+    return ",".join(point).replace("/", "_")
+
+
+def _key(override: str) -> str:
+    return override.partition("=")[0].lstrip("+~")
+
+
+def _overlaps(key: str, setting: str) -> bool:
+    return key == setting or key.startswith(setting + ".") or setting.startswith(key + ".")
+
+
+def reached(nodes: Sequence[Node], keys: Sequence[str]) -> set[str]:
+    """The nodes a change of ``keys`` reaches: those with a setting that is, holds or lies in
+    one of them, and those that read an artifact a reached node makes (DAgger's P stands in
+    for imitation's downstream: :func:`~steer_torchrl.pipeline.paths.downstream_policy`)."""
+    out: set[str] = set()
+    made_by_reached: set[str] = set()
+    for node in nodes:
+        needs = {key for key, _ in node.sdef.input_marks()}
+        if "policy" in needs:
+            needs.add("corrected_policy")
+        if any(_overlaps(k, s) for k in keys for s in node.sdef.settings) or (
+            needs & made_by_reached
+        ):
+            out.add(node.name)
+            made_by_reached |= set(node.sdef.outputs)
+    return out
+
+
+def _link(point_dir: Path, run_dir: Path, name: str) -> None:
+    """``point_dir/name`` -> ``run_dir/name`` (relative), unless the point has its own."""
+    link, target = point_dir / name, run_dir / name
+    if link.exists() and not link.is_symlink():
+        return  # the point ran it itself once (e.g. with --from): its own stays
+    link.parent.mkdir(parents=True, exist_ok=True)
+    if link.is_symlink():
+        link.unlink()
+    link.symlink_to(os.path.relpath(target, link.parent), target_is_directory=True)
+
+
+def _stage5_seed(cfg) -> int:
+    return int(cfg.rl.seed if cfg.rl.get("seed") is not None else cfg.seed)
+
+
+def collect_results(point_dir: Path, cfg, point: Sequence[str], results: Path) -> list[Path]:
+    """Copy a point's stage-5 files to ``results`` in ``tools/table1.py``'s layout."""
+    rest = [o for o in point if _key(o) not in SEED_KEYS]
+    root = results / point_name(rest) if rest else results
+    seed = _stage5_seed(cfg)
+    copied = []
+    for k in range(1, cfg.rounds + 1):
+        rl_dir = point_dir / round_name(ARTIFACTS["q"], k)
+        dest_root = root / f"round_{k}" if cfg.rounds > 1 else root
+        for metrics in sorted(rl_dir.glob("*/metrics.csv")):
+            dest = dest_root / metrics.parent.name / f"seed{seed}"
+            dest.mkdir(parents=True, exist_ok=True)
+            for name in RESULT_FILES:
+                if (metrics.parent / name).exists():
+                    shutil.copyfile(metrics.parent / name, dest / name)
+            copied.append(dest)
+    return copied
+
+
+def sweep(
+    name: str,
+    overrides: Sequence[str],
+    from_stage: str | None = None,
+    progress: bool = True,
+    log=print,
+    recipe_dirs: Sequence[str | Path] = (),
+    results: str | Path | None = None,
+) -> dict[str, Any]:
+    """Run recipe ``name`` at every point of the swept ``overrides``; returns
+    ``{point: summary}`` (``"shared"``: the shared stages' run), each as
+    :func:`~steer_torchrl.pipeline.runner.run_recipe` returns it.
+
+    Every point is loaded and validated before any stage runs.
+    """
+    fixed, points = grid(overrides)
+    if not points:
+        raise RecipeError(
+            "-m: nothing to sweep; give a key with several values, e.g. rl.seed=0,1,2"
+        )
+    base = load_recipe(name, fixed, recipe_dirs)
+    run_dir = run_dir_of(base)
+    names = [n.name for n in graph(base)]
+    if from_stage is not None and from_stage not in names:
+        raise RecipeError(
+            f"--from {from_stage!r} is not a stage of recipe {name!r}; its stages: {names}"
+        )
+    cfgs = []
+    for point in points:
+        cfg = load_recipe(name, [*fixed, *point], recipe_dirs)
+        if [n.name for n in graph(cfg)] != names:
+            raise RecipeError(
+                f"-m {point_name(point)} changes the stage graph; a sweep varies settings, "
+                "not stages or rounds: run such recipes one by one"
+            )
+        cfgs.append(cfg)
+    keys = sorted({_key(o) for point in points for o in point})
+    own = reached(graph(base), keys)
+    shared = [n for n in names if n not in own]
+    out: dict[str, Any] = {}
+    if shared:
+        log(f"[sweep] shared by every point, in {run_dir}/: {', '.join(shared)}")
+        out["shared"] = run_recipe(
+            name, fixed, from_stage=from_stage if from_stage in shared else None,
+            progress=progress, log=log, recipe_dirs=recipe_dirs, only=shared,
+        )  # fmt: skip
+    # --from a shared stage reruns it once (above) and, in each point, what it reaches.
+    start = names.index(from_stage) if from_stage else None
+    point_from = next((n for n in names[start:] if n in own), None) if start is not None else None
+    share_p_eval = all(k == "rl.seed" for k in keys)
+    first_dir = None
+    for point, cfg in zip(points, cfgs):
+        point_dir = run_dir / "sweep" / point_name(point)
+        for stage in shared:
+            _link(point_dir, run_dir, stage)
+        if share_p_eval and first_dir is not None:
+            for p_eval in (first_dir / ARTIFACTS["q"]).glob("*/p_eval.json"):
+                dest = point_dir / ARTIFACTS["q"] / p_eval.parent.name / "p_eval.json"
+                if not dest.exists():
+                    dest.parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copyfile(p_eval, dest)
+        log(f"[sweep] {point_name(point)} in {point_dir}/")
+        where = str(point_dir).replace("\\", "\\\\").replace("'", "\\'")
+        out[point_name(point)] = run_recipe(
+            name, [*fixed, *point, f"run_dir='{where}'"], from_stage=point_from,
+            progress=progress, log=log, recipe_dirs=recipe_dirs,
+        )  # fmt: skip
+        first_dir = first_dir or point_dir
+        if results is not None:
+            collect_results(point_dir, cfg, point, Path(results))
+    if results is not None:
+        log(f"[sweep] stage 5's metrics in {results}/ (python tools/table1.py {results})")
+    return out

@@ -1,0 +1,85 @@
+"""Sweeps (``steer-torchrl run RECIPE -m key=a,b``): the points, the stages they share, the
+results layout tools/table1.py reads."""
+
+import json
+
+import pytest
+
+from steer_torchrl.cli import main
+from steer_torchrl.pipeline import RecipeError, graph, load_recipe
+from steer_torchrl.pipeline.sweep import grid, reached, sweep
+from tests.test_recipes import ROUNDS_TINY
+
+
+def test_grid_is_the_product_of_the_swept_keys():
+    fixed, points = grid(["rl.frames=30", "rl.seed=0,1", "stage.imitation.lr=range(1,3)"])
+    assert fixed == ["rl.frames=30"]
+    assert points == [
+        ["rl.seed=0", "stage.imitation.lr=1"],
+        ["rl.seed=0", "stage.imitation.lr=2"],
+        ["rl.seed=1", "stage.imitation.lr=1"],
+        ["rl.seed=1", "stage.imitation.lr=2"],
+    ]
+    assert grid(["rl.arms=[il,il_safety]"]) == (["rl.arms=[il,il_safety]"], [])
+    with pytest.raises(RecipeError, match="cannot be swept"):
+        grid(["run_dir=a,b"])
+
+
+def test_a_swept_key_reaches_its_stages_and_what_reads_them():
+    nodes = graph(load_recipe("paper"))
+    assert reached(nodes, ["rl.seed"]) == {"rl"}
+    assert reached(nodes, ["stage.safety"]) == {"safety", "rl"}
+    assert reached(nodes, ["seed"]) == {n.name for n in nodes}
+    assert "record_demos" not in reached(nodes, ["stage.imitation.lr"])
+    assert reached(nodes, ["report"]) == set()
+
+
+def test_a_comma_value_without_m_says_to_sweep(capsys):
+    assert main(["show", "quickstart", "rl.seed=0,1"]) == 2
+    assert "add -m" in capsys.readouterr().err
+
+
+def test_run_m_runs_a_point_per_value(tmp_path, capsys):
+    over = [f"run_dir={tmp_path}", "stages=[record_demos]", "record.demos_frames=20"]
+    over += ["report=false", "report_video_steps=1,2"]
+    assert main(["run", "quickstart", "--quiet", "-m", *over]) == 0
+    assert (
+        f"done: 2 point(s), 1 stage run(s); points in {tmp_path}/sweep/" in capsys.readouterr().out
+    )
+    # report_video_steps reaches no stage: one recording, and each point links to it
+    for point in ("report_video_steps=1", "report_video_steps=2"):
+        assert (tmp_path / "sweep" / point / "record_demos").is_symlink()
+        assert (tmp_path / "sweep" / point / "config.yaml").exists()
+
+
+def test_stage5_seeds_share_the_supervised_stages_and_write_table1s_layout(tmp_path):
+    quiet = {"progress": False, "log": lambda *_: None}
+    over = [*ROUNDS_TINY, f"run_dir={tmp_path}", "rl.seed=3,4"]
+    results = tmp_path / "results"
+    first = sweep("quickstart", over, results=results, **quiet)
+    assert list(first) == ["shared", "rl.seed=3", "rl.seed=4"]
+    assert "rl" not in first["shared"] and first["shared"]["safety"]["status"] == "ran"
+    for point in ("rl.seed=3", "rl.seed=4"):
+        assert first[point]["rl"]["status"] == "ran"
+        assert {v["status"] for k, v in first[point].items() if k != "rl"} == {"cached"}
+        point_dir = tmp_path / "sweep" / point
+        assert (point_dir / "imitation").is_symlink()  # P, R and S trained once
+        assert not (point_dir / "rl").is_symlink()
+    # Each point's stage 5 ran with its own seed, into the layout tools/table1.py reads.
+    for seed in (3, 4):
+        assert (results / "il_safety" / f"seed{seed}" / "metrics.csv").exists()
+    hashes = {
+        json.loads((tmp_path / "sweep" / p / "rl" / "stage.json").read_text())["hash"]
+        for p in ("rl.seed=3", "rl.seed=4")
+    }
+    assert len(hashes) == 2  # the seed is in stage 5's settings
+    # Rerun: every point is cached; --from a shared stage reruns it once and stage 5 per point.
+    again = sweep("quickstart", over, **quiet)
+    assert all(v["status"] == "cached" for s in again.values() for v in s.values())
+    redo = sweep("quickstart", over, from_stage="safety", **quiet)
+    assert redo["shared"]["safety"]["status"] == "ran"
+    assert redo["shared"]["imitation"]["status"] == "cached"
+    for point in ("rl.seed=3", "rl.seed=4"):
+        assert redo[point]["safety"]["status"] == "cached"  # the link, to the rerun one
+        assert redo[point]["rl"]["status"] == "ran"
+        assert (tmp_path / "sweep" / point / "safety").is_symlink()
