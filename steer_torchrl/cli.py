@@ -226,6 +226,87 @@ def _cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parse_bool(text: str) -> bool:
+    if text.lower() in ("1", "true", "yes", "on"):
+        return True
+    if text.lower() in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+
+
+def rl_parser() -> argparse.ArgumentParser:
+    """``steer-torchrl rl``'s options: one per :class:`~steer_torchrl.rl.RLConfig` field (its
+    default, its choices), the artifacts, the track and the collector."""
+    import dataclasses
+
+    from steer_torchrl.envs import EnvConfig
+    from steer_torchrl.models.cnn import CONV_DTYPES
+    from steer_torchrl.rl.collectors import BACKENDS
+    from steer_torchrl.rl.config import ARMS, RESTART_MODES, RLConfig
+
+    parser = argparse.ArgumentParser(
+        prog="steer-torchrl rl",
+        description="Stage 5 alone, from artifacts: double DQN on the learned reward (rerun "
+        "the command to resume). Prints the run's summary as one JSON line.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument("--out", required=True, help="run directory (rerun to resume)")
+    for name in ("policy", "reward", "safety"):
+        parser.add_argument(f"--{name}", help=f"{name}.pt from its stage")
+    parser.add_argument("--track", default=EnvConfig().game.track, help="game track")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--collector", default="sync", choices=BACKENDS, help="who steps the env (collectors)"
+    )
+    parser.add_argument("--num-collectors", type=int, default=1, help="collector workers")
+    parser.add_argument("--debug", action="store_true", help=_DEBUG_HELP)
+    for f in dataclasses.fields(RLConfig):
+        if f.name not in ("env", "collector"):
+            kind = type(f.default) if f.default is not None else float
+            if kind is bool:  # argparse's bool("false") is True
+                kind = _parse_bool
+            parser.add_argument(
+                f"--{f.name.replace('_', '-')}",
+                type=kind,
+                default=f.default,
+                choices={
+                    "arm": ARMS,
+                    "conv_dtype": ["auto", *sorted(CONV_DTYPES)],
+                    "restart": RESTART_MODES,
+                }.get(f.name),
+                help="RLConfig." + f.name,
+            )
+    return parser
+
+
+def _cmd_rl(args: argparse.Namespace) -> int:
+    import dataclasses
+    import json
+
+    from steer_torchrl.envs import EnvConfig
+    from steer_torchrl.rl import RLConfig, rl
+    from steer_torchrl.rl.collectors import CollectorConfig
+
+    parser = rl_parser()
+    given = vars(parser.parse_args(args.rl_args))
+    env = EnvConfig()
+    env.game.track = given.pop("track")
+    collector = CollectorConfig(given.pop("collector"), given.pop("num_collectors"))
+    fields = {f.name for f in dataclasses.fields(RLConfig)}
+    try:
+        cfg = RLConfig(
+            env=env, collector=collector, **{k: v for k, v in given.items() if k in fields}
+        )
+    except ValueError as err:  # one line, exit 2, as argparse's own errors
+        parser.error(str(err))
+    result = rl(
+        cfg, given["out"], given["policy"], given["reward"], given["safety"],
+        not given["no_progress"],
+    )  # fmt: skip
+    print(json.dumps({k: v for k, v in result.items() if k != "rows"}))
+    return 0
+
+
 _DEBUG_HELP = "on an internal error, show its traceback"
 
 
@@ -322,6 +403,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_record)
+    p = sub.add_parser(
+        "rl",
+        add_help=False,  # `steer-torchrl rl --help`: rl_parser's, with every RLConfig field
+        help="stage 5 alone, from artifacts: one arm on a policy.pt, reward.pt and safety.pt "
+        "(`steer-torchrl rl --help` lists every setting)",
+    )
+    p.set_defaults(func=_cmd_rl, rl_args=[])
     p = sub.add_parser("inspect", help="describe recordings: samples, duration, channels, labels")
     p.add_argument("files", nargs="+", help=".mcap recordings")
     p.set_defaults(func=_cmd_inspect)
@@ -353,6 +441,12 @@ def _is_write_failure(err: BaseException) -> bool:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # `rl`'s own options (rl_parser) are not the main parser's: all after `rl` goes to it.
+    command = next((i for i, a in enumerate(argv) if not a.startswith("-")), None)
+    rl_args = None
+    if command is not None and argv[command] == "rl":
+        argv, rl_args = argv[: command + 1], argv[command + 1 :]
     # Options may come between the overrides (`run quickstart --quiet seed=1`), as with Hydra:
     # argparse stops a positional list at the first option, so what it leaves are overrides.
     args, rest = parser.parse_known_args(argv)
@@ -361,12 +455,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         if bad:
             parser.error(f"unrecognized arguments: {' '.join(bad)}")  # one line, exit 2
         args.overrides = [*args.overrides, *rest]
+    if rl_args is not None:
+        args.debug = args.debug or "--debug" in rl_args
+        args.rl_args = [a for a in rl_args if a != "--debug"]
     func: Callable | None = getattr(args, "func", None)
     if func is None:
         parser.print_help()
         return 2
-    # run: SIGTERM unwinds as Ctrl-C does (workers shut down, one line says where to resume)
-    stop = sigterm_as_interrupt() if args.command == "run" else contextlib.nullcontext()
+    # run and rl: SIGTERM unwinds as Ctrl-C does (workers shut down, one line says where to
+    # resume)
+    stop = sigterm_as_interrupt() if args.command in ("run", "rl") else contextlib.nullcontext()
     try:
         with stop:
             return int(func(args) or 0)

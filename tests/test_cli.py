@@ -132,7 +132,8 @@ def test_a_stopped_run_is_one_line_with_its_exit_code_and_sigterm_is_an_interrup
     monkeypatch, capsys
 ):
     # rl/loop.py raises RunStopped (a dead worker: 1; Ctrl-C: 130; SIGTERM: 143) with where
-    # the checkpoint is; `run` turns SIGTERM into an interrupt while it runs, and only then.
+    # the checkpoint is; `run` and `rl` turn SIGTERM into an interrupt while they run, and
+    # only then.
     import signal
 
     from steer_torchrl.errors import RunStopped
@@ -145,13 +146,14 @@ def test_a_stopped_run_is_one_line_with_its_exit_code_and_sigterm_is_an_interrup
         signal.raise_signal(signal.SIGTERM)  # outside stage 5's loop: "interrupted"
 
     before = signal.getsignal(signal.SIGTERM)
-    for func, code, says in ((stopped, 1, "run: collector worker 0 died (killed by SIGKILL)"),
-                             (sigterm, 143, "run: interrupted")):  # fmt: skip
-        monkeypatch.setattr(cli, "_cmd_run", func)
-        assert cli.main(["run", "quickstart"]) == code
-        err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and err[0].startswith(f"steer-torchrl {says}"), err
-        assert signal.getsignal(signal.SIGTERM) is before
+    for command, argv in (("run", ["run", "quickstart"]), ("rl", ["rl", "--out", "r"])):
+        for func, code, says in ((stopped, 1, "collector worker 0 died (killed by SIGKILL)"),
+                                 (sigterm, 143, "interrupted")):  # fmt: skip
+            monkeypatch.setattr(cli, f"_cmd_{command}", func)
+            assert cli.main(argv) == code
+            err = capsys.readouterr().err.strip().splitlines()
+            assert len(err) == 1 and err[0].startswith(f"steer-torchrl {command}: {says}"), err
+            assert signal.getsignal(signal.SIGTERM) is before
 
 
 @pytest.mark.parametrize(

@@ -17,6 +17,7 @@ from tensordict import TensorDict
 
 from steer_torchrl.artifacts import load_network
 from steer_torchrl.checkpoint import load_artifact
+from steer_torchrl.cli import main
 from steer_torchrl.devices import resolve_device
 from steer_torchrl.models import PaperCNN
 from steer_torchrl.rl import (
@@ -29,7 +30,6 @@ from steer_torchrl.rl import (
     rl,
     set_policy_evaluation,
 )
-from steer_torchrl.rl.__main__ import main
 
 # Tiny budgets: 10-frame batches and epochs, 4-sample minibatches, one update per 2 frames.
 TINY = TINY_RL
@@ -170,7 +170,7 @@ def test_policy_evaluation_phase_leaves_the_trunk_as_p_made_it(nets, tmp_path):
 def test_sigkill_then_rerun_continues_the_run(frozen_layers, nets, tmp_path):
     # frozen_layers=4: the fast path's memory (feature rows, not screens) resumes as well
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "steer_torchrl.rl", "--out", str(out), "--arm",
+    cmd = [sys.executable, "-m", "steer_torchrl", "rl", "--out", str(out), "--arm",
            "il_safety", "--policy", nets["policy"], "--reward", nets["reward"], "--safety",
            nets["safety"], "--no-progress", "--frozen-layers", str(frozen_layers)]  # fmt: skip
     for key, value in {**TINY, "frames": 60, "policy_eval_frames": 20}.items():
@@ -209,12 +209,12 @@ def test_sigkill_then_rerun_continues_the_run(frozen_layers, nets, tmp_path):
 
 def test_cli_help_and_config_errors(capsys, tmp_path):
     with pytest.raises(SystemExit) as exit_:
-        main(["--help"])
+        main(["rl", "--help"])
     assert exit_.value.code == 0 and "--policy-eval-frames" in capsys.readouterr().out
     for bad, say in ((["--frames", "33"], "multiple of frames_per_batch"),
                      (["--conv-dtype", "half"], "invalid choice")):  # fmt: skip
         with pytest.raises(SystemExit) as exit_:
-            main(["--out", str(tmp_path), *bad])
+            main(["rl", "--out", str(tmp_path), *bad])
         err = capsys.readouterr().err
         assert exit_.value.code == 2 and say in err and "Traceback" not in err
     with pytest.raises(ValueError, match="multiple of frames_per_batch"):

@@ -35,7 +35,7 @@ def _env() -> dict[str, str]:
 
 
 def _cmd(out, nets, backend) -> list[str]:
-    cmd = [sys.executable, "-m", "steer_torchrl.rl", "--out", str(out), "--arm", "il_safety",
+    cmd = [sys.executable, "-m", "steer_torchrl", "rl", "--out", str(out), "--arm", "il_safety",
            "--policy", nets["policy"], "--reward", nets["reward"], "--safety", nets["safety"],
            "--no-progress", "--collector", backend, "--num-collectors", "2"]  # fmt: skip
     for key, value in {**TINY_RL, "frames": FRAMES}.items():
@@ -161,7 +161,7 @@ def test_a_killed_worker_stops_the_run_in_one_line_and_the_rerun_resumes(backend
     lines = _stderr_lines(err)
     assert proc.returncode == 1 and len(lines) == 1, err[-3000:]
     said = re.fullmatch(
-        r"python -m steer_torchrl\.rl: collector worker [01] died \(killed by SIGKILL\) at (\d+) "
+        r"steer-torchrl rl: collector worker [01] died \(killed by SIGKILL\) at (\d+) "
         rf"of {FRAMES} frames; saved the run to (.+): rerun the same command to resume from it",
         lines[0],
     )
@@ -210,7 +210,7 @@ def test_a_signal_on_the_learner_is_one_line_no_orphan_and_a_resume(
     lines = _stderr_lines(err)
     assert proc.returncode == code and len(lines) == 1, err[-3000:]  # no leaked-semaphore warning
     said = re.fullmatch(
-        rf"python -m steer_torchrl\.rl: stopped by {name} at (\d+) of {FRAMES} frames; the last "
+        rf"steer-torchrl rl: stopped by {name} at (\d+) of {FRAMES} frames; the last "
         r"checkpoint, at (\d+) frames, is (.+): rerun the same command to resume from it",
         lines[0],
     )
