@@ -83,3 +83,32 @@ def test_stage5_seeds_share_the_supervised_stages_and_write_table1s_layout(tmp_p
         assert redo[point]["safety"]["status"] == "cached"  # the link, to the rerun one
         assert redo[point]["rl"]["status"] == "ran"
         assert (tmp_path / "sweep" / point / "safety").is_symlink()
+
+
+def test_rounds_over_stage5_seeds_each_label_their_own_agents_states(tmp_path):
+    from steer_torchrl.data import summarize
+
+    quiet = {"progress": False, "log": lambda *_: None}
+    results = tmp_path / "results"
+    over = [*ROUNDS_TINY, f"run_dir={tmp_path}", "rl.seed=0,1"]
+    first = sweep("rounds", over, results=results, **quiet)
+    assert "round_2/record_reward" not in first["shared"]  # it follows stage 5
+    labels = []
+    for seed in (0, 1):
+        point = tmp_path / "sweep" / f"rl.seed={seed}"
+        rec = point / "round_2" / "record_reward" / "reward-labels.mcap"
+        # Round 2's labels were given while this seed's round-1 agent drove ...
+        assert summarize(rec)["instructor"] == "RewardLabeller watching rl/il_safety/q.pt"
+        labels.append(summarize(rec))
+        # ... and its R learned from both rounds' labels (the shared 120 and these 120).
+        assert (
+            first[f"rl.seed={seed}"]["round_2/reward_induction"]["metrics"]["union_samples"] == 240
+        )
+        rows = (results / "round_2" / "il_safety" / f"seed{seed}" / "metrics.csv").read_text()
+        head, last = rows.splitlines()[0].split(","), rows.splitlines()[-1].split(",")
+        assert last[head.index("avg_judge_reward")] not in ("", "nan")  # by round 1's R
+        assert (results / "round_1" / "il_safety" / f"seed{seed}" / "metrics.csv").exists()
+        assert (results / "round_2" / f"seed{seed}" / "record_reward.json").exists()
+    assert labels[0] != labels[1]  # the two seeds' agents drove differently
+    again = sweep("rounds", over, **quiet)
+    assert all(v["status"] == "cached" for s in again.values() for v in s.values())

@@ -40,6 +40,7 @@ __all__ = [
     "rl_config",
     "rl_configs",
     "safety_config_of",
+    "stage5_seed",
     "stage_configs",
     "train_of",
     "unsupervised_config_of",
@@ -115,6 +116,11 @@ def dagger_config_of(cfg: DictConfig) -> DAggerConfig:
                         record=record_config_of(cfg), seed=cfg.seed)  # fmt: skip
 
 
+def stage5_seed(cfg: DictConfig) -> int:
+    """Stage 5's seed: ``rl.seed``, else the run's ``seed``; the rounds after it take it too."""
+    return int(cfg.seed if cfg.rl.get("seed") is None else cfg.rl.seed)
+
+
 def rl_config(cfg: DictConfig, arm: str, seed: int | None = None, **overrides: Any):
     """Stage 5's :class:`~steer_torchrl.rl.RLConfig` of ``arm`` in a resolved recipe
     (``rl``, ``env``, ``collector`` and ``device``; ``seed`` defaults to ``rl.seed``, else the
@@ -127,8 +133,7 @@ def rl_config(cfg: DictConfig, arm: str, seed: int | None = None, **overrides: A
     return RLConfig(
         **(settings | overrides), arm=arm, env=env_of(cfg),
         collector=CollectorConfig.from_mapping(cfg.collector),
-        seed=next(s for s in (seed, cfg.rl.get("seed"), cfg.seed) if s is not None),
-        device=cfg.device,
+        seed=stage5_seed(cfg) if seed is None else seed, device=cfg.device,
     )  # fmt: skip
 
 

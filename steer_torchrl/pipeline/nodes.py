@@ -40,7 +40,7 @@ from steer_torchrl.stages.dagger import dagger
 from steer_torchrl.stages.evaluate import drive_policy
 from steer_torchrl.stages.recording import record_stage
 
-__all__ = ["STAGES", "STAGE_OF", "StageDef", "frames_of"]
+__all__ = ["STAGES", "STAGE_OF", "StageDef", "frames_of", "rl_stage"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,17 +148,20 @@ def _safety(cfg, out, inputs, progress):
     return safety(scfg, data, out, inputs["policy"], progress, logger=logger_of(cfg))
 
 
-def _rl(cfg, out, inputs, progress):
-    """Stage 5 once per arm (``rl.arms``), each in ``rl/<arm>/``; plus P's own average reward."""
+def rl_stage(cfg, out, inputs, progress, judge: Path | None = None):
+    """Stage 5 once per arm (``rl.arms``), each in ``rl/<arm>/``; plus P's own average reward.
+    ``judge``: the R every arm is also judged by (``avg_judge_reward``; a round's: round 1's)."""
     arms, ablation = list(cfg.rl.arms), cfg.rl.ablation_arm
     plan = [(arm, arm, inputs["reward"]) for arm in arms]
     if ablation and "reward_ablation" in inputs:
         plan.append((f"{ablation}_reward_ablation", ablation, inputs["reward_ablation"]))
     # Every arm is judged by the full-label R (the paper's R_lane), the ablation arm included.
+    judges = [judge or (inputs["reward"] if reward != inputs["reward"] else None)
+              for _, _, reward in plan]  # fmt: skip
     jobs = [
         (rl_config(cfg, arm), out / name, inputs["policy"], reward, inputs["safety"])
-        + ((inputs["reward"],) if reward != inputs["reward"] else ())
-        for name, arm, reward in plan
+        + ((judged,) if judged is not None else ())
+        for (name, arm, reward), judged in zip(plan, judges)
     ]
     done = run_arms(jobs, cfg.rl.parallel_arms, progress, logger_of(cfg))
     results = {name: {k: v for k, v in res.items() if k != "rows"}
@@ -229,7 +232,7 @@ STAGES: dict[str, StageDef] = {
         "stage 4: S(s) and its threshold",
     ),
     "rl": StageDef(
-        _rl, ("policy", "reward", "safety", "reward_ablation?"), ("q",),
+        rl_stage, ("policy", "reward", "safety", "reward_ablation?"), ("q",),
         ("env", "rl", "collector", "seed", "device"),
         "stage 5: double DQN on the learned reward, with the safety module, per arm",
     ),

@@ -19,8 +19,13 @@ from typing import Any
 from omegaconf import DictConfig
 
 from steer_torchrl.artifacts import load_network, safety_threshold
-from steer_torchrl.pipeline.configs import logger_of, recording_config_of, reward_config_of
-from steer_torchrl.pipeline.nodes import STAGE_OF, STAGES, StageDef
+from steer_torchrl.pipeline.configs import (
+    logger_of,
+    recording_config_of,
+    reward_config_of,
+    stage5_seed,
+)
+from steer_torchrl.pipeline.nodes import STAGE_OF, STAGES, StageDef, rl_stage
 from steer_torchrl.pipeline.paths import ARTIFACTS, q_path, recordings, round_name
 from steer_torchrl.stages import reward_induction
 from steer_torchrl.stages.recording import agent_labeller, session
@@ -81,7 +86,7 @@ def record_watching_agent(
     """The instructor labels, into ``path``, the states that arm ``arm``'s agent (its Q at
     ``q``, with the safety module for a safety arm) visits: a round's ``record_reward``.
 
-    Used by the recipe's rounds and by ``tools/run_rounds.py`` (one round-1 agent per seed).
+    Used by the recipe's rounds.
     """
     from steer_torchrl.rl import RLConfig, SafeAgent
 
@@ -115,7 +120,7 @@ def reward_from_rounds(
     cfg: DictConfig, out: Path, label_artifacts: list[Path], policy: Path, progress: bool = True
 ) -> dict[str, Any]:
     """R trained on the labels of several rounds together, from P's trunk: a round's
-    ``reward_induction`` (also ``tools/run_rounds.py``'s); ``cfg.seed`` seeds it."""
+    ``reward_induction``; ``cfg.seed`` seeds it."""
     from steer_torchrl.data.frames import FrameDataset
     from steer_torchrl.pipeline.configs import env_of
 
@@ -133,7 +138,7 @@ def _record_agent(k: int):
         return record_watching_agent(
             cfg, out / "reward-labels.mcap", q_path(inputs["q"], arm), arm,
             inputs["policy"], inputs["safety"],
-            seed=cfg.seed + 1000 * (k - 1),  # other episodes and bursts than round 1's
+            seed=stage5_seed(cfg) + 1000 * (k - 1),  # other episodes and bursts than round 1's
             who=q_path(round_name(ARTIFACTS["q"], k - 1), arm).as_posix(), progress=progress,
         )  # fmt: skip
 
@@ -141,7 +146,16 @@ def _record_agent(k: int):
 
 
 def _reward_union(cfg: DictConfig, out: Path, inputs: dict[str, Any], progress: bool):
+    cfg = cfg.copy()
+    cfg.seed = stage5_seed(cfg)  # a round continues its stage 5's run, seed included
     return reward_from_rounds(cfg, out, inputs["reward_labels"], inputs["policy"], progress)
+
+
+def _rl_judged(cfg: DictConfig, out: Path, inputs: dict[str, Any], progress: bool):
+    """A round's stage 5 on its own R, every arm also judged by round 1's
+    (``avg_judge_reward``), so rewards compare across rounds."""
+    rewards = inputs["reward"]
+    return rl_stage(cfg, out, {**inputs, "reward": rewards[-1]}, progress, judge=rewards[0])
 
 
 def round_stages(k: int) -> dict[str, StageDef]:
@@ -158,23 +172,27 @@ def round_stages(k: int) -> dict[str, StageDef]:
       reward, so its values would be wrong under the new R, and every round then gets the
       same budget from the same start, so rounds are compared on the reward alone.
       Continuing from round ``k-1``'s Q would need a Q-initialisation input in
-      :func:`steer_torchrl.rl.rl`, which it does not have.
+      :func:`steer_torchrl.rl.rl`, which it does not have. Every arm is also judged by
+      round 1's R (``avg_judge_reward``).
+    * A round continues its stage 5's run: its labelling and its R are seeded by stage 5's
+      seed (``rl.seed``, else ``seed``: :func:`~steer_torchrl.pipeline.configs.stage5_seed`),
+      so a sweep of ``rl.seed`` repeats the rounds per seed, each on its own agents.
     """
     rl = STAGES["rl"]
     return {
         "record_reward": StageDef(
             _record_agent(k), ("policy", "safety", "q<"), ("reward_labels",),
-            ("env", "record", "instructor.kind", "seed", "rounds_arm", "rl.safety_threshold",
-             "rl.safety_hold"),
+            ("env", "record", "instructor.kind", "seed", "rl.seed", "rounds_arm",
+             "rl.safety_threshold", "rl.safety_hold"),
             f"round {k}: the instructor labels states round {k - 1}'s agent (rounds_arm) visits",
         ),
         "reward_induction": StageDef(
             _reward_union, ("reward_labels*", "policy"), ("reward",),
-            STAGES["reward_induction"].settings,
+            (*STAGES["reward_induction"].settings, "rl.seed"),
             f"round {k}: R(s) from the labels of rounds 1-{k} (MSE), from P's trunk",
         ),
         "rl": StageDef(
-            rl.fn, ("policy", "reward", "safety"), ("q",), rl.settings,
+            _rl_judged, ("policy", "reward*", "safety"), ("q",), rl.settings,
             f"round {k}: stage 5 again on round {k}'s R, Q afresh from its arm's init, per arm",
         ),
     }  # fmt: skip

@@ -19,7 +19,9 @@ combination. The evidence for Table 1 is stage 5 over seeds on one P, R and S::
 * ``--results DIR`` copies each arm's ``metrics.csv`` (and ``eval.csv``, ``p_eval.json``,
   ``eval_final.json``) to ``DIR/[<other keys>/][round_<k>/]<arm>/seed<s>/``: the layout
   ``tools/table1.py`` reads, ``s`` the point's stage-5 seed. With ``rounds > 1`` each round's
-  arms go under ``round_<k>/``, as ``tools/run_rounds.py`` wrote them.
+  arms go under ``round_<k>/``, and its labels' and R's ``stage.json`` to
+  ``round_<k>/seed<s>/{record_reward,reward_induction}.json`` (``tools/run_rounds.py``'s
+  layout, which ``tools/compare.py`` reads).
 
 Examples:
     >>> from steer_torchrl.pipeline.sweep import grid, point_name
@@ -37,9 +39,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from steer_torchrl.pipeline.configs import stage5_seed
 from steer_torchrl.pipeline.loading import RecipeError, graph, load_recipe
 from steer_torchrl.pipeline.paths import ARTIFACTS, round_name, run_dir_of
-from steer_torchrl.pipeline.rounds import Node
+from steer_torchrl.pipeline.rounds import ROUND_STAGES, Node
 from steer_torchrl.pipeline.runner import run_recipe
 
 __all__ = ["RESULT_FILES", "SEED_KEYS", "collect_results", "grid", "point_name", "reached", "sweep"]
@@ -113,15 +116,11 @@ def _link(point_dir: Path, run_dir: Path, name: str) -> None:
     link.symlink_to(os.path.relpath(target, link.parent), target_is_directory=True)
 
 
-def _stage5_seed(cfg) -> int:
-    return int(cfg.rl.seed if cfg.rl.get("seed") is not None else cfg.seed)
-
-
 def collect_results(point_dir: Path, cfg, point: Sequence[str], results: Path) -> list[Path]:
     """Copy a point's stage-5 files to ``results`` in ``tools/table1.py``'s layout."""
     rest = [o for o in point if _key(o) not in SEED_KEYS]
     root = results / point_name(rest) if rest else results
-    seed = _stage5_seed(cfg)
+    seed = stage5_seed(cfg)
     copied = []
     for k in range(1, cfg.rounds + 1):
         rl_dir = point_dir / round_name(ARTIFACTS["q"], k)
@@ -133,6 +132,12 @@ def collect_results(point_dir: Path, cfg, point: Sequence[str], results: Path) -
                 if (metrics.parent / name).exists():
                     shutil.copyfile(metrics.parent / name, dest / name)
             copied.append(dest)
+        for stage in ROUND_STAGES[:-1] if k > 1 else ():  # a round's labels and R
+            info = point_dir / round_name(stage, k) / "stage.json"
+            if info.exists():
+                dest = dest_root / f"seed{seed}" / f"{stage}.json"
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(info, dest)
     return copied
 
 
