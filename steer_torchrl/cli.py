@@ -23,6 +23,7 @@ from pathlib import Path
 from steer_torchrl import __version__
 from steer_torchrl.display import use_video_driver
 from steer_torchrl.errors import RunStopped, Terminated, UserError, sigterm_as_interrupt
+from steer_torchrl.instructors.kinds import INSTRUCTORS
 
 __all__ = ["UserError", "build_parser", "main"]
 
@@ -78,7 +79,9 @@ def _load_driving_policy(path: str):
 
 
 def _cmd_record(args: argparse.Namespace) -> int:
-    keyboard = args.instructor == "keyboard"
+    from steer_torchrl.instructors.kinds import by_a_person
+
+    keyboard = by_a_person(args.instructor)
     driver = use_video_driver(window=keyboard)  # before pygame loads; no display: one line
     if args.frames < 1:
         raise UserError("--frames must be at least 1")
@@ -394,8 +397,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="the .mcap file to write")
     p.add_argument(
         "--instructor",
-        choices=["scripted", "keyboard"],
-        default="scripted",
+        choices=INSTRUCTORS,
+        default=INSTRUCTORS[0],
         help="scripted stand-in, or you at the keyboard, in a window: arrows steer (demos, "
         "safety), hold G/B for good/bad (reward-labels) or B while unsafe (safety), P pauses, "
         "Esc ends and keeps the file",

@@ -45,6 +45,7 @@ from tensordict import TensorDictBase
 
 from steer_torchrl.display import use_video_driver
 from steer_torchrl.game.dynamics import STEER_LEFT, STEER_NONE, STEER_RIGHT
+from steer_torchrl.instructors.kinds import KEYBOARD
 
 __all__ = ["GOOD_COLOUR", "BAD_COLOUR", "KeyboardInstructor", "MODES"]
 
@@ -82,7 +83,7 @@ class KeyboardInstructor:
         stopped: whether Esc (or closing the window) ended it.
     """
 
-    name = "keyboard"
+    name = KEYBOARD
 
     def __init__(
         self,

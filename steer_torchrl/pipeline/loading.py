@@ -37,6 +37,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from steer_torchrl.errors import UserError
+from steer_torchrl.instructors.kinds import by_a_person
 from steer_torchrl.pipeline.configs import stage_configs
 from steer_torchrl.pipeline.nodes import STAGES
 from steer_torchrl.pipeline.rounds import ROUND_STAGES, Node, expand
@@ -287,7 +288,7 @@ def _check_instructor(name: str, cfg: DictConfig) -> None:
         raise RecipeError(
             f"recipe {name!r}: bad value for 'instructor.kind': {kind!r}; choose one of {list(INSTRUCTORS)}"
         )
-    if kind == "keyboard" and "dagger" in cfg.stages:
+    if by_a_person(kind) and "dagger" in cfg.stages:
         raise RecipeError(
             f"recipe {name!r}: stage 'dagger' takes its corrections from the scripted instructor, "
             "not from the keyboard; drop it from stages (recipe 'paper' has none) or use "
@@ -298,7 +299,7 @@ def _check_instructor(name: str, cfg: DictConfig) -> None:
 def keyboard_sessions(cfg: DictConfig) -> list[str]:
     """The recording stages of a resolved recipe that a person records (``instructor=keyboard``,
     a budget above 0): a display is needed before the first of them."""
-    if cfg.instructor.kind != "keyboard":
+    if not by_a_person(cfg.instructor.kind):
         return []
     budget = {"record_demos": "demos_frames", "record_reward": "reward_frames",
               "record_safety": "safety_frames"}  # fmt: skip

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from typing import Any, Optional
 
 from steer_torchrl.envs.make_env import EnvConfig
+from steer_torchrl.instructors.kinds import INSTRUCTORS, SCRIPTED
 from steer_torchrl.models.cnn import CNNConfig
 from steer_torchrl.ranges import ranged, ranged_as
 from steer_torchrl.rl.arms import ARMS
@@ -166,7 +167,7 @@ class InstructorSchema:
     only the remainder. ``scale``: the game's screen in the window, as a multiple.
     """
 
-    kind: str = "scripted"
+    kind: str = SCRIPTED
     scale: int = ranged(2, ge=1, what="the window's scale")
 
 
@@ -253,6 +254,3 @@ class RunSchema:
 
 #: ``record.<key>``: the recordings given to a recording stage, by the kind they must be.
 RECORDED_FROM = {"demos_from": "demos", "reward_from": "reward-labels", "safety_from": "safety"}
-
-#: Who can teach (``instructor.kind``).
-INSTRUCTORS = ("scripted", "keyboard")

@@ -13,6 +13,7 @@ from typing import Any
 
 from steer_torchrl.envs.make_env import EnvConfig
 from steer_torchrl.errors import UserError
+from steer_torchrl.instructors.kinds import KEYBOARD, SCRIPTED, by_a_person
 from steer_torchrl.record import RecordConfig
 
 __all__ = ["KEYBOARD_MODES", "RecordingConfig", "agent_labeller", "record_stage", "session"]
@@ -34,13 +35,13 @@ class RecordingConfig:
     record: RecordConfig = dataclasses.field(default_factory=RecordConfig)
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     seed: int = 0
-    instructor: str = "scripted"
+    instructor: str = SCRIPTED
     scale: int = 2
 
     @property
     def keyboard(self) -> bool:
         """A person records, at the keyboard."""
-        return self.instructor == "keyboard"
+        return by_a_person(self.instructor)
 
 
 #: The keyboard instructor's mode for each kind of recording session.
@@ -57,7 +58,7 @@ def _parts(out: Path, file: str) -> list[Path]:
 def _by_a_person(path: Path) -> bool:
     from steer_torchrl.data import summarize
 
-    return summarize(path)["instructor"] == "keyboard"
+    return by_a_person(summarize(path)["instructor"])
 
 
 def _keep_a_persons_file(path: Path, stage: str, from_key: str) -> None:
@@ -139,7 +140,7 @@ def session(
         "samples": have,
         "episodes": sum(i["episodes"] for i in done),
         "labels": {k: sum(i["labels"][k] for i in done) for k in ("pos", "neg")},
-        "instructor": "keyboard",
+        "instructor": KEYBOARD,
         "parts": [i["path"] for i in done],
     }
 
