@@ -25,19 +25,15 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from steer_torchrl.pipeline import ARTIFACTS, rl_config
-from steer_torchrl.pipeline.paths import downstream_policy, existing
+from steer_torchrl.pipeline import rl_config
+from steer_torchrl.pipeline.paths import networks_of
+from steer_torchrl.pipeline.sweep import RESULT_FILES
 from steer_torchrl.rl import ARMS, run_arms
 
 
 def artifacts(run_dir: Path) -> dict[str, Path]:
     """P (DAgger's where the run had it, as the recipe hands it on), R and S of a run."""
-    stages = OmegaConf.load(run_dir / "config.yaml").stages
-    found = {
-        "policy": run_dir / ARTIFACTS[downstream_policy(existing(run_dir), stages)],
-        "reward": run_dir / ARTIFACTS["reward"],
-        "safety": run_dir / ARTIFACTS["safety"],
-    }
+    found = networks_of(run_dir, OmegaConf.load(run_dir / "config.yaml").stages)
     missing = [str(p) for p in found.values() if not p.exists()]
     if missing:
         raise SystemExit(f"error: {run_dir} lacks {missing}; run its stages 2-4 first")
@@ -134,12 +130,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.results is not None:
         for job in jobs:
             out_dir = job[1]
-            dest = args.results / out_dir.relative_to(args.out) / "metrics.csv"
-            dest.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(out_dir / "metrics.csv", dest)
-            for extra in ("eval.csv", "p_eval.json"):  # the greedy evaluation (rl.eval_every)
-                if (out_dir / extra).exists():
-                    shutil.copyfile(out_dir / extra, dest.parent / extra)
+            dest = args.results / out_dir.relative_to(args.out)
+            dest.mkdir(parents=True, exist_ok=True)
+            for name in RESULT_FILES:  # metrics.csv; the greedy evaluation (rl.eval_every)
+                if (out_dir / name).exists():
+                    shutil.copyfile(out_dir / name, dest / name)
         print(f"metrics copied to {args.results}")
     return 0
 

@@ -24,6 +24,7 @@ __all__ = [
     "ARTIFACTS",
     "downstream_policy",
     "existing",
+    "networks_of",
     "q_path",
     "recordings",
     "round_name",
@@ -69,6 +70,17 @@ def downstream_policy(made: Mapping[str, object], stages: Collection[str]) -> st
     """The artifact key of the P the stages after imitation take: DAgger's P replaces
     imitation's where the recipe runs stage ``dagger`` and it has made one."""
     return "corrected_policy" if "dagger" in stages and "corrected_policy" in made else "policy"
+
+
+def networks_of(run_dir: str | Path, stages: Collection[str]) -> dict[str, Path]:
+    """A run's P (as the recipe hands it on: :func:`downstream_policy`), R and S, by the keys
+    stage 5 takes them by (``policy``, ``reward``, ``safety``); ``stages``: the recipe's."""
+    run_dir = Path(run_dir)
+    return {
+        "policy": run_dir / ARTIFACTS[downstream_policy(existing(run_dir), stages)],
+        "reward": run_dir / ARTIFACTS["reward"],
+        "safety": run_dir / ARTIFACTS["safety"],
+    }
 
 
 def recordings(artifact: Path | list[Path]) -> list[Path]:

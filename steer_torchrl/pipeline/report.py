@@ -26,7 +26,7 @@ import torch
 from steer_torchrl.checkpoint import ArtifactError
 from steer_torchrl.loggers import LoggerConfig, close_logger, log_images, log_video, make_logger
 from steer_torchrl.pipeline.configs import rl_config
-from steer_torchrl.pipeline.paths import ARTIFACTS, downstream_policy, existing, q_path
+from steer_torchrl.pipeline.paths import ARTIFACTS, networks_of, q_path
 from steer_torchrl.rl.arms import ARMS
 
 __all__ = ["PAPER_PERIODS", "periods", "rounds_section", "write_report"]
@@ -110,13 +110,13 @@ def _drive_agent(
     from steer_torchrl.threads import torch_threads
 
     cfg = OmegaConf.load(run_dir / "config.yaml")
-    policy = run_dir / ARTIFACTS[downstream_policy(existing(run_dir), cfg.stages)]
+    nets = networks_of(run_dir, cfg.stages)
     q, _ = load_network(q_path(run_dir / ARTIFACTS["q"], arm), head="q")
-    r, _ = load_network(run_dir / ARTIFACTS["reward"], head="reward")
-    s, art = load_network(run_dir / ARTIFACTS["safety"], head="safety")
-    p, _ = load_network(policy, head="policy")
+    r, _ = load_network(nets["reward"], head="reward")
+    s, art = load_network(nets["safety"], head="safety")
+    p, _ = load_network(nets["policy"], head="policy")
     rl_cfg = rl_config(cfg, arm)
-    threshold = safety_threshold(art, rl_cfg.safety_threshold, run_dir / ARTIFACTS["safety"])
+    threshold = safety_threshold(art, rl_cfg.safety_threshold, nets["safety"])
     agent = (
         SafeAgent.deployed(q, s, p, threshold, rl_cfg.safety_hold, anchor=rl_cfg.anchor)
         if rl_cfg.uses_safety
@@ -144,7 +144,7 @@ def _drive_agent(
     cv2.imwrite(str(out_dir / "sample_frames.png"), grid[..., ::-1])
     return {
         "video": f"agent_{arm}.mp4", "frames": "sample_frames.png", "steps": steps,
-        "policy": str(policy), "track": rl_cfg.env.game.track,
+        "policy": str(nets["policy"]), "track": rl_cfg.env.game.track,
         "latency_ms": rl_cfg.env.game.latency_ms, "takeovers": agent.takeovers,
     }  # fmt: skip
 
