@@ -11,7 +11,8 @@
 * :mod:`~steer_torchrl.rl.loop`: :func:`rl`, the training loop, resumable;
 * :mod:`~steer_torchrl.rl.parallel`: :func:`run_arms`, several arms side by side;
 * :mod:`~steer_torchrl.rl.trainer`: the same stage as a TorchRL ``Trainer``;
-* ``python -m steer_torchrl.rl``: stage 5 alone from the command line.
+* ``steer-torchrl rl`` (:func:`steer_torchrl.cli.rl_parser`): stage 5 alone from the command
+  line.
 """
 
 from __future__ import annotations
