@@ -20,8 +20,8 @@ combination. The evidence for Table 1 is stage 5 over seeds on one P, R and S::
   ``eval_final.json``) to ``DIR/[<other keys>/][round_<k>/]<arm>/seed<s>/``: the layout
   ``tools/table1.py`` reads, ``s`` the point's stage-5 seed. With ``rounds > 1`` each round's
   arms go under ``round_<k>/``, and its labels' and R's ``stage.json`` to
-  ``round_<k>/seed<s>/{record_reward,reward_induction}.json`` (``tools/run_rounds.py``'s
-  layout, which ``tools/compare.py`` reads).
+  ``round_<k>/seed<s>/{record_reward,reward_induction}.json``, the layout
+  ``tools/compare.py`` reads.
 
 Examples:
     >>> from steer_torchrl.pipeline.sweep import grid, point_name
