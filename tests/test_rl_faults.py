@@ -62,9 +62,16 @@ def _alive(pid: int) -> bool:
         return f.read().rsplit(")", 1)[1].split()[0] != "Z"
 
 
+def _as_at_a_terminal() -> None:
+    # A job started in the background by a shell (``cmd &``, nohup, a CI runner) inherits
+    # SIGINT ignored, and Python keeps it so: Ctrl-C cannot reach it, rightly. The learner
+    # here is a foreground command's, as at a terminal: SIGINT raises KeyboardInterrupt.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start_and_wait_for_checkpoint(cmd, out):
     proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)  # fmt: skip
+                            text=True, preexec_fn=_as_at_a_terminal)  # fmt: skip
     deadline = time.monotonic() + WAIT
     while not (out / "checkpoint.pt").exists() or len(_workers(proc.pid)) < 2:
         if proc.poll() is not None or time.monotonic() > deadline:
@@ -131,28 +138,13 @@ def test_a_weight_push_to_a_dead_worker_raises_rather_than_waits_for_ever(backen
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "backend",
-    [
-        pytest.param(
-            b,
-            marks=pytest.mark.xfail(
-                reason="async: TorchRL may close the killed worker's process and stop the other "
-                "cleanly, so the line can name the wrong worker (seen in a loaded full-suite run)",
-                strict=False,
-            ),
-        )
-        if b == "async"
-        else b
-        for b in PROC_BACKENDS
-    ],
-)
+@pytest.mark.parametrize("backend", PROC_BACKENDS)
 def test_a_killed_worker_stops_the_run_in_one_line_and_the_rerun_resumes(backend, nets, tmp_path):
     out = tmp_path / "run"
     cmd = _cmd(out, nets, backend)
     proc = _start_and_wait_for_checkpoint(cmd, out)
     workers = _workers(proc.pid)
-    os.kill(workers[1], signal.SIGKILL)
+    os.kill(workers[1], signal.SIGKILL)  # worker 1: TorchRL starts its workers in order
     try:  # seconds on a quiet machine (~20 at a load of 12 on 2 cores, 45 at worst seen)
         _, err = proc.communicate(timeout=90)
     except subprocess.TimeoutExpired:
@@ -161,7 +153,7 @@ def test_a_killed_worker_stops_the_run_in_one_line_and_the_rerun_resumes(backend
     lines = _stderr_lines(err)
     assert proc.returncode == 1 and len(lines) == 1, err[-3000:]
     said = re.fullmatch(
-        r"steer-torchrl rl: collector worker [01] died \(killed by SIGKILL\) at (\d+) "
+        r"steer-torchrl rl: collector worker 1 died \(killed by SIGKILL\) at (\d+) "
         rf"of {FRAMES} frames; saved the run to (.+): rerun the same command to resume from it",
         lines[0],
     )
@@ -175,19 +167,7 @@ def test_a_killed_worker_stops_the_run_in_one_line_and_the_rerun_resumes(backend
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "sig, code, name",
-    [
-        (signal.SIGTERM, 143, "SIGTERM"),
-        pytest.param(
-            signal.SIGINT,
-            130,
-            "Ctrl-C",
-            marks=pytest.mark.xfail(
-                reason="Ctrl-C to the whole group: the learner exited 0 in a loaded full-suite "
-                "run (the workers' interrupt ends the collection as if it had finished)",
-                strict=False,
-            ),
-        ),
-    ],
+    [(signal.SIGTERM, 143, "SIGTERM"), (signal.SIGINT, 130, "Ctrl-C")],
     ids=["sigterm", "sigint"],
 )
 def test_a_signal_on_the_learner_is_one_line_no_orphan_and_a_resume(

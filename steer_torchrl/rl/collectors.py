@@ -75,6 +75,7 @@ import queue
 import random
 import re
 import signal
+import threading
 import time
 import weakref
 from collections.abc import Callable, Iterator, Mapping
@@ -408,6 +409,7 @@ def make_collector(
             scheme.shutdown()
             raise
         scheme.watch = _watcher(collector)
+        collector._deaths = _DeathOrder(collector.procs)  # noqa: SLF001 -- ours, for dead_worker
     else:
         if importlib.util.find_spec("ray") is None:
             raise ImportError(
@@ -475,12 +477,53 @@ def _exit_text(code: int) -> str:
     return f"exit code {code}"
 
 
+class _DeathOrder:
+    """The order in which a collector's worker processes ended, seen as each one ends.
+
+    One daemon thread per worker waits in ``os.waitid(..., WEXITED | WNOWAIT)``: woken by
+    the kernel at the worker's death, it records the index and exit status without reaping
+    the process, so that multiprocessing's own ``exitcode`` still works. TorchRL, on seeing
+    one worker dead, terminates and closes the others (``_check_for_faulty_process``),
+    after which their exit codes are gone and the order of the deaths cannot be told from
+    the processes: this record keeps it, and the first to end is the cause.
+    """
+
+    def __init__(self, procs) -> None:
+        self.ended: list[tuple[int, int]] = []  # (worker, exit code as Process.exitcode)
+        self._lock = threading.Lock()
+        for i, proc in enumerate(procs):
+            if proc.pid is not None:
+                threading.Thread(target=self._wait, args=(i, proc.pid), daemon=True,
+                                 name=f"steer-torchrl-worker-{i}-exit").start()  # fmt: skip
+
+    def _wait(self, worker: int, pid: int) -> None:
+        try:
+            info = os.waitid(os.P_PID, pid, os.WEXITED | os.WNOWAIT)
+        except OSError:  # reaped before this thread looked: the exit code still says
+            return
+        code = info.si_status if info.si_code == os.CLD_EXITED else -info.si_status
+        with self._lock:
+            self.ended.append((worker, code))
+
+    def first(self) -> WorkerDied | None:
+        with self._lock:
+            return (
+                WorkerDied(self.ended[0][0], _exit_text(self.ended[0][1])) if self.ended else None
+            )
+
+
 def dead_worker(collector: BaseCollector) -> WorkerDied | None:
     """The first dead worker process of a ``multiprocess`` or ``async`` collector, if any.
 
-    A worker that TorchRL itself terminated on seeing another one die (its own check
-    sends SIGTERM to the rest) is named only if no other died.
+    The first to end, where the collector was made by :func:`make_collector` (its
+    ``_DeathOrder``); otherwise, from the processes' exit codes, a worker that TorchRL itself
+    terminated on seeing another one die (its own check sends SIGTERM to the rest) is named
+    only if no other died.
     """
+    deaths = getattr(collector, "_deaths", None)
+    first = deaths.first() if deaths is not None else None
+    if first is not None:
+        return first
     dead: list[WorkerDied] = []
     for i, proc in enumerate(getattr(collector, "procs", ()) or ()):
         try:
