@@ -44,6 +44,7 @@ from steer_torchrl.instructors import (
 from steer_torchrl.ranges import check_ranges, ranged
 from steer_torchrl.threads import torch_threads
 from steer_torchrl.transforms import CruiseControl
+from steer_torchrl.transforms.cruise_control import CRUISE_KMH
 
 __all__ = ["KINDS", "RecordConfig", "make_instructor", "record", "session_metadata"]
 
@@ -71,7 +72,7 @@ class RecordConfig:
     """
 
     demo_kmh: float = ranged(60.0, ge=0.0, what="the demonstrator's cruise speed")
-    label_kmh: float = ranged(50.0, ge=0.0, what="the labeller's cruise speed")
+    label_kmh: float = ranged(CRUISE_KMH, ge=0.0, what="the labeller's cruise speed")
     key_noise: float = ranged(0.02, ge=0.0, le=1.0, what="a probability")
     reaction_delay: int = ranged(0, ge=0, what="decisions of reaction delay")
     wander: float = ranged(0.15, ge=0.0, le=1.0, what="a fraction of the half width")

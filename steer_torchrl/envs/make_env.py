@@ -24,6 +24,8 @@ from steer_torchrl.transforms import (
     RestartDetector,
     SpeedIndicatorMask,
 )
+from steer_torchrl.transforms.cruise_control import CRUISE_KMH
+from steer_torchrl.transforms.restart_detector import STUCK_SECONDS, WRONG_WAY_SECONDS
 
 __all__ = [
     "EnvConfig",
@@ -59,10 +61,14 @@ class EnvConfig:
     """
 
     game: GameConfig = field(default_factory=GameConfig)
-    cruise_kmh: float = ranged(50.0, ge=0.0, what="the cruise speed (0: none)")
+    cruise_kmh: float = ranged(CRUISE_KMH, ge=0.0, what="the cruise speed (0: none)")
     restart: bool = True
-    stuck_seconds: float = ranged(2.0, ge=0.0, what="seconds at zero speed before a restart")
-    wrong_way_seconds: float = ranged(0.5, ge=0.0, what="seconds the wrong way before a restart")
+    stuck_seconds: float = ranged(
+        STUCK_SECONDS, ge=0.0, what="seconds at zero speed before a restart"
+    )
+    wrong_way_seconds: float = ranged(
+        WRONG_WAY_SECONDS, ge=0.0, what="seconds the wrong way before a restart"
+    )
     network_input: bool = False
     frame_gap: int = ranged(5, ge=1, what="decisions between the paired frames")
     input_height: int = ranged(144, ge=1, what="the network input's height")

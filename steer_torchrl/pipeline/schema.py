@@ -19,8 +19,10 @@ from steer_torchrl.models.cnn import CNNConfig
 from steer_torchrl.ranges import ranged, ranged_as
 from steer_torchrl.rl.arms import ARMS
 from steer_torchrl.rl.collectors import CollectorConfig
+from steer_torchrl.stages.imitation import ImitationConfig
 from steer_torchrl.stages.reward_induction import RewardConfig
 from steer_torchrl.stages.safety import SafetyConfig
+from steer_torchrl.stages.unsupervised import UnsupervisedConfig
 from steer_torchrl.training import TrainConfig
 
 __all__ = [
@@ -129,6 +131,14 @@ TrainSchema = schema_of(
 )
 
 
+def _train_of(stage_config: type) -> Any:
+    """A stage's optimisation as its own config declares it (``stage_config().train``), as
+    the recipe's section: the defaults live in the stage, a recipe's ``stage`` group sets only
+    its budget (``conf/stage/quick.yaml``, ``paper.yaml``)."""
+    train = stage_config().train
+    return TrainSchema(**{f.name: getattr(train, f.name) for f in dataclasses.fields(TrainSchema)})
+
+
 @dataclasses.dataclass
 class ModelSchema:
     """The paper's CNN's free settings (the layer sizes are the paper's)."""
@@ -141,13 +151,11 @@ class StageSchema:
     """Optimisation of each supervised stage."""
 
     unsupervised: TrainSchema = dataclasses.field(
-        default_factory=lambda: TrainSchema(epochs=2, select="neg_loss")
+        default_factory=lambda: _train_of(UnsupervisedConfig)
     )
-    imitation: TrainSchema = dataclasses.field(
-        default_factory=lambda: TrainSchema(epochs=4, lr=2e-3)
-    )
-    reward: TrainSchema = dataclasses.field(default_factory=lambda: TrainSchema(epochs=4, lr=2e-3))
-    safety: TrainSchema = dataclasses.field(default_factory=lambda: TrainSchema(epochs=4, lr=2e-3))
+    imitation: TrainSchema = dataclasses.field(default_factory=lambda: _train_of(ImitationConfig))
+    reward: TrainSchema = dataclasses.field(default_factory=lambda: _train_of(RewardConfig))
+    safety: TrainSchema = dataclasses.field(default_factory=lambda: _train_of(SafetyConfig))
     use_encoder: bool = False
     reward_ablation_fraction: float = ranged_as(RewardConfig, "data_fraction", 0.2)
     unsafe_recall: float = ranged_as(SafetyConfig, "unsafe_recall", 0.95)

@@ -18,6 +18,10 @@ __all__ = ["CruiseControl", "CruiseControlConfig", "HUD_SPEED_KEY"]
 HUD_SPEED_KEY = ("hud", "speed")
 
 
+#: The speed the paper's cruise control holds, km/h: every default of it is this one.
+CRUISE_KMH = 50.0
+
+
 class CruiseControl(ResetCallsCall, Transform):
     """Press throttle or brake to hold ``target_kmh``, reading the speed off the screen.
 
@@ -48,7 +52,9 @@ class CruiseControl(ResetCallsCall, Transform):
         torch.Size([3])
     """
 
-    def __init__(self, target_kmh: float = 50.0, band_kmh: float = 1.0, in_key="pixels") -> None:
+    def __init__(
+        self, target_kmh: float = CRUISE_KMH, band_kmh: float = 1.0, in_key="pixels"
+    ) -> None:
         super().__init__(
             in_keys=[in_key],
             out_keys=[HUD_SPEED_KEY],
@@ -112,7 +118,7 @@ class CruiseControlConfig:
         40.0
     """
 
-    target_kmh: float = 50.0
+    target_kmh: float = CRUISE_KMH
     band_kmh: float = 1.0
     in_key: str = "pixels"
     _target_: str = "steer_torchrl.transforms.cruise_control.CruiseControl"

@@ -24,6 +24,11 @@ __all__ = [
 RESTART_NONE, RESTART_STUCK, RESTART_WRONG_WAY = 0, 1, 2
 
 
+#: RestartDetector's patience, seconds (every default of it is these).
+STUCK_SECONDS = 2.0
+WRONG_WAY_SECONDS = 0.5
+
+
 class RestartDetector(Transform):
     """End the episode when the speedometer reads 0 for a while or WRONG WAY shows.
 
@@ -59,8 +64,8 @@ class RestartDetector(Transform):
 
     def __init__(
         self,
-        stuck_seconds: float = 2.0,
-        wrong_way_seconds: float = 0.5,
+        stuck_seconds: float = STUCK_SECONDS,
+        wrong_way_seconds: float = WRONG_WAY_SECONDS,
         decision_hz: float = 10.0,
         in_key="pixels",
         speed_key=HUD_SPEED_KEY,
@@ -139,8 +144,8 @@ class RestartDetectorConfig:
         10
     """
 
-    stuck_seconds: float = 2.0
-    wrong_way_seconds: float = 0.5
+    stuck_seconds: float = STUCK_SECONDS
+    wrong_way_seconds: float = WRONG_WAY_SECONDS
     decision_hz: float = 10.0
     in_key: str = "pixels"
     terminal: bool = False
