@@ -97,7 +97,7 @@ def _cmd_record(args: argparse.Namespace) -> int:
             "corrections"
         )
     _check_track(args.track)
-    from steer_torchrl.record import record
+    from steer_torchrl.session import record
 
     policy = None if args.policy is None else _load_driving_policy(args.policy)
     instructor = None

@@ -1,7 +1,7 @@
 """The ``device`` setting: where the networks run (``auto``, ``cpu`` or ``cuda``).
 
 One setting for every stage that runs a network: the supervised stages' training
-(:class:`~steer_torchrl.training.TrainConfig`), and stage 5's learner, batched R and acting
+(:class:`~steer_torchrl.stages.fit.TrainConfig`), and stage 5's learner, batched R and acting
 policy (:class:`~steer_torchrl.rl.RLConfig`); a recipe sets it once (``device=cuda``). The
 env and the replay memory stay on the CPU (the game renders there); what crosses is moved
 with non-blocking copies from pinned memory where a GPU is the target. Artifacts are always

@@ -82,7 +82,7 @@ def test_a_malicious_checkpoint_is_refused_with_one_line(tmp_path):
 def demos(tmp_path_factory):
     from steer_torchrl.data.frames import FrameDataset
     from steer_torchrl.data.recording.reader import read_recordings
-    from steer_torchrl.record import record
+    from steer_torchrl.session import record
 
     path = tmp_path_factory.mktemp("demos") / "demos.mcap"
     record("demos", path, frames=120, seed=3, progress=False)

@@ -8,7 +8,7 @@ from steer_torchrl.devices import DeviceError, check_device, module_device, reso
 from steer_torchrl.models import PaperCNN
 from steer_torchrl.pipeline import load_recipe
 from steer_torchrl.rl import RLConfig
-from steer_torchrl.training import TrainConfig
+from steer_torchrl.stages.fit import TrainConfig
 from steer_torchrl.transforms import LearnedReward
 
 HAS_GPU = torch.cuda.is_available()

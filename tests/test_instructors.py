@@ -10,7 +10,7 @@ from steer_torchrl.game import GameConfig, SteerGameEnv
 from steer_torchrl.game.hud import read_speed
 from steer_torchrl.instructors import DriverConfig, RewardLabeller, SafetyDriver, ScriptedDriver
 from steer_torchrl.instructors.keyboard import KeyboardInstructor
-from steer_torchrl.record import RecordConfig
+from steer_torchrl.session import RecordConfig
 from steer_torchrl.transforms import CruiseControl
 
 

@@ -192,10 +192,10 @@ def test_missing_upstream_stage_is_named(tmp_path):
 def _schemas():
     from steer_torchrl.loggers import LoggerConfig
     from steer_torchrl.pipeline import schema
-    from steer_torchrl.record import RecordConfig
     from steer_torchrl.rl import RLConfig
+    from steer_torchrl.session import RecordConfig
     from steer_torchrl.stages.dagger import DAggerConfig
-    from steer_torchrl.training import TrainConfig
+    from steer_torchrl.stages.fit import TrainConfig
 
     return [  # (recipe section schema, the stage's config, what the recipe sets elsewhere)
         (schema.RLSchema, RLConfig, {"arm", "env", "seed", "collector", "device"}),
@@ -328,7 +328,7 @@ def test_record_tracks_make_one_file_per_track_each_split_on_its_own(tmp_path):
     from steer_torchrl.data.frames import FrameDataset
     from steer_torchrl.envs import EnvConfig
     from steer_torchrl.pipeline.paths import recordings
-    from steer_torchrl.training import TrainConfig, split
+    from steer_torchrl.stages.fit import TrainConfig, split
 
     over = [*TINY, f"run_dir={tmp_path}", "stages=[record_demos,imitation]",
             "record.tracks=[county,imola]", "record.demos_frames=201"]  # fmt: skip
@@ -348,7 +348,7 @@ def test_record_tracks_make_one_file_per_track_each_split_on_its_own(tmp_path):
 
 
 def test_a_stage_takes_given_recordings_validated_and_hashed_by_content(tmp_path):
-    from steer_torchrl.record import record
+    from steer_torchrl.session import record
 
     mine = tmp_path / "mine.mcap"
     record("demos", mine, frames=120, seed=5, progress=False)
@@ -378,7 +378,7 @@ def test_a_stage_takes_given_recordings_validated_and_hashed_by_content(tmp_path
 def _keyboard_file(path, frames=20, track="county"):
     """A recording made by the keyboard instructor (headless: no keys held, not paced)."""
     from steer_torchrl.instructors.keyboard import KeyboardInstructor
-    from steer_torchrl.record import record
+    from steer_torchrl.session import record
 
     person = KeyboardInstructor(mode="drive", realtime=False, scale=1)
     try:

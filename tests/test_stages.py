@@ -9,7 +9,7 @@ from steer_torchrl.artifacts import load_network
 from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.data.recording.reader import read_recordings
 from steer_torchrl.models import make_policy_module
-from steer_torchrl.record import record
+from steer_torchrl.session import record
 from steer_torchrl.stages import (
     ImitationConfig,
     RewardConfig,
@@ -176,7 +176,7 @@ def test_missing_artifact_is_a_clear_error(recordings, tmp_path):
 
 
 def test_corrections_join_the_demonstrations_without_moving_their_split(recordings, tmp_path):
-    from steer_torchrl.training import split
+    from steer_torchrl.stages.fit import split
 
     demos, extra = recordings["demos"], recordings["safety"]
     both = FrameDataset.concat([demos, extra])

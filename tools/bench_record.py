@@ -1,6 +1,6 @@
 """Benchmark: what recording to MCAP costs a session, against the same session not recording.
 
-Both variants run the real session loop (``steer_torchrl.record.record``: make_env with
+Both variants run the real session loop (``steer_torchrl.session.record``: make_env with
 CruiseControl and RestartDetector, the scripted demonstrator), one writing the recording
 (``out=path``), one a dry run (``out=None``), interleaved ``--repeats`` times. Reports the
 median frames per second of each, the ratio (goal: recording keeps at least 90%), and the
@@ -27,10 +27,10 @@ use_video_driver(window=False)  # no window here: offscreen, unless SDL_VIDEODRI
 
 import torch  # noqa: E402
 
-import steer_torchrl.record as session  # noqa: E402
+import steer_torchrl.session as session  # noqa: E402
 from steer_torchrl.data import Recorder  # noqa: E402
 from steer_torchrl.data.recording.recorder import default_background  # noqa: E402
-from steer_torchrl.record import record  # noqa: E402
+from steer_torchrl.session import record  # noqa: E402
 
 MODES = ("default", "process", "inline")
 

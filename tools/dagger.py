@@ -22,10 +22,10 @@ from pathlib import Path
 from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.envs import EnvConfig
 from steer_torchrl.models import CNNConfig
-from steer_torchrl.record import RecordConfig
+from steer_torchrl.session import RecordConfig
 from steer_torchrl.stages.dagger import DAggerConfig, dagger
+from steer_torchrl.stages.fit import TrainConfig
 from steer_torchrl.stages.imitation import ImitationConfig
-from steer_torchrl.training import TrainConfig
 
 
 def _settings(config: str | None) -> tuple[EnvConfig, dict, dict]:

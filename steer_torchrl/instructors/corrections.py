@@ -48,7 +48,7 @@ class Corrector:
         beta: probability per decision that the instructor's key is executed instead.
         config: the instructor's driving (default :class:`DriverConfig`'s). Give it no lapses
             and no key noise: a correction is the key the instructor means to press
-            (:func:`steer_torchrl.record.make_instructor` gives the demonstrator's line).
+            (:func:`steer_torchrl.session.make_instructor` gives the demonstrator's line).
         seed: seeds the instructor and the mixture.
 
     Writes ``action`` (executed, one-hot), ``instructor_action`` (one-hot) and

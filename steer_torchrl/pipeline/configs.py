@@ -21,12 +21,12 @@ from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig
 from steer_torchrl.pipeline.paths import run_dir_of
 from steer_torchrl.pipeline.schema import RL_STAGE_ONLY
-from steer_torchrl.record import RecordConfig
 from steer_torchrl.rl.collectors import CollectorConfig
+from steer_torchrl.session import RecordConfig
 from steer_torchrl.stages import ImitationConfig, RewardConfig, SafetyConfig, UnsupervisedConfig
 from steer_torchrl.stages.dagger import DAggerConfig
+from steer_torchrl.stages.fit import TrainConfig
 from steer_torchrl.stages.recording import RecordingConfig
-from steer_torchrl.training import TrainConfig
 
 __all__ = [
     "cnn_of",
@@ -53,7 +53,7 @@ def env_of(cfg: DictConfig) -> EnvConfig:
 
 
 def record_config_of(cfg: DictConfig) -> RecordConfig:
-    """The instructors' :class:`~steer_torchrl.record.RecordConfig`: the recipe's ``record``
+    """The instructors' :class:`~steer_torchrl.session.RecordConfig`: the recipe's ``record``
     section (its schema is derived from that class), labelling at the env's cruise speed."""
     given = {f.name: cfg.record[f.name] for f in dataclasses.fields(RecordConfig)
              if f.name in cfg.record}  # fmt: skip

@@ -19,11 +19,11 @@ from steer_torchrl.models.cnn import CNNConfig
 from steer_torchrl.ranges import ranged, ranged_as
 from steer_torchrl.rl.arms import ARMS
 from steer_torchrl.rl.collectors import CollectorConfig
+from steer_torchrl.stages.fit import TrainConfig
 from steer_torchrl.stages.imitation import ImitationConfig
 from steer_torchrl.stages.reward_induction import RewardConfig
 from steer_torchrl.stages.safety import SafetyConfig
 from steer_torchrl.stages.unsupervised import UnsupervisedConfig
-from steer_torchrl.training import TrainConfig
 
 __all__ = [
     "INSTRUCTORS",
@@ -70,7 +70,7 @@ def schema_of(
 
 
 def _record_schema() -> type:
-    from steer_torchrl.record import RecordConfig
+    from steer_torchrl.session import RecordConfig
 
     def files():
         return dataclasses.field(default_factory=list)
@@ -80,7 +80,7 @@ def _record_schema() -> type:
         "RecordSchema",
         """What the scripted instructors record (paper: ~70 000 demos, ~30 000 reward labels).
 
-    :class:`~steer_torchrl.record.RecordConfig`'s fields, less ``label_kmh`` (the env's
+    :class:`~steer_torchrl.session.RecordConfig`'s fields, less ``label_kmh`` (the env's
     ``cruise_kmh``) and ``beta`` (``dagger.beta``), after the recipe's own:
 
     ``tracks``: where demonstrations and safety data are recorded, the frames split evenly
@@ -125,7 +125,7 @@ DaggerSchema = _dagger_schema()
 TrainSchema = schema_of(
     TrainConfig,
     "TrainSchema",
-    """A supervised stage's optimisation: :class:`~steer_torchrl.training.TrainConfig`'s fields,
+    """A supervised stage's optimisation: :class:`~steer_torchrl.stages.fit.TrainConfig`'s fields,
     less the seed and the device (the recipe's ``seed`` and ``device``).""",
     exclude=("seed", "device"),
 )

@@ -59,8 +59,8 @@ from steer_torchrl.rl.loss import (
 )
 from steer_torchrl.rl.metrics import LIVE, batch_sums, epoch_row, plot_rl_curves
 from steer_torchrl.rl.replay import FeatureReplay, StreamReplay
+from steer_torchrl.stages.fit import _write_csv, seed_everything
 from steer_torchrl.threads import torch_threads
-from steer_torchrl.training import _write_csv, seed_everything
 from steer_torchrl.transforms import LearnedReward
 
 __all__ = ["rl"]

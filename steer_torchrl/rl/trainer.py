@@ -51,7 +51,7 @@ from steer_torchrl.models import (
     make_qvalue_module,
 )
 from steer_torchrl.rl import batch_sums, epoch_row, plot_rl_curves
-from steer_torchrl.training import _write_csv
+from steer_torchrl.stages.fit import _write_csv
 from steer_torchrl.transforms import LearnedReward, SafetyArbiter
 
 __all__ = [

@@ -8,7 +8,7 @@ Bagnell 2011). Each round:
    probability ``beta`` a decision is the instructor's) and the scripted instructor's key for
    each visited state is recorded as the demonstration;
 2. the imitation stage retrains P on the demonstrations plus all corrections so far, each
-   recording split 80/20 on its own (:func:`~steer_torchrl.training.split`),
+   recording split 80/20 on its own (:func:`~steer_torchrl.stages.fit.split`),
    starting from the previous P (``warm_start``) or from scratch;
 3. optionally, P drives ``eval_runs`` evaluation runs (:func:`drive_policy`).
 
@@ -40,10 +40,10 @@ from steer_torchrl.envs import EnvConfig
 from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig, make_policy_module
 from steer_torchrl.ranges import check_ranges, ranged
-from steer_torchrl.record import RecordConfig, record
+from steer_torchrl.session import RecordConfig, record
 from steer_torchrl.stages.evaluate import drive_policy
+from steer_torchrl.stages.fit import TrainConfig, split
 from steer_torchrl.stages.imitation import ImitationConfig, imitation
-from steer_torchrl.training import TrainConfig, split
 
 __all__ = ["DAggerConfig", "dagger", "policy_accuracy"]
 

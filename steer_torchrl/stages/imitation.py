@@ -21,7 +21,7 @@ from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig, PaperCNN, init_from
 from steer_torchrl.ranges import check_ranges, ranged
-from steer_torchrl.training import TrainConfig, fit, seed_everything, split
+from steer_torchrl.stages.fit import TrainConfig, fit, seed_everything, split
 
 __all__ = ["ImitationConfig", "imitation", "policy_loss", "subsample_blocks"]
 

@@ -14,7 +14,7 @@ from typing import Any
 from steer_torchrl.envs.make_env import EnvConfig
 from steer_torchrl.errors import UserError
 from steer_torchrl.instructors.kinds import KEYBOARD, SCRIPTED, by_a_person
-from steer_torchrl.record import RecordConfig
+from steer_torchrl.session import RecordConfig
 
 __all__ = ["KEYBOARD_MODES", "RecordingConfig", "agent_labeller", "record_stage", "session"]
 
@@ -24,7 +24,7 @@ class RecordingConfig:
     """A recording stage's settings.
 
     Attributes:
-        record: what the scripted instructors do (:class:`~steer_torchrl.record.RecordConfig`).
+        record: what the scripted instructors do (:class:`~steer_torchrl.session.RecordConfig`).
         env: the game and its transforms; it travels whole into every file (only the track
             differs between them).
         seed: seeds the sessions.
@@ -101,7 +101,7 @@ def session(
     (Esc) keeps its file and fails the stage with a line saying how to go on.
     """
     from steer_torchrl.data import summarize
-    from steer_torchrl.record import record
+    from steer_torchrl.session import record
 
     env = cfg.env
     common = dict(track=track, config=cfg.record, env=env, progress=progress)
@@ -110,7 +110,7 @@ def session(
         return record(kind, out / file, frames=frames, seed=seed, policy=watched,
                       instructor=labeller, **common)  # fmt: skip
     from steer_torchrl.instructors.keyboard import KeyboardInstructor
-    from steer_torchrl.record import session_metadata
+    from steer_torchrl.session import session_metadata
 
     parts = _parts(out, file)
     done = [summarize(f) for f in parts]

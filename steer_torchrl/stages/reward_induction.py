@@ -21,8 +21,8 @@ from steer_torchrl.errors import UserError
 from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig, PaperCNN, init_from
 from steer_torchrl.ranges import check_ranges, ranged
+from steer_torchrl.stages.fit import TrainConfig, fit, seed_everything, split
 from steer_torchrl.stages.imitation import subsample_blocks
-from steer_torchrl.training import TrainConfig, fit, seed_everything, split
 
 __all__ = ["RewardConfig", "label_loss", "labelled_split", "reward_induction"]
 

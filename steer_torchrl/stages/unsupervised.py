@@ -17,7 +17,7 @@ from steer_torchrl.artifacts import save_network
 from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.loggers import LoggerConfig
 from steer_torchrl.models import CNNConfig, ConvAutoencoder
-from steer_torchrl.training import TrainConfig, fit, seed_everything, split
+from steer_torchrl.stages.fit import TrainConfig, fit, seed_everything, split
 
 __all__ = ["UnsupervisedConfig", "unsupervised"]
 

@@ -15,7 +15,7 @@ from steer_torchrl.data import read_recordings, summarize
 from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.envs import EnvConfig
 from steer_torchrl.instructors import SafetyDriver
-from steer_torchrl.record import record
+from steer_torchrl.session import record
 
 
 class Capture:
@@ -243,7 +243,7 @@ def test_corrections_go_on_across_restarts_after_accidents(corrections_session):
 
 
 def test_corrections_with_beta_one_are_the_instructors_own_drive(tmp_path):
-    from steer_torchrl.record import RecordConfig
+    from steer_torchrl.session import RecordConfig
 
     learner = _HoldKey(1)
     info = record(

@@ -14,7 +14,7 @@ key the game actually got is kept in truth as ``executed_steer`` (and ``instruct
 
 Examples:
     >>> import tempfile
-    >>> from steer_torchrl.record import record
+    >>> from steer_torchrl.session import record
     >>> path = tempfile.mkdtemp() + "/demos.mcap"
     >>> info = record("demos", path, frames=30, progress=False)
     >>> info["samples"]
