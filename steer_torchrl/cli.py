@@ -263,8 +263,11 @@ def rl_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--num-collectors", type=int, default=1, help="collector workers")
     parser.add_argument("--debug", action="store_true", help=_DEBUG_HELP)
+    parser.add_argument("--hook", action="append", default=[], metavar="CLASS",
+                        help="a hook of the loop (steer_torchrl.rl.hooks), by class path; "
+                        "repeat for more")  # fmt: skip
     for f in dataclasses.fields(RLConfig):
-        if f.name not in ("env", "collector"):
+        if f.name not in ("env", "collector", "hooks"):
             kind = type(f.default) if f.default is not None else float
             if kind is bool:  # argparse's bool("false") is True
                 kind = _parse_bool
@@ -298,8 +301,9 @@ def _cmd_rl(args: argparse.Namespace) -> int:
     fields = {f.name for f in dataclasses.fields(RLConfig)}
     try:
         cfg = RLConfig(
-            env=env, collector=collector, **{k: v for k, v in given.items() if k in fields}
-        )
+            env=env, collector=collector, **{k: v for k, v in given.items() if k in fields},
+            hooks=[{"_target_": path} for path in given["hook"]],
+        )  # fmt: skip
     except ValueError as err:  # one line, exit 2, as argparse's own errors
         parser.error(str(err))
     result = rl(

@@ -9,6 +9,7 @@ stages used it to regularise, but in TD learning it would make Q(s') and the tar
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 from steer_torchrl.devices import check_device
 from steer_torchrl.envs import EnvConfig
@@ -17,6 +18,7 @@ from steer_torchrl.models.precision import resolve_conv_dtype
 from steer_torchrl.ranges import INFINITIES, check_ranges, ranged
 from steer_torchrl.rl.arms import ARMS
 from steer_torchrl.rl.collectors import CollectorConfig
+from steer_torchrl.rl.hooks import check_hook_specs
 
 __all__ = ["RESTART_MODES", "RLConfig"]
 
@@ -117,6 +119,8 @@ class RLConfig:
         eval_p_decisions: P's own evaluation, once per run (``p_eval.json``), greedy and
             with ``epsilon``: at least this many decisions, for a useful interval on its
             accident rate.
+        hooks: more code in the loop (:mod:`~steer_torchrl.rl.hooks`), each a
+            Hydra-instantiable mapping ``{"_target_": "my_pkg.MyHook", ...kwargs}``.
         device: where Q learns, R scores the collected batches and the policy acts
             (:mod:`steer_torchrl.devices`: ``auto`` is the GPU where there is one). The envs
             and the replay memory stay on the CPU; each sampled batch moves to the device.
@@ -165,6 +169,7 @@ class RLConfig:
     eval_runs: int = ranged(2, ge=1, what="runs per evaluation")
     eval_seconds: float = ranged(100.0, gt=0.0, what="game seconds per evaluation run")
     eval_p_decisions: int = ranged(10_000, ge=1, what="P's evaluation decisions")
+    hooks: list[dict[str, Any]] = dataclasses.field(default_factory=list)
 
     def __post_init__(self) -> None:
         # First, so that a value out of range is named as such, not as a divisibility error.
@@ -172,6 +177,7 @@ class RLConfig:
         if self.arm not in ARMS:
             raise ValueError(f"arm must be one of {list(ARMS)}, got {self.arm!r}")
         check_device(self.device)
+        check_hook_specs(self.hooks)  # at load: a wrong class path is not found at stage 5
         if self.pe_target not in ("max", "sarsa", "expected"):
             raise ValueError(f"rl.pe_target must be max, sarsa or expected, got {self.pe_target!r}")
         if self.feature_dtype not in ("float16", "bfloat16", "float32"):

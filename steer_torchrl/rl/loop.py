@@ -20,6 +20,7 @@ import functools
 import math
 import random
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +51,7 @@ from steer_torchrl.rl.collectors import (
 from steer_torchrl.rl.config import RLConfig
 from steer_torchrl.rl.env import make_rl_env
 from steer_torchrl.rl.evaluate import evaluate_agent, evaluate_policy_p
+from steer_torchrl.rl.hooks import Hooks, Loop, make_hooks
 from steer_torchrl.rl.loss import (
     PE_POLICY_KEY,
     make_learner,
@@ -82,6 +84,7 @@ def rl(
     progress_position: int | None = None,
     judge: str | Path | PaperCNN | None = None,
     logger: LoggerConfig | None = None,
+    hooks: Sequence[Any] = (),
 ) -> dict[str, Any]:
     """Train Q by double DQN on R(s); writes ``q.pt``, ``metrics.csv``, ``rl_curves.png``.
 
@@ -99,6 +102,8 @@ def rl(
             Default: R itself (``avg_judge_reward`` = ``avg_reward``).
         logger: also log each epoch's row there, step = frames (picklable settings: each
             arm's process makes its own logger; experiment: ``out_dir``'s path in the run).
+        hooks: where you extend the loop (:mod:`steer_torchrl.rl.hooks`): objects with any of
+            ``on_batch``, ``on_loss``, ``on_epoch``, ``on_end``; called after ``cfg.hooks``'.
 
     Returns:
         The last epoch's metrics, ``rows`` (one per epoch), ``artifact`` and ``resumed_from``.
@@ -111,14 +116,16 @@ def rl(
     """
     with torch_threads(cfg.threads):  # restored after: the caller's other work keeps its own
         return _train_q(
-            cfg, Path(out_dir), policy, reward, safety, progress, progress_position, judge, logger
-        )
+            cfg, Path(out_dir), policy, reward, safety, progress, progress_position, judge, logger,
+            make_hooks([*cfg.hooks, *hooks]),
+        )  # fmt: skip
 
 
 def _train_q(
     cfg: RLConfig, out_dir: Path, policy, reward, safety, progress: bool, position=None, judge=None,
-    logger: LoggerConfig | None = None,
+    logger: LoggerConfig | None = None, hooks: Hooks | None = None,
 ) -> dict[str, Any]:  # fmt: skip
+    hooks = hooks or Hooks()
     out_dir.mkdir(parents=True, exist_ok=True)
     for stale in out_dir.glob(".checkpoint.pt.tmp*"):  # a checkpoint write a kill cut short
         stale.unlink()
@@ -208,6 +215,7 @@ def _train_q(
     learned_reward = LearnedReward(r)
     judge_reward = LearnedReward(judge_net, out_key="judge_reward") if judge_net else None
 
+    hooks.on_start(Loop(cfg, out_dir, q, p, r, s, optim, memory))
     frames, updates, credit, rows, epoch = 0, 0, 0.0, [], {}
     evals: list[dict[str, Any]] = []  # greedy evaluations (rl.eval_every), eval.csv's rows
     ckpt_path = out_dir / "checkpoint.pt"
@@ -228,6 +236,7 @@ def _train_q(
         memory.load_state_dict(ck["memory"])
         frames, updates, credit, rows = ck["frames"], ck["updates"], ck["credit"], ck["rows"]
         evals = ck.get("evals", [])
+        hooks.load_state_dict(ck.get("hooks", {"hooks": [{}] * len(hooks.hooks)}))
         epoch = ck["epoch"]
         torch.set_rng_state(ck["rng"]["torch"])  # exploration and replay sampling
         random.setstate(ck["rng"]["python"])
@@ -277,6 +286,7 @@ def _train_q(
                 "credit": credit,
                 "rows": rows,
                 "evals": evals,
+                "hooks": hooks.state_dict(),
                 "epoch": epoch,
                 "rng": {"torch": torch.get_rng_state(), "python": random.getstate()},
             },
@@ -320,6 +330,7 @@ def _train_q(
                 for key, value in batch_sums(batch, evaluating, p, p_features).items():
                     epoch[key] = epoch.get(key, 0) + value
                 frames += batch.numel()
+                hooks.on_batch(batch, frames)
                 credit += (cfg.pe_utd if evaluating else cfg.utd) * batch.numel()
                 # the updates at the learner's thread count; acting (in-process) keeps its own
                 with torch_threads(cfg.collector.learner_threads or 0):
@@ -346,6 +357,7 @@ def _train_q(
                         if evaluating and cfg.pe_margin > 0:  # every stored key is P's (P drove)
                             loss = loss + margin_loss(q_values(sample), sample["action"],
                                                       cfg.pe_margin)  # fmt: skip
+                        loss = hooks.on_loss(sample, loss, evaluating)
                         optim.zero_grad(set_to_none=True)
                         loss.backward()
                         optim.step()
@@ -361,6 +373,7 @@ def _train_q(
                 t0 = time.perf_counter()  # the seconds include collecting the batch
                 if frames % cfg.epoch_frames == 0 or frames == cfg.frames:
                     rows.append(epoch_row(epoch, len(rows), frames, updates))
+                    hooks.on_epoch(rows[-1])
                     epoch = {}
                     log_row(log, rows[-1], by="frames")
                 if cfg.eval_every and (frames % cfg.eval_every == 0 or frames == cfg.frames):
@@ -408,5 +421,7 @@ def _train_q(
         q, out_dir / "q.pt", "rl", metrics, extra={"arm": cfg.arm, "frames": frames}
     )
     hits = loss_fn.target_hits / max(1, loss_fn.target_lookups)  # this process's updates
-    return {**metrics, "rows": rows, "artifact": str(path), "resumed_from": resumed_from,
-            "target_cache_hit_rate": round(hits, 4)}  # fmt: skip
+    result = {**metrics, "rows": rows, "artifact": str(path), "resumed_from": resumed_from,
+              "target_cache_hit_rate": round(hits, 4)}  # fmt: skip
+    hooks.on_end(result)
+    return result
