@@ -167,11 +167,11 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
-    from steer_torchrl.pipeline import builtin_conf_dir, list_recipes, recipe_paths
+    from steer_torchrl.pipeline import builtin_recipe_dirs, list_recipes, recipe_paths
 
     paths = recipe_paths(args.recipes)
     for name, desc in list_recipes(args.recipes).items():
-        where = "" if paths[name].parent == builtin_conf_dir() else f"  [{paths[name]}]"
+        where = "" if paths[name].parent == builtin_recipe_dirs()[0] else f"  [{paths[name]}]"
         print(f"{name:<14} {desc}{where}")
     return 0
 

@@ -12,7 +12,7 @@ import torch
 from omegaconf import OmegaConf
 
 from steer_torchrl.models import PaperCNN, make_qvalue_module
-from steer_torchrl.pipeline import builtin_conf_dir
+from steer_torchrl.pipeline import builtin_recipe_dirs
 from steer_torchrl.rl import RLConfig, make_rl_env
 from steer_torchrl.rl.collectors import (
     BACKENDS,
@@ -26,7 +26,7 @@ from steer_torchrl.rl.collectors import (
     worker_seed,
 )
 
-CONF = builtin_conf_dir() / "collector"
+CONF = builtin_recipe_dirs()[1] / "collector"
 SEED = 11
 OLD, NEW = (1.0, 2.0, 3.0), (3.0, 2.0, 1.0)
 

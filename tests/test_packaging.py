@@ -15,7 +15,7 @@ from steer_torchrl.cli import main
 from steer_torchrl.pipeline import (
     RECIPES_ENV_VAR,
     RecipeError,
-    builtin_conf_dir,
+    builtin_recipe_dirs,
     list_recipes,
     load_recipe,
 )
@@ -47,11 +47,15 @@ def user_dir(tmp_path):
 
 
 def test_builtin_recipes_are_inside_the_package():
-    conf = builtin_conf_dir()
-    assert conf == Path(steer_torchrl.__file__).parent / "conf"
+    # from this checkout: the repository's recipes/ and conf/ (.ci/wheel checks the wheel's,
+    # inside the package)
+    recipes, conf = builtin_recipe_dirs()
+    root = Path(steer_torchrl.__file__).resolve().parents[1]
+    assert (recipes, conf) == (root / "recipes", root / "conf")
     assert {"quickstart", "paper", "imitation", "rounds"} <= set(list_recipes())
+    assert (recipes / "quickstart.yaml").is_file() and not list(conf.glob("*.yaml"))
     assert (conf / "collector" / "sync.yaml").is_file()
-    assert (conf.parent / "py.typed").is_file()  # PEP 561: the type hints are public
+    assert (root / "steer_torchrl" / "py.typed").is_file()  # PEP 561: the hints are public
 
 
 def test_a_users_directory_adds_and_shadows_recipes_and_groups(user_dir, capsys):

@@ -27,7 +27,7 @@ from steer_torchrl.pipeline.configs import rl_config
 from steer_torchrl.pipeline.loading import (
     RECIPES_ENV_VAR,
     RecipeError,
-    builtin_conf_dir,
+    builtin_recipe_dirs,
     graph,
     keyboard_sessions,
     list_recipes,
@@ -47,7 +47,7 @@ __all__ = [
     "RecipeError",
     "RunSchema",
     "STAGES",
-    "builtin_conf_dir",
+    "builtin_recipe_dirs",
     "graph",
     "keyboard_sessions",
     "list_recipes",

@@ -3,10 +3,11 @@
 A recipe is a YAML file composed by Hydra from config groups (``env``, ``model``, ``stage``,
 ``instructor``, ``collector``, ``logger``) and validated against
 :class:`~steer_torchrl.pipeline.schema.RunSchema` (a structured config: a typo in a key or a
-wrong type is an error naming the key). The built-in recipes and groups ship inside the
-package, in ``steer_torchrl/conf/`` (Hydra's usual layout: recipes at the top, one directory
-per group), found with :mod:`importlib.resources`. A user's own directories, laid out the same
-way, come first: ``--recipes DIR`` on the command line, or ``STEER_TORCHRL_RECIPES``
+wrong type is an error naming the key). The built-in recipes are the repository's
+``recipes/`` (one YAML per recipe) and their groups its ``conf/`` (one directory per group);
+the wheel carries both inside the package (``steer_torchrl/recipes``, ``steer_torchrl/conf``,
+mapped there by ``setup.py``), found with :mod:`importlib.resources`. A user's own directories,
+laid out as Hydra's usual one (recipes at the top, one directory per group), come first: ``--recipes DIR`` on the command line, or ``STEER_TORCHRL_RECIPES``
 (directories separated by ``os.pathsep``). Their recipes join (or shadow, by name) the built-in
 ones, and their group files (``DIR/collector/mine.yaml``) are selectable from any recipe
 (``collector=mine``); a recipe's own directory is searched first for its groups.
@@ -50,7 +51,7 @@ RECIPES_ENV_VAR = "STEER_TORCHRL_RECIPES"
 __all__ = [
     "RECIPES_ENV_VAR",
     "RecipeError",
-    "builtin_conf_dir",
+    "builtin_recipe_dirs",
     "graph",
     "keyboard_sessions",
     "list_recipes",
@@ -64,15 +65,25 @@ class RecipeError(UserError, ValueError):
     """A recipe or override the user can fix; one line naming the problem and the valid names."""
 
 
-def builtin_conf_dir() -> Path:
-    """The recipes and config groups shipped in the package: ``steer_torchrl/conf``."""
-    conf = importlib.resources.files("steer_torchrl") / "conf"
-    if not isinstance(conf, Path) or not conf.is_dir():  # e.g. imported from a zip file
+def builtin_recipe_dirs() -> tuple[Path, Path]:
+    """The built-in recipes and config groups: ``(recipes, conf)``.
+
+    Installed from the wheel, they are inside the package (``steer_torchrl/recipes``,
+    ``steer_torchrl/conf``); from a checkout (an editable install, or the source tree on the
+    path), the repository's own ``recipes/`` and ``conf/`` beside ``steer_torchrl/``."""
+    pkg = importlib.resources.files("steer_torchrl")
+    if not isinstance(pkg, Path):  # e.g. imported from a zip file
         raise RecipeError(
-            f"steer-torchrl's built-in recipes are not on the file system ({conf}); "
+            f"steer-torchrl's built-in recipes are not on the file system ({pkg}); "
             "install the wheel with pip instead of importing the package from an archive"
         )
-    return conf
+    for root in (pkg, pkg.parent):
+        if (root / "recipes").is_dir() and (root / "conf").is_dir():
+            return root / "recipes", root / "conf"
+    raise RecipeError(
+        f"steer-torchrl's built-in recipes are missing (no recipes/ and conf/ in {pkg} or "
+        f"{pkg.parent}); reinstall the package"
+    )
 
 
 def search_dirs(extra: Sequence[str | Path] = ()) -> list[Path]:
@@ -87,7 +98,7 @@ def search_dirs(extra: Sequence[str | Path] = ()) -> list[Path]:
                 "holds recipe YAMLs"
             )
     out: list[Path] = []
-    for d in [d.resolve() for d, _ in dirs] + [builtin_conf_dir()]:
+    for d in [d.resolve() for d, _ in dirs] + list(builtin_recipe_dirs()):
         if d not in out:
             out.append(d)
     return out

@@ -2,7 +2,7 @@
 processes, or on Ray actors (beyond one machine).
 
 One front door, :func:`make_collector`, turns a :class:`CollectorConfig` (the recipes'
-``collector`` group, ``steer_torchrl/conf/collector/``) into TorchRL's
+``collector`` group, ``conf/collector/``) into TorchRL's
 ``Collector(..., backend=...)``:
 
 ===============  ==========================================  =================================
