@@ -163,6 +163,7 @@ def test_two_worker_processes(backend, setup):
 
 
 @pytest.mark.slow
+@pytest.mark.ray
 @pytest.mark.skipif(
     importlib.util.find_spec("ray") is None, reason="needs ray (pip install -e '.[dev]')"
 )

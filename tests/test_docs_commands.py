@@ -93,10 +93,11 @@ def test_the_readme_stays_a_front_door_and_every_link_resolves():
 
 
 def test_the_readme_tests_as_ci_does():
-    """README's test command is the one ``.ci/run`` ends with."""
+    """README's test commands are ``.ci/run``'s: the suite, then the Ray and fault tests."""
     readme = [c.text for c in documented_commands(ROOT / "README.md")]
-    ci = [line for line in (ROOT / ".ci" / "run").read_text().splitlines() if "pytest" in line]
-    assert ci and ci[-1].strip() in readme, (ci, readme)
+    ci = [line.strip() for line in (ROOT / ".ci" / "run").read_text().splitlines()
+          if line.startswith("python -m pytest")]  # fmt: skip
+    assert ci and ci[0] == "python -m pytest -q" and all(c in readme for c in ci), (ci, readme)
 
 
 def _unquoted(command: str) -> str:

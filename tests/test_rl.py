@@ -357,7 +357,10 @@ def test_arms_side_by_side_die_with_a_killed_run(nets, tmp_path):
     "collector",
     [
         {"backend": "multiprocess", "num_collectors": 2},
-        {"backend": "ray", "num_collectors": 2, "ray_address": "local", "ray_num_cpus": 2},
+        pytest.param(
+            {"backend": "ray", "num_collectors": 2, "ray_address": "local", "ray_num_cpus": 2},
+            marks=pytest.mark.ray,
+        ),
     ],
     ids=["multiprocess", "ray"],
 )
@@ -503,6 +506,7 @@ def test_resuming_another_arms_checkpoint_is_a_user_error(nets, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.ray
 @pytest.mark.skipif(
     importlib.util.find_spec("ray") is None, reason="needs ray (pip install -e '.[dev]')"
 )

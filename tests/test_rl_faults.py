@@ -20,6 +20,8 @@ from conftest import TINY_RL, random_nets
 
 from steer_torchrl.checkpoint import load_artifact
 
+pytestmark = pytest.mark.faults  # their own CI step (.ci/run): out of the 15-minute suite
+
 PROC_BACKENDS = ("multiprocess", "async")
 FRAMES = 60
 WAIT = 300  # seconds to the first checkpoint: 2 workers start in ~20 s, longer on a busy machine

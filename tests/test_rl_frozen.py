@@ -133,7 +133,10 @@ def test_bad_frozen_layers_is_refused():
     "collector",
     [
         {"backend": "async", "num_collectors": 2},
-        {"backend": "ray", "num_collectors": 2, "ray_address": "local", "ray_num_cpus": 2},
+        pytest.param(
+            {"backend": "ray", "num_collectors": 2, "ray_address": "local", "ray_num_cpus": 2},
+            marks=pytest.mark.ray,
+        ),
     ],
     ids=["async", "ray"],  # multiprocess shares async's workers: tests/test_rl.py runs it
 )
