@@ -7,6 +7,19 @@ os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 
 #: Stage 5 on tiny budgets: 10-frame batches and epochs, 4-sample minibatches, one update per
 #: 2 frames, policy evaluation for the first 10 frames.
+#: The supervised stages at a tiny budget, as the recipe tests run them (each adds its own rl.*).
+TINY_SUPERVISED = [
+    "record.demos_frames=160",
+    "record.reward_frames=120",
+    "record.safety_frames=120",
+    "stage.imitation.epochs=1",
+    "stage.reward.epochs=1",
+    "stage.safety.epochs=1",
+    "stage.imitation.block_len=30",
+    "stage.reward.block_len=30",
+    "stage.safety.block_len=30",
+]
+
 TINY_RL = dict(
     frames=30,
     epoch_frames=10,

@@ -34,20 +34,14 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+from conftest import TINY_SUPERVISED
+
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 
 #: The quickstart at a tiny budget (tests/test_report.py's, one arm): every stage and the report.
 TINY = [
-    "record.demos_frames=160",
-    "record.reward_frames=120",
-    "record.safety_frames=120",
-    "stage.imitation.epochs=1",
-    "stage.reward.epochs=1",
-    "stage.safety.epochs=1",
-    "stage.imitation.block_len=30",
-    "stage.reward.block_len=30",
-    "stage.safety.block_len=30",
+    *TINY_SUPERVISED,
     "stage.eval_seconds=2",
     "stage.eval_runs=1",
     "rl.arms=[il_safety]",

@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import pytest
+from conftest import TINY_SUPERVISED
 
 from steer_torchrl.cli import main
 from steer_torchrl.errors import UserError
@@ -233,15 +234,7 @@ def test_each_recipe_section_is_derived_from_its_stage_config(schema, config, el
 ROUNDS_TINY = [
     "report=false",
     "stages=[record_demos,imitation,record_reward,reward_induction,record_safety,safety,rl]",
-    "record.demos_frames=160",
-    "record.reward_frames=120",
-    "record.safety_frames=120",
-    "stage.imitation.epochs=1",
-    "stage.reward.epochs=1",
-    "stage.safety.epochs=1",
-    "stage.imitation.block_len=30",
-    "stage.reward.block_len=30",
-    "stage.safety.block_len=30",
+    *TINY_SUPERVISED,
     "rl.arms=[il_safety]",
     "rl.frames=20",
     "rl.epoch_frames=20",

@@ -2,21 +2,14 @@
 
 import av
 import cv2
+from conftest import TINY_SUPERVISED
 
 from steer_torchrl.cli import main
 from steer_torchrl.pipeline import run_recipe
 from steer_torchrl.pipeline.report import _rows, periods
 
 TINY = [
-    "record.demos_frames=160",
-    "record.reward_frames=120",
-    "record.safety_frames=120",
-    "stage.imitation.epochs=1",
-    "stage.reward.epochs=1",
-    "stage.safety.epochs=1",
-    "stage.imitation.block_len=30",
-    "stage.reward.block_len=30",
-    "stage.safety.block_len=30",
+    *TINY_SUPERVISED,
     "stage.eval_seconds=2",
     "stage.eval_runs=1",
     "rl.arms=[random,il_safety]",
