@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import sys
 import traceback
 from collections.abc import Callable, Sequence
@@ -481,6 +482,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RunStopped as err:  # a dead worker, Ctrl-C or SIGTERM, the run saved: say where
         print(f"steer-torchrl {args.command}: {_one_line(err)}", file=sys.stderr)
         return err.exit_code
+    except BrokenPipeError:  # `steer-torchrl show ... | head`: the reader left, as with cat
+        with contextlib.suppress(OSError):  # stdout's flush at exit would raise again
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except KeyboardInterrupt as err:  # outside stage 5's loop (which says where it saved)
         print(f"steer-torchrl {args.command}: interrupted", file=sys.stderr)
         return 143 if isinstance(err, Terminated) else 130

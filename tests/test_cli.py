@@ -304,3 +304,13 @@ def test_a_safety_threshold_may_be_infinite_or_null(value, capsys):
     assert f"safety_threshold: {value.replace('inf', '.inf') if 'inf' in value else value}" in (
         capsys.readouterr().out
     )
+
+
+def test_show_into_a_closed_pipe_is_quiet_as_cat_is():
+    # `steer-torchrl show quickstart | head -1`: the reader leaves early; no error, exit 0
+    done = subprocess.run(
+        ["bash", "-c", f"set -o pipefail; {sys.executable} -m steer_torchrl show quickstart"
+         " | head -1"], capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 0 and done.stdout == "name: quickstart\n", done.stderr
+    assert done.stderr == ""
