@@ -237,6 +237,22 @@ def _parse_bool(text: str) -> bool:
     raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
 
 
+def _parse_resources(text: str) -> dict:
+    import json
+
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise argparse.ArgumentTypeError(
+            f"""expected JSON such as '{{"collector_node": 1}}', got {text!r} ({err})"""
+        ) from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(
+            f"""expected a JSON object such as '{{"collector_node": 1}}', got {text!r}"""
+        )
+    return value
+
+
 def rl_parser() -> argparse.ArgumentParser:
     """``steer-torchrl rl``'s options: one per :class:`~steer_torchrl.rl.RLConfig` field (its
     default, its choices), the artifacts, the track and the collector."""
@@ -262,6 +278,20 @@ def rl_parser() -> argparse.ArgumentParser:
         "--collector", default="sync", choices=BACKENDS, help="who steps the env (collectors)"
     )
     parser.add_argument("--num-collectors", type=int, default=1, help="collector workers")
+    parser.add_argument(
+        "--ray-address",
+        default=None,
+        help="--collector ray: collector.ray_address (local, auto, HOST:6379, ray://HOST:10001; "
+        "unset: RAY_ADDRESS, else the cluster last started here, else a new local instance)",
+    )
+    parser.add_argument(
+        "--ray-worker-resources",
+        type=_parse_resources,
+        default={},
+        help="--collector ray: collector.ray_worker_resources, Ray custom resources each actor "
+        """reserves, as JSON: '{"collector_node": 1}' puts the actors on the nodes started """
+        """with ray start --resources='{"collector_node": N}'""",
+    )
     parser.add_argument("--debug", action="store_true", help=_DEBUG_HELP)
     for f in dataclasses.fields(RLConfig):
         if f.name not in ("env", "collector"):
@@ -294,9 +324,14 @@ def _cmd_rl(args: argparse.Namespace) -> int:
     given = vars(parser.parse_args(args.rl_args))
     env = EnvConfig()
     env.game.track = given.pop("track")
-    collector = CollectorConfig(given.pop("collector"), given.pop("num_collectors"))
     fields = {f.name for f in dataclasses.fields(RLConfig)}
     try:
+        collector = CollectorConfig(
+            given.pop("collector"),
+            given.pop("num_collectors"),
+            ray_address=given.pop("ray_address"),
+            ray_worker_resources=given.pop("ray_worker_resources"),
+        )
         cfg = RLConfig(
             env=env, collector=collector, **{k: v for k, v in given.items() if k in fields}
         )

@@ -108,6 +108,17 @@ def test_seeds_learner_and_ray_options(monkeypatch):
     assert ray_init_config(cluster) == {"address": "auto", "namespace": "x"}
 
 
+def test_ray_worker_resources_are_custom_resources_above_zero():
+    cfg = CollectorConfig.from_mapping({"backend": "ray", "ray_worker_resources": {"node": 1}})
+    assert (
+        cfg.ray_worker_resources == {"node": 1.0} and CollectorConfig().ray_worker_resources == {}
+    )
+    with pytest.raises(ValueError, match=r"\['node'\]=0 is out of range: .* must be > 0"):
+        CollectorConfig(backend="ray", ray_worker_resources={"node": 0})
+    with pytest.raises(ValueError, match="'CPU' is not a custom resource name"):
+        CollectorConfig(backend="ray", ray_worker_resources={"CPU": 1})
+
+
 def test_in_process_collector_runs_the_learners_module(setup):
     env_fn, q, policy = setup
     collector = make_collector(CollectorConfig(), env_fn, policy, 3, 6, seed=SEED)

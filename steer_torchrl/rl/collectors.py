@@ -91,7 +91,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
-from steer_torchrl.ranges import check_ranges, ranged
+from steer_torchrl.ranges import Range, RangeError, check_ranges, ranged
 
 __all__ = [
     "BACKENDS",
@@ -145,6 +145,10 @@ class CollectorConfig:
             ``multiprocess``; ``False``: one worker's batch, first ready first, like ``async``.
         ray_worker_cpus: CPUs each collector actor reserves (Ray places actors by it).
         ray_worker_memory_mb: memory each actor reserves (``None``: none reserved).
+        ray_worker_resources: Ray custom resources each actor reserves, e.g.
+            ``{"collector_node": 1}``: the actors go only to nodes started with that resource
+            (``ray start --resources='{"collector_node": 2}'``), so the learner's node keeps its
+            cores. Amounts ``> 0``; ``CPU``, ``GPU`` and ``memory`` are the fields above.
         ray_init: more ``ray.init`` keyword arguments, e.g. ``runtime_env`` (code and env
             vars for the cluster's nodes) or ``namespace``.
     """
@@ -160,10 +164,13 @@ class CollectorConfig:
     ray_worker_memory_mb: Optional[int] = ranged(  # noqa: UP045
         None, ge=1, also=(None,), what="the memory each actor reserves"
     )
+    #: name -> amount each actor reserves, each in RESOURCE_RANGE (> 0): _check_resources
+    ray_worker_resources: Dict[str, float] = dataclasses.field(default_factory=dict)  # noqa: UP006
     ray_init: Dict[str, Any] = dataclasses.field(default_factory=dict)  # noqa: UP006
 
     def __post_init__(self) -> None:
         check_ranges(self, "collector.")
+        self.ray_worker_resources = _check_resources(self.ray_worker_resources)
         if self.backend not in BACKENDS:
             raise ValueError(f"collector backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.backend == "sync" and self.num_collectors != 1:
@@ -184,8 +191,9 @@ class CollectorConfig:
         unknown = sorted(set(cfg) - allowed)
         if unknown:
             raise KeyError(f"unknown key(s) {unknown} in collector; allowed: {sorted(allowed)}")
-        if cfg.get("ray_init") is not None:
-            cfg["ray_init"] = dict(cfg["ray_init"])
+        for key in ("ray_init", "ray_worker_resources"):
+            if cfg.get(key) is not None:
+                cfg[key] = dict(cfg[key])
         return cls(**cfg)
 
     @property
@@ -197,6 +205,45 @@ class CollectorConfig:
     def lock_step(self) -> bool:
         """Whether every batch holds a slice of every worker (``[W, T / W]``)."""
         return self.backend == "multiprocess" or (self.backend == "ray" and self.ray_sync)
+
+
+_RAY_BUILTIN = ("CPU", "GPU", "memory", "object_store_memory")
+#: The range of each amount in ``collector.ray_worker_resources`` (a mapping: not ``ranged``).
+RESOURCE_RANGE = Range(gt=0, what="a custom resource's amount")
+
+
+def _check_resources(resources: Mapping[str, Any] | None) -> dict[str, float]:
+    """``collector.ray_worker_resources`` as ``{name: float}``, or a one-line error.
+
+    Examples:
+        >>> _check_resources({"collector_node": 1})
+        {'collector_node': 1.0}
+        >>> _check_resources({"collector_node": 0})
+        Traceback (most recent call last):
+        ...
+        steer_torchrl.ranges.RangeError: collector.ray_worker_resources['collector_node']=0 is out of range: a custom resource's amount must be > 0
+    """
+    if resources is None:
+        return {}
+    if not isinstance(resources, Mapping):
+        raise TypeError(
+            f"collector.ray_worker_resources must map resource names to amounts, e.g. "
+            f"{{collector_node: 1}}, got {resources!r}"
+        )
+    out: dict[str, float] = {}
+    for name, amount in resources.items():
+        if not isinstance(name, str) or not name or name in _RAY_BUILTIN:
+            raise ValueError(
+                f"collector.ray_worker_resources: {name!r} is not a custom resource name "
+                f"(CPU and memory are collector.ray_worker_cpus and ray_worker_memory_mb)"
+            )
+        if amount not in RESOURCE_RANGE:
+            raise RangeError(
+                f"collector.ray_worker_resources[{name!r}]={amount!r} is out of range: "
+                f"{RESOURCE_RANGE.what} must be {RESOURCE_RANGE}"
+            )
+        out[name] = float(amount)
+    return out
 
 
 def is_learner() -> bool:
@@ -420,6 +467,8 @@ def make_collector(
         remote = {"num_cpus": cfg.ray_worker_cpus}
         if cfg.ray_worker_memory_mb is not None:
             remote["memory"] = int(cfg.ray_worker_memory_mb) * 1024**2
+        if cfg.ray_worker_resources:  # Ray's custom resources: placement on the nodes having them
+            remote["resources"] = dict(cfg.ray_worker_resources)
         collector = Collector(
             env_fns,
             policy,

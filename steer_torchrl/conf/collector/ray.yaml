@@ -10,4 +10,6 @@ ray_num_cpus: null         # CPUs of a new local instance (null: all); leave nul
 ray_sync: false            # false: one worker's batch, first ready first; true: a slice of each, [W, T/W]
 ray_worker_cpus: 1.0       # CPUs each collector actor reserves
 ray_worker_memory_mb: null # memory each actor reserves (null: none)
+ray_worker_resources: {}   # Ray custom resources each actor reserves (amounts > 0), e.g. {collector_node: 1}:
+                           # only nodes started with ray start --resources='{"collector_node": N}' take actors
 ray_init: {}               # more ray.init arguments, e.g. runtime_env: {working_dir: ., env_vars: {...}}
