@@ -79,7 +79,22 @@ BAD_STAGE_SETTINGS = [
     ("collector.num_collectors=0", "collector.num_collectors=0 is out of range"),
     ("rl.arms=[bogus]", f"arm must be one of {list(ARMS)}, got 'bogus'"),
     ("rl.frames=401", "frames=401 is not a multiple of frames_per_batch=50"),
+    (
+        "collector.ray_worker_resources={collector_node:0}",
+        "collector.ray_worker_resources['collector_node']=0.0 is out of range: a custom "
+        "resource's amount must be > 0",
+    ),
 ]
+
+
+def test_free_form_collector_mappings_take_the_plain_override():
+    # Hydra's struct mode refused a new key in a mapping the user names ("not in struct"):
+    # collector.ray_worker_resources and collector.ray_init take key={...} as documented.
+    cfg = load_recipe("quickstart", ["collector=ray",
+                                     "collector.ray_worker_resources={collector_node:1}",
+                                     "collector.ray_init={namespace:x}"])  # fmt: skip
+    assert dict(cfg.collector.ray_worker_resources) == {"collector_node": 1.0}
+    assert dict(cfg.collector.ray_init) == {"namespace": "x"}
 
 
 @pytest.mark.parametrize("override, expect", BAD_STAGE_SETTINGS)

@@ -110,6 +110,30 @@ def list_recipes(extra: Sequence[str | Path] = ()) -> dict[str, str]:
     }
 
 
+def _free_form_overrides(overrides: Sequence[str]) -> list[str]:
+    """``overrides``, with ``++`` before each ``key=...`` whose key is a free-form mapping of
+    the schema (``collector.ray_init``, ``collector.ray_worker_resources``).
+
+    Why: Hydra composes in struct mode, where ``collector.ray_worker_resources={collector_node:1}``
+    merges into the group file's ``{}`` and is refused ("not in struct"): a mapping whose keys
+    are the user's to choose would need ``++``, which nobody guesses. The schema says which
+    keys are such mappings (typed ``Dict``, not a dataclass), so they take the plain syntax.
+    """
+    schema = OmegaConf.structured(RunSchema)
+    out = []
+    for item in overrides:
+        key, eq, _ = item.partition("=")
+        if eq and key and key[0] not in "+~" and "@" not in key:
+            try:
+                node = OmegaConf.select(schema, key, default=None)
+            except Exception:  # not a plain key path (a group's ``a/b``): Hydra's to judge
+                node = None
+            if isinstance(node, DictConfig) and OmegaConf.get_type(node) is dict:
+                item = "++" + item
+        out.append(item)
+    return out
+
+
 def _explain(err: Exception, overrides: Sequence[str]) -> str:
     cause = err
     while cause.__cause__ is not None:
@@ -186,7 +210,8 @@ def load_recipe(
     GlobalHydra.instance().clear()
     try:
         with _recipe_config_store(), initialize_config_dir(str(main), version_base=None):
-            cfg = compose(name, overrides=[*overrides, f"hydra.searchpath=[{search}]"])
+            given = _free_form_overrides(overrides)
+            cfg = compose(name, overrides=[*given, f"hydra.searchpath=[{search}]"])
     except Exception as err:  # Hydra wraps OmegaConf's validation errors
         raise RecipeError(f"recipe {name!r}: {_explain(err, overrides)}") from None
     finally:
