@@ -478,6 +478,7 @@ def make_collector(
             backend_options={"ray_init_config": ray_init_config(cfg), "remote_configs": remote},
             **common,
         )
+        collector._actor_ids = [a._actor_id.hex() for a in collector.remote_collectors]  # noqa: SLF001 -- ours, for _ray_fault
     push_policy_weights(collector)  # Ray connects its weight sync on the first push
     return collector
 
@@ -592,7 +593,7 @@ def _ray_fault(collector: BaseCollector, err: BaseException) -> WorkerDied | Non
     """A Ray actor's death (``RayActorError``, directly or as the cause) as :class:`WorkerDied`."""
     if importlib.util.find_spec("ray") is None:
         return None
-    from ray.exceptions import RayActorError
+    from ray.exceptions import ActorUnavailableError, RayActorError
 
     while err is not None and not isinstance(err, RayActorError):
         err = err.__cause__ or err.__context__
@@ -600,16 +601,24 @@ def _ray_fault(collector: BaseCollector, err: BaseException) -> WorkerDied | Non
         return None
     worker = None
     actor_id = getattr(err, "actor_id", None)
-    for i, actor in enumerate(getattr(collector, "_remote_collectors", ()) or ()):
-        if actor_id is not None and actor._actor_id.hex() == actor_id:
-            worker = i
+    # The ids as make_collector found them: TorchRL's shutdown empties _remote_collectors.
+    ids = getattr(collector, "_actor_ids", None) or [
+        a._actor_id.hex() for a in getattr(collector, "_remote_collectors", ()) or ()
+    ]
+    if actor_id is not None and actor_id in ids:
+        worker = ids.index(actor_id)
     text = " ".join(str(err).split())
     pid = re.search(r"\bpid: (\d+)", text)
     detail = re.search(
         r"Worker exit detail: (.*?)(?: There are some potential| The actor never|$)", text
     )
     how = "Ray actor" + (f" pid {pid.group(1)}" if pid else "")
-    how += f": {detail.group(1).strip()}" if detail else ": its process is gone"
+    if detail:
+        how += f": {detail.group(1).strip()}"
+    elif isinstance(err, ActorUnavailableError):  # e.g. its node lost: Ray cannot reach it
+        how += ": unreachable, its node or process gone"
+    else:
+        how += ": its process is gone"
     return WorkerDied(worker, how)
 
 
