@@ -304,3 +304,21 @@ def test_a_safety_threshold_may_be_infinite_or_null(value, capsys):
     assert f"safety_threshold: {value.replace('inf', '.inf') if 'inf' in value else value}" in (
         capsys.readouterr().out
     )
+
+
+@pytest.mark.parametrize(
+    "resources, says",
+    [
+        ('{"collector_node": 0}', r"\['collector_node'\]=0 is out of range: .* must be > 0"),
+        ("collector_node=1", r"expected JSON such as"),
+        ("[1]", r"expected a JSON object"),
+    ],
+    ids=["zero", "not-json", "not-an-object"],
+)
+def test_rl_ray_worker_resources_errors_are_argparse_errors(resources, says, tmp_path, capsys):
+    argv = ["rl", "--out", str(tmp_path / "r"), "--collector", "ray", "--ray-worker-resources"]
+    with pytest.raises(SystemExit) as stop:
+        cli.main([*argv, resources])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert stop.value.code == 2 and re.search(says, err[-1]), err
+    assert not (tmp_path / "r").exists()
