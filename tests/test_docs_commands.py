@@ -93,9 +93,12 @@ def test_the_readme_stays_a_front_door_and_every_link_resolves():
 
 
 def test_the_readme_tests_as_ci_does():
-    """README's test command is the one ``.ci/run`` ends with."""
+    """README's test command is the last suite ``.ci/run`` runs, short of the steps that pick
+    tests by marker (``pytest -q -m cluster``: the ones the default run leaves out)."""
     readme = [c.text for c in documented_commands(ROOT / "README.md")]
-    ci = [line for line in (ROOT / ".ci" / "run").read_text().splitlines() if "pytest" in line]
+    ci = [line for line in (ROOT / ".ci" / "run").read_text().splitlines()
+          if "pytest" in line and not line.lstrip().startswith("#")
+          and not re.search(r"pytest\b.*\s-m\s", line)]  # fmt: skip
     assert ci and ci[-1].strip() in readme, (ci, readme)
 
 
