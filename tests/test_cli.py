@@ -314,3 +314,21 @@ def test_show_into_a_closed_pipe_is_quiet_as_cat_is():
     )  # fmt: skip
     assert done.returncode == 0 and done.stdout == "name: quickstart\n", done.stderr
     assert done.stderr == ""
+
+
+@pytest.mark.parametrize(
+    "resources, says",
+    [
+        ('{"collector_node": 0}', r"\['collector_node'\]=0 is out of range: .* must be > 0"),
+        ("collector_node=1", r"expected JSON such as"),
+        ("[1]", r"expected a JSON object"),
+    ],
+    ids=["zero", "not-json", "not-an-object"],
+)
+def test_rl_ray_worker_resources_errors_are_argparse_errors(resources, says, tmp_path, capsys):
+    argv = ["rl", "--out", str(tmp_path / "r"), "--collector", "ray", "--ray-worker-resources"]
+    with pytest.raises(SystemExit) as stop:
+        cli.main([*argv, resources])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert stop.value.code == 2 and re.search(says, err[-1]), err
+    assert not (tmp_path / "r").exists()

@@ -87,7 +87,8 @@ def test_the_readme_stays_a_front_door_and_every_link_resolves():
 
 
 def test_the_readme_tests_as_ci_does():
-    """README's test commands are ``.ci/run``'s: the suite, then the Ray and fault tests."""
+    """README's test commands are ``.ci/run``'s: the suite, then the Ray, fault
+    and cluster tests."""
     readme = [c.text for c in documented_commands(ROOT / "README.md")]
     ci = [line.strip() for line in (ROOT / ".ci" / "run").read_text().splitlines()
           if line.startswith("python -m pytest")]  # fmt: skip
