@@ -47,8 +47,20 @@ def display():
             pytest.fail(f"the X window tests cannot run in CI: {msg}", pytrace=False)
         pytest.skip(msg)
     read, write = os.pipe()
+    # -noreset: without it Xvfb resets when its last client leaves (a session's window closing
+    # between a recipe's three windows), and an xdotool call in that moment finds no display
     server = subprocess.Popen(
-        ["Xvfb", "-displayfd", str(write), "-screen", "0", "1024x768x24", "-nolisten", "tcp"],
+        [
+            "Xvfb",
+            "-displayfd",
+            str(write),
+            "-screen",
+            "0",
+            "1024x768x24",
+            "-nolisten",
+            "tcp",
+            "-noreset",
+        ],
         pass_fds=(write,),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
