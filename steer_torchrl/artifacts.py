@@ -20,6 +20,7 @@ __all__ = [
     "cnn_config_dict",
     "learned_reward_from_artifact",
     "load_network",
+    "random_networks",
     "safety_arbiter_from_artifacts",
     "safety_threshold",
     "save_network",
@@ -139,3 +140,27 @@ def safety_arbiter_from_artifacts(
     p, _ = load_network(policy, head="policy", what="policy network")
     threshold = safety_threshold(art, threshold, safety)
     return SafetyArbiter(s, p, threshold, hold=hold, in_key=in_key, action_key=action_key)
+
+
+def random_networks(directory: str | Path, threshold: float, seed: int = 3) -> dict[str, str]:
+    """Randomly initialised P, R and S artifacts in ``directory`` (torch seed ``seed``), S's
+    stored threshold ``threshold``: stage 5 without training stages 1-4, for tests and benches
+    (2 makes every state unsafe; 0.05 splits S's random scores). Returns their paths by name.
+
+    Examples:
+        >>> import tempfile
+        >>> sorted(random_networks(tempfile.mkdtemp(), threshold=0.05))
+        ['policy', 'reward', 'safety']
+    """
+    import torch
+
+    torch.manual_seed(seed)
+    directory = Path(directory)
+    return {
+        name: str(save_network(PaperCNN(head=head), directory / f"{name}.pt", stage, extra=extra))
+        for name, head, stage, extra in (
+            ("policy", "policy", "imitation", {}),
+            ("reward", "reward", "reward_induction", {}),
+            ("safety", "safety", "safety", {"threshold": threshold}),
+        )
+    }

@@ -63,7 +63,7 @@ def _rows(path):
 
 
 def _q(path):
-    return torch.load(path, weights_only=False)["state_dict"]
+    return torch.load(path, weights_only=True)["state_dict"]
 
 
 def test_hooks_are_called_where_the_loop_says_and_their_columns_reach_metrics(nets, tmp_path):

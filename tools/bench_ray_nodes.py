@@ -41,23 +41,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _nets(directory: Path) -> dict[str, str]:
-    import torch
-
-    from steer_torchrl.artifacts import save_network
-    from steer_torchrl.models import PaperCNN
-
-    torch.manual_seed(3)
-    return {
-        name: str(save_network(PaperCNN(head=head), directory / f"{name}.pt", stage, extra=extra))
-        for name, head, stage, extra in (
-            ("policy", "policy", "imitation", {}),
-            ("reward", "reward", "reward_induction", {}),
-            ("safety", "safety", "safety", {"threshold": 0.05}),
-        )
-    }
-
-
 def _env() -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
     path = [str(ROOT), *filter(None, env.get("PYTHONPATH", "").split(os.pathsep))]
@@ -87,9 +70,11 @@ def main() -> int:
 
     from ray.cluster_utils import Cluster
 
+    from steer_torchrl.artifacts import random_networks
+
     t_start = time.perf_counter()
     work = Path(tempfile.mkdtemp(prefix="brn", dir="/tmp"))
-    nets = _nets(work)
+    nets = random_networks(work, threshold=0.05)
     base = [sys.executable, "-m", "steer_torchrl", "rl", "--arm", "il_safety",
             "--policy", nets["policy"], "--reward", nets["reward"], "--safety", nets["safety"],
             "--no-progress", "--frames", str(args.frames), "--epoch-frames",
