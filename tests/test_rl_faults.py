@@ -112,6 +112,7 @@ if __name__ == "__main__":
     cfg = CollectorConfig(backend=sys.argv[1], num_collectors=2)
     collector = make_collector(cfg, env_fn, policy, 4, -1, seed=0)
     next(watch_workers(collector))  # the learner has a batch; it updates Q, then pushes
+    print(collector.procs[0].pid, flush=True)
     os.kill(collector.procs[0].pid, signal.SIGKILL)
     time.sleep(0.5)
     t0 = time.monotonic()
@@ -134,8 +135,9 @@ def test_a_weight_push_to_a_dead_worker_raises_rather_than_waits_for_ever(backen
     done = subprocess.run([sys.executable, str(script), backend], env=_env(),
                           capture_output=True, text=True, timeout=WAIT)  # fmt: skip
     assert done.returncode == 0, done.stderr[-2000:]
-    said = re.fullmatch(r"collector worker 0 died \(killed by SIGKILL\) after ([\d.]+) s\n",
-                        done.stdout)  # fmt: skip
+    pid, said = done.stdout.split("\n", 1)
+    said = re.fullmatch(rf"collector worker 0 \(pid {pid}\) died \(killed by SIGKILL\) after "
+                        r"([\d.]+) s\n", said)  # fmt: skip
     assert said and float(said.group(1)) < 5, done.stdout + done.stderr[-2000:]
 
 
@@ -146,7 +148,10 @@ def test_a_killed_worker_stops_the_run_in_one_line_and_the_rerun_resumes(backend
     cmd = _cmd(out, nets, backend)
     proc = _start_and_wait_for_checkpoint(cmd, out)
     workers = _workers(proc.pid)
-    os.kill(workers[1], signal.SIGKILL)  # worker 1: TorchRL starts its workers in order
+    # Which index a pid has, only the learner knows: the order of pids is not the order of
+    # the workers everywhere (CI's sandbox gave worker 0 the higher pid). The line names both.
+    killed = workers[1]
+    os.kill(killed, signal.SIGKILL)
     try:  # seconds on a quiet machine (~20 at a load of 12 on 2 cores, 45 at worst seen)
         _, err = proc.communicate(timeout=90)
     except subprocess.TimeoutExpired:
@@ -155,7 +160,7 @@ def test_a_killed_worker_stops_the_run_in_one_line_and_the_rerun_resumes(backend
     lines = _stderr_lines(err)
     assert proc.returncode == 1 and len(lines) == 1, err[-3000:]
     said = re.fullmatch(
-        r"steer-torchrl rl: collector worker 1 died \(killed by SIGKILL\) at (\d+) "
+        rf"steer-torchrl rl: collector worker [01] \(pid {killed}\) died \(killed by SIGKILL\) at (\d+) "
         rf"of {FRAMES} frames; saved the run to (.+): rerun the same command to resume from it",
         lines[0],
     )

@@ -504,18 +504,23 @@ class WorkerDied(RuntimeError):
     Attributes:
         worker: its index (``None`` where Ray did not say which).
         how: how it ended: ``"killed by SIGKILL"``, ``"exit code 1"``, or Ray's account.
+        pid: its process id, for a worker process (the number the kernel's OOM killer names
+            in ``dmesg``); ``None`` for a Ray actor.
 
     Examples:
-        >>> str(WorkerDied(1, "killed by SIGKILL"))
-        'collector worker 1 died (killed by SIGKILL)'
+        >>> str(WorkerDied(1, "killed by SIGKILL", pid=4321))
+        'collector worker 1 (pid 4321) died (killed by SIGKILL)'
+        >>> str(WorkerDied(0, "unreachable, its node or process gone"))
+        'collector worker 0 died (unreachable, its node or process gone)'
     """
 
-    def __init__(self, worker: int | None, how: str) -> None:
-        self.worker, self.how = worker, how
-        super().__init__(f"collector worker {'?' if worker is None else worker} died ({how})")
+    def __init__(self, worker: int | None, how: str, pid: int | None = None) -> None:
+        self.worker, self.how, self.pid = worker, how, pid
+        who = f"collector worker {'?' if worker is None else worker}"
+        super().__init__(f"{who}{'' if pid is None else f' (pid {pid})'} died ({how})")
 
     def __reduce__(self):  # one arm per process (rl.parallel_arms): it crosses a pickle
-        return (type(self), (self.worker, self.how))
+        return (type(self), (self.worker, self.how, self.pid))
 
 
 def _exit_text(code: int) -> str:
@@ -527,6 +532,28 @@ def _exit_text(code: int) -> str:
     return f"exit code {code}"
 
 
+def _stopped_by_torchrl(how: str) -> bool:
+    # TorchRL's _check_for_faulty_process, on seeing one worker dead, calls terminate()
+    # (SIGTERM) on the rest; a worker may also exit 0 on it.
+    return how in ("killed by SIGTERM", "exit code 0")
+
+
+def _cause_first(deaths: list[WorkerDied]) -> WorkerDied | None:
+    """The death that caused the others, from deaths listed in the order they were seen.
+
+    The first death that TorchRL's own shut-down (SIGTERM, or a clean exit 0 after it) cannot
+    have made; where every death looks like one of TorchRL's, the first seen.
+
+    Examples:
+        >>> seen = [WorkerDied(0, "killed by SIGTERM"), WorkerDied(1, "killed by SIGKILL")]
+        >>> _cause_first(seen).worker
+        1
+    """
+    return next(
+        (d for d in deaths if not _stopped_by_torchrl(d.how)), deaths[0] if deaths else None
+    )
+
+
 class _DeathOrder:
     """The order in which a collector's worker processes ended, seen as each one ends.
 
@@ -535,11 +562,17 @@ class _DeathOrder:
     the process, so that multiprocessing's own ``exitcode`` still works. TorchRL, on seeing
     one worker dead, terminates and closes the others (``_check_for_faulty_process``),
     after which their exit codes are gone and the order of the deaths cannot be told from
-    the processes: this record keeps it, and the first to end is the cause.
+    the processes: this record keeps it.
+
+    The order in the record is the order in which the threads got the GIL back, not quite
+    the order of the deaths: on a loaded machine the thread of the worker that TorchRL
+    terminated can get there first. So the cause is the first death that is not
+    TorchRL's SIGTERM (:func:`_cause_first`), and the record's order decides only between
+    deaths that all look like TorchRL's.
     """
 
     def __init__(self, procs) -> None:
-        self.ended: list[tuple[int, int]] = []  # (worker, exit code as Process.exitcode)
+        self.ended: list[WorkerDied] = []
         self._lock = threading.Lock()
         for i, proc in enumerate(procs):
             if proc.pid is not None:
@@ -553,22 +586,20 @@ class _DeathOrder:
             return
         code = info.si_status if info.si_code == os.CLD_EXITED else -info.si_status
         with self._lock:
-            self.ended.append((worker, code))
+            self.ended.append(WorkerDied(worker, _exit_text(code), pid=pid))
 
     def first(self) -> WorkerDied | None:
         with self._lock:
-            return (
-                WorkerDied(self.ended[0][0], _exit_text(self.ended[0][1])) if self.ended else None
-            )
+            return _cause_first(self.ended)
 
 
 def dead_worker(collector: BaseCollector) -> WorkerDied | None:
-    """The first dead worker process of a ``multiprocess`` or ``async`` collector, if any.
+    """The dead worker process that caused a ``multiprocess`` or ``async`` collector's stop.
 
-    The first to end, where the collector was made by :func:`make_collector` (its
-    ``_DeathOrder``); otherwise, from the processes' exit codes, a worker that TorchRL itself
-    terminated on seeing another one die (its own check sends SIGTERM to the rest) is named
-    only if no other died.
+    From the deaths in the order seen, where the collector was made by :func:`make_collector`
+    (its ``_DeathOrder``); otherwise from the processes' exit codes, where a worker that
+    TorchRL itself terminated on seeing another one die (its own check sends SIGTERM to the
+    rest) is named only if no other died.
     """
     deaths = getattr(collector, "_deaths", None)
     first = deaths.first() if deaths is not None else None
@@ -581,12 +612,10 @@ def dead_worker(collector: BaseCollector) -> WorkerDied | None:
         except ValueError:  # closed by TorchRL: one it terminated itself
             continue
         if code is not None:
-            dead.append(WorkerDied(i, _exit_text(code)))
-    # the cause first: a signal other than TorchRL's SIGTERM, then an error exit, then the
-    # workers TorchRL stopped (SIGTERM, or a clean exit 0 after it shut the rest down)
-    rank = {"killed by SIGTERM": 2, "exit code 0": 3}
-    dead.sort(key=lambda d: rank.get(d.how, 1 if d.how.startswith("exit code") else 0))
-    return dead[0] if dead else None
+            dead.append(WorkerDied(i, _exit_text(code), pid=proc.pid))
+    # a signal other than TorchRL's SIGTERM, or an error exit, before those TorchRL stopped
+    dead.sort(key=lambda d: (_stopped_by_torchrl(d.how), not d.how.startswith("killed")))
+    return _cause_first(dead)
 
 
 def _ray_fault(collector: BaseCollector, err: BaseException) -> WorkerDied | None:
