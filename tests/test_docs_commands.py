@@ -14,6 +14,10 @@ Each runs in its own subprocess, in bash, with this interpreter's ``bin/`` first
   ``TINY`` (every stage and the report, about a minute); every other ``run`` is checked by
   ``show`` with the same arguments, which composes the recipe and builds and validates every
   stage's settings, as ``run`` does before its first stage, in seconds rather than minutes;
+- a plain ``steer-torchrl show ...`` (the docs' own, and those of ``run``) runs in this
+  process, through the CLI's ``main``, one at a time: the same code as the console script
+  after its imports, which cost ~5 s of CPU a process (torch, tensordict, highway-env) and
+  ~80 s over the docs' 16 of them. The console script itself is run by the other commands;
 - the README's set-up chain (``python3 -m venv .venv && . .venv/bin/activate && pip install
   ... && CMD``): ``.ci/run`` makes that venv and installs; here CMD runs, as above;
 - ``python -m pytest ...`` is this suite, counted, not run (README's is ``.ci/run``'s);
@@ -22,6 +26,8 @@ Each runs in its own subprocess, in bash, with this interpreter's ``bin/`` first
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import re
 import shlex
@@ -171,6 +177,26 @@ def _as_run(command: str) -> str:
     return shlex.join(argv)
 
 
+_IN_PROCESS = threading.Lock()  # main() prints to sys.stdout: one at a time
+
+
+def _show_in_process(command: str) -> tuple[int, str, float] | None:
+    """``steer-torchrl show ...`` through :func:`steer_torchrl.cli.main` in this process (the
+    test's working directory is the commands' own), or ``None`` for any other command."""
+    if _needs_bash(command) or not command.startswith("steer-torchrl show "):
+        return None
+    from steer_torchrl.cli import main
+
+    out = io.StringIO()
+    with _IN_PROCESS, contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
+        start = time.process_time()
+        try:
+            code = main(shlex.split(command)[1:])
+        except SystemExit as err:  # argparse's exits
+            code = err.code if isinstance(err.code, int) else 1
+        return code, out.getvalue(), time.process_time() - start
+
+
 def _run(command: str, cwd: Path) -> tuple[int, str, float]:
     """``command`` in bash, in a subprocess, this interpreter's ``bin/`` first on ``PATH`` (its
     ``python`` and ``steer-torchrl``); the exit code, the output and the CPU seconds it took."""
@@ -195,13 +221,14 @@ def _run(command: str, cwd: Path) -> tuple[int, str, float]:
     return proc.returncode, out, usage.ru_utime + usage.ru_stime
 
 
-def test_every_documented_command_runs(tmp_path):
+def test_every_documented_command_runs(tmp_path, monkeypatch):
     """README's commands first, in order (its main job makes ``runs/quickstart``); then each
     page of docs/ in order, two pages at a time (the commands are mostly single-threaded
     interpreter start-ups and imports; a page's commands may use what the page's earlier ones
     wrote, or README's, never another page's)."""
     for name in ("examples", "tools"):  # the commands run from the repository's root
         (tmp_path / name).symlink_to(ROOT / name)
+    monkeypatch.chdir(tmp_path)  # the in-process shows' working directory: the commands' own
     pages: dict[str, list[Command]] = {}
     for c in ALL:
         pages.setdefault(c.doc, []).append(c)
@@ -226,7 +253,7 @@ def test_every_documented_command_runs(tmp_path):
                     continue
                 claimed.add(command)
             start = time.perf_counter()
-            code, out, cpu = _run(command, tmp_path)
+            code, out, cpu = _show_in_process(command) or _run(command, tmp_path)
             with lock:
                 times.append((time.perf_counter() - start, cpu, f"{c.doc}:{c.line}"))
                 if code != 0:

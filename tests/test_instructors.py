@@ -1,5 +1,8 @@
 """The instructors: scripted demonstrator, reward labeller, safety driver, keyboard."""
 
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
+
 import numpy as np
 import pygame
 import pytest
@@ -40,8 +43,13 @@ def _demo_drive(seed: int, seconds: float = 300.0) -> tuple[int, int]:
 
 
 def test_demonstrator_keeps_the_county_road_5_minutes_in_9_of_10_runs():
-    clean = sum(_demo_drive(seed)[1] == 0 for seed in range(10))
-    assert clean >= 9, clean
+    # Ten 5-minute drives, two processes side by side (the machines have 2 cores); spawned,
+    # so that no child inherits torch's OpenMP state from a fork.
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(2, mp_context=ctx) as pool:
+        drives = list(pool.map(_demo_drive, range(10)))
+    clean = sum(off == 0 for _, off in drives)
+    assert clean >= 9, drives
 
 
 def test_demonstrator_is_a_racer_ignoring_lanes_and_inconsistent():
