@@ -9,6 +9,7 @@ from steer_torchrl.cli import main
 from steer_torchrl.pipeline import RecipeError, graph, load_recipe
 from steer_torchrl.pipeline.sweep import grid, reached, sweep
 from tests.test_recipes import ROUNDS_TINY
+from tools.eval_final import main as eval_final
 
 
 def test_grid_is_the_product_of_the_swept_keys():
@@ -54,7 +55,8 @@ def test_run_m_runs_a_point_per_value(tmp_path, capsys):
 
 def test_stage5_seeds_share_the_supervised_stages_and_write_table1s_layout(tmp_path):
     quiet = {"progress": False, "log": lambda *_: None}
-    over = [*ROUNDS_TINY, f"run_dir={tmp_path}", "rl.seed=3,4"]
+    evals = ["rl.eval_every=20", "rl.eval_runs=1", "rl.eval_seconds=1.0", "rl.eval_p_decisions=10"]
+    over = [*ROUNDS_TINY, *evals, f"run_dir={tmp_path}", "rl.seed=3,4"]
     results = tmp_path / "results"
     first = sweep("quickstart", over, results=results, **quiet)
     assert list(first) == ["shared", "rl.seed=3", "rl.seed=4"]
@@ -73,6 +75,16 @@ def test_stage5_seeds_share_the_supervised_stages_and_write_table1s_layout(tmp_p
         for p in ("rl.seed=3", "rl.seed=4")
     }
     assert len(hashes) == 2  # the seed is in stage 5's settings
+    # P's evaluation, which no seed changes, made once and copied into the other point
+    p_evals = {(tmp_path / "sweep" / p / "rl" / "il_safety" / "p_eval.json").read_text()
+               for p in ("rl.seed=3", "rl.seed=4")}  # fmt: skip
+    assert len(p_evals) == 1
+    # tools/eval_final.py on the points: each final Q on P's starts, into the same layout
+    points = [str(tmp_path / "sweep" / p) for p in ("rl.seed=3", "rl.seed=4")]
+    assert eval_final(points + ["--results", str(results), "--no-progress"]) == 0
+    for seed in (3, 4):
+        final = json.loads((results / "il_safety" / f"seed{seed}" / "eval_final.json").read_text())
+        assert final["frames"] == 20 and final["eval_decisions"] > 0
     # Rerun: every point is cached; --from a shared stage reruns it once and stage 5 per point.
     again = sweep("quickstart", over, **quiet)
     assert all(v["status"] == "cached" for s in again.values() for v in s.values())

@@ -1,7 +1,7 @@
 """Compare variants of stage 5 over seeds: one row per (variant, arm), 95% t intervals.
 
-Each variant is ``NAME=DIR`` with ``DIR/<arm>/seed<k>/metrics.csv`` (as ``tools/run_arms.py``
-writes them). For each variant and arm, a figure is first averaged over the chosen epochs of
+Each variant is ``NAME=DIR`` with ``DIR/<arm>/seed<k>/metrics.csv`` (as a sweep's
+``--results`` writes them). For each variant and arm, a figure is first averaged over the chosen epochs of
 each seed's run, then the mean over seeds and its 95% Student-t half-width are given
 (``tools/table1.py``'s interval). Runs are compared on their first ``--frames`` frames only,
 so a longer run can serve as the baseline of a shorter one: a run does not know its budget

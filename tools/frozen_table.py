@@ -2,8 +2,8 @@
 and at equal training time, from ``<root>/<setting>/<arm>/seed<k>/eval.csv`` (the frozen-trunk
 comparison in ``results/frozen``, the screening of candidates in ``results/screen``).
 
-Each setting's runs come from ``tools/run_arms.py`` with ``eval_every`` on (one P, R, S; the
-same seeds and budget; only ``frozen_layers`` / ``utd`` differ). Per (setting, arm): the
+Each setting's runs come from a sweep with ``rl.eval_every`` on (one P, R, S; the
+same seeds and budget; only the swept settings differ). Per (setting, arm): the
 evaluation at the last frame every run reached, mean ± 95% t interval over seeds, and the
 training seconds it took (evaluations excluded); then every setting at the training time of
 the fastest setting's last evaluation (each run's last evaluation by then). P's own figures
@@ -92,8 +92,8 @@ def _handoff(root: Path, setting: str, arm: str) -> list[str]:
 def table(root: Path, frames_only: bool = False) -> str:
     runs = read(root)
     if not runs:
-        raise SystemExit(f"error: no */<arm>/seed*/eval.csv under {root}: run tools/run_arms.py "
-                         "with eval_every=... and --results first")  # fmt: skip
+        raise SystemExit(f"error: no */<arm>/seed*/eval.csv under {root}: sweep stage 5 "
+                         "(steer-torchrl run ... rl.eval_every=... -m rl.seed=... --results DIR) first")  # fmt: skip
     head = "| setting | arm | seeds | frames | train s | " + " | ".join(n for _, n, _ in FIGURES)
     rule = "|---" * (5 + len(FIGURES)) + "|"
     lines = ["## At equal frames (each run's last evaluation)", "",

@@ -1,7 +1,7 @@
 """Table 1 of the paper with error bars over seeds, and the truth columns beside it.
 
-Reads ``<dir>/<arm>/seed<k>/metrics.csv`` (stage 5's per-epoch rows, as ``tools/run_arms.py``
-copies them, or any tree of that shape) and writes ``<dir>/table1.md``:
+Reads ``<dir>/<arm>/seed<k>/metrics.csv`` (stage 5's per-epoch rows, as a sweep's
+``--results`` copies them, or any tree of that shape) and writes ``<dir>/table1.md``:
 
 * accidents per epoch over the paper's four periods (epochs 0-3, 3-12, 12-39, 39-120 of 120),
   scaled to the runs' length: with E epochs the boundaries are 0, E/40, E/10, 13E/40, E. An

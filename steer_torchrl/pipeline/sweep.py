@@ -13,11 +13,12 @@ combination. The evidence for Table 1 is stage 5 over seeds on one P, R and S::
 * Each point runs in ``<run_dir>/sweep/<key=value,...>/``, its shared stages links to the
   run directory's: a point is an ordinary run directory (``config.yaml``, ``report/``, what
   ``steer-torchrl report`` and ``tools/eval_final.py`` read), cached and resumed per stage.
-* Where every swept key is ``rl.seed``, P's own evaluation (``p_eval.json``, which no seed
-  changes) is made by the first point and copied into the others, as ``tools/run_arms.py``
-  did.
+* Where every swept key is one of stage 5's that P's own evaluation does not read (``rl.seed``,
+  ``rl.anchor_tau``, ...: not :data:`~steer_torchrl.rl.evaluate.P_EVAL_SETTINGS`), that
+  evaluation (``p_eval.json``, ~7 minutes at the default 10 000 decisions) is made by the first
+  point and copied into the others.
 * ``--results DIR`` copies each arm's ``metrics.csv`` (and ``eval.csv``, ``p_eval.json``,
-  ``eval_final.json``) to ``DIR/[<other keys>/][round_<k>/]<arm>/seed<s>/``: the layout
+  ``eval_final.json``, ``eval_final_best.json``: ``tools/eval_final.py``'s) to ``DIR/[<other keys>/][round_<k>/]<arm>/seed<s>/``: the layout
   ``tools/table1.py`` reads, ``s`` the point's stage-5 seed. With ``rounds > 1`` each round's
   arms go under ``round_<k>/``, and its labels' and R's ``stage.json`` to
   ``round_<k>/seed<s>/{record_reward,reward_induction}.json``, the layout
@@ -34,6 +35,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import re
 import shutil
 from collections.abc import Sequence
 from pathlib import Path
@@ -45,12 +47,16 @@ from steer_torchrl.pipeline.paths import ARTIFACTS, round_name, run_dir_of
 from steer_torchrl.pipeline.rounds import ROUND_STAGES, Node
 from steer_torchrl.pipeline.runner import run_recipe
 
-__all__ = ["RESULT_FILES", "SEED_KEYS", "collect_results", "grid", "point_name", "reached", "sweep"]
+__all__ = [
+    "RESULT_FILES", "SEED_KEYS", "collect_results", "grid", "point_name", "point_of", "reached",
+    "sweep",
+]  # fmt: skip
 
 #: The keys whose value is a point's stage-5 seed, in the order they decide it.
 SEED_KEYS = ("rl.seed", "seed")
 #: What a stage-5 arm's directory holds that ``tools/table1.py`` reads.
-RESULT_FILES = ("metrics.csv", "eval.csv", "p_eval.json", "eval_final.json")
+RESULT_FILES = ("metrics.csv", "eval.csv", "p_eval.json", "eval_final.json",
+                "eval_final_best.json")  # fmt: skip
 
 
 def grid(overrides: Sequence[str]) -> tuple[list[str], list[list[str]]]:
@@ -77,6 +83,22 @@ def grid(overrides: Sequence[str]) -> tuple[list[str], list[list[str]]]:
 def point_name(point: Sequence[str]) -> str:
     """A point's directory name: its overrides joined by commas (Hydra's ``override_dirname``)."""
     return ",".join(point).replace("/", "_")
+
+
+def point_of(point_dir: str | Path) -> list[str]:
+    """A point's overrides, read back from its directory (``<run_dir>/sweep/<name>``); ``[]``
+    for a run directory that is not a sweep's point.
+
+    Examples:
+        >>> point_of("runs/x/sweep/rl.arms=[il,il_safety],rl.seed=2")
+        ['rl.arms=[il,il_safety]', 'rl.seed=2']
+        >>> point_of("runs/x")
+        []
+    """
+    point_dir = Path(point_dir)
+    if point_dir.parent.name != "sweep":
+        return []
+    return re.split(r",(?=[+~]?[A-Za-z_][\w.]*=)", point_dir.name)
 
 
 def _key(override: str) -> str:
@@ -190,7 +212,9 @@ def sweep(
     # --from a shared stage reruns it once (above) and, in each point, what it reaches.
     start = names.index(from_stage) if from_stage else None
     point_from = next((n for n in names[start:] if n in own), None) if start is not None else None
-    share_p_eval = all(k == "rl.seed" for k in keys)
+    from steer_torchrl.rl.evaluate import P_EVAL_SETTINGS  # torch's import, for a run only
+
+    share_p_eval = all(k.startswith("rl.") and k.split(".")[1] not in P_EVAL_SETTINGS for k in keys)
     first_dir = None
     for point, cfg in zip(points, cfgs):
         point_dir = run_dir / "sweep" / point_name(point)

@@ -26,10 +26,18 @@ from torch import nn
 from steer_torchrl.models import make_policy_module, make_reward_module
 from steer_torchrl.stages.evaluate import drive_policy
 
-__all__ = ["EVAL_SEED", "EpsilonKeys", "evaluate_agent", "evaluate_policy_p", "pool_runs"]
+__all__ = [
+    "EVAL_SEED", "P_EVAL_SETTINGS", "EpsilonKeys", "evaluate_agent", "evaluate_policy_p",
+    "pool_runs",
+]  # fmt: skip
 
 #: The fixed starts: evaluation run i drives from seed EVAL_SEED + i, whatever the run's seed.
 EVAL_SEED = 10_000
+#: The :class:`~steer_torchrl.rl.RLConfig` fields that :func:`evaluate_policy_p` reads (with
+#: the env, P, R, and S where the arm has one): runs that differ in other fields only, e.g. a
+#: sweep's points over ``rl.seed`` or ``rl.anchor_tau``, have the same evaluation of P.
+P_EVAL_SETTINGS = ("eval_every", "eval_seconds", "eval_runs", "eval_p_decisions", "epsilon",
+                   "safety_threshold")  # fmt: skip
 
 
 def pool_runs(runs: list[dict[str, Any]], prefix: str = "eval_") -> dict[str, float]:

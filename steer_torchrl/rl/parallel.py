@@ -1,5 +1,5 @@
 """Stage 5's arms side by side: :func:`run_arms` trains several arms (or seeds), one process
-each; the recipe's stage 5 and ``tools/run_arms.py`` run their arms through it."""
+each; the recipe's stage 5 runs its arms through it."""
 
 from __future__ import annotations
 
