@@ -196,10 +196,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from steer_torchrl.pipeline import load_recipe, run_dir_of, run_recipe
     from steer_torchrl.pipeline.sweep import collect_results, grid, sweep
 
+    if args.jobs != 1 and not args.multirun:
+        raise UserError("--jobs runs a sweep's points side by side: add -m and a swept key")
     if args.multirun:
         points = sweep(
             args.recipe, args.overrides, from_stage=args.from_stage, progress=not args.quiet,
-            recipe_dirs=args.recipes, results=args.results,
+            recipe_dirs=args.recipes, results=args.results, jobs=args.jobs,
         )  # fmt: skip
         ran = sum(v["status"] == "ran" for summary in points.values() for v in summary.values())
         n = len(points) - ("shared" in points)
@@ -386,6 +388,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="DIR",
         help="copy stage 5's metrics to DIR/<arm>/seed<k>/ (what tools/table1.py reads)",
+    )
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        metavar="N",
+        help="with -m: after the shared stages and the first point, run N points side by side, "
+        "one process each (a stage-5 point uses about one core)",
     )
     p.set_defaults(func=_cmd_run)
     p = sub.add_parser(

@@ -57,6 +57,10 @@ try:
         if line.strip() == "kill collector_node":  # SIGKILL its raylet and the rest
             cluster.remove_node(node, allow_graceful=False)
             print(json.dumps({"killed": node.node_id}), flush=True)
+        elif line.strip() == "add collector_node":  # a new machine in the lost one's place
+            node = cluster.add_node(num_cpus=2, resources={"collector_node": 2})
+            cluster.wait_for_nodes()
+            print(json.dumps({"collector_node": node.node_id}), flush=True)
 finally:
     cluster.shutdown()
 """
@@ -142,9 +146,15 @@ class _Keeper:
         return json.loads(line)
 
     def kill_collector_node(self) -> dict:
-        self.proc.stdin.write("kill collector_node\n")
+        return self._say("kill collector_node", 60)
+
+    def add_collector_node(self) -> dict:
+        return self._say("add collector_node", START)
+
+    def _say(self, command: str, timeout: float) -> dict:
+        self.proc.stdin.write(command + "\n")
         self.proc.stdin.flush()
-        return self.read(60)
+        return self.read(timeout)
 
     def close(self) -> None:
         try:
@@ -258,8 +268,10 @@ def test_pushed_weights_reach_the_actor_on_the_collector_node(cluster, tmp_path)
     assert said["values"] == [old, new, new, new], said
 
 
-def test_losing_the_collector_node_stops_the_run_in_one_line(cluster, nets, tmp_path):
-    # Last in the module: it takes the second node down for good.
+def test_losing_the_collector_node_stops_the_run_in_one_line_and_resumes_on_a_new_one(
+    cluster, nets, tmp_path
+):
+    # Last in the module: it replaces the second node.
     out = tmp_path / "run"
     cmd = _cmd(out, nets, "--ray-address", cluster.info["address"],
                "--ray-worker-resources", '{"collector_node": 1}')  # fmt: skip
@@ -290,5 +302,13 @@ def test_losing_the_collector_node_stops_the_run_in_one_line(cluster, nets, tmp_
     assert said and said.group(3) == str(out / "checkpoint.pt"), lines[0]
     at = int(said.group(2))
     assert 10 <= at < FRAMES * 20 and load_artifact(out / "checkpoint.pt")["frames"] == at
-    # No resume here: the same command would wait for a node with collector_node for ever
-    # (Ray queues an actor it cannot place); tests/test_rl_faults.py resumes after a death.
+    # While no node has collector_node, the same command would wait (Ray queues an actor it
+    # cannot place). With a new node in the lost one's place, it resumes from the checkpoint
+    # and ends the run: every epoch once, in order, none lost or counted twice.
+    new = cluster.add_collector_node()["collector_node"]
+    res = _run(cmd)
+    assert res["resumed_from"] == at and res["frames"] == FRAMES * 20
+    rows = _rows(out / "metrics.csv")
+    assert [int(r["epoch"]) for r in rows] == list(range(FRAMES * 2))
+    assert [int(r["frames"]) for r in rows] == list(range(10, FRAMES * 20 + 1, 10))
+    assert any(a["node"] == new for a in _collectors(cluster.info["address"]))  # it ran there

@@ -1,6 +1,7 @@
 """Sweeps (``steer-torchrl run RECIPE -m key=a,b``): the points, the stages they share, the
 results layout tools/table1.py reads."""
 
+import csv
 import json
 
 import pytest
@@ -38,6 +39,8 @@ def test_a_swept_key_reaches_its_stages_and_what_reads_them():
 def test_a_comma_value_without_m_says_to_sweep(capsys):
     assert main(["show", "quickstart", "rl.seed=0,1"]) == 2
     assert "add -m" in capsys.readouterr().err
+    assert main(["run", "quickstart", "--jobs", "2", "rl.seed=0"]) == 2
+    assert "--jobs runs a sweep's points side by side: add -m" in capsys.readouterr().err
 
 
 def test_run_m_runs_a_point_per_value(tmp_path, capsys):
@@ -53,13 +56,19 @@ def test_run_m_runs_a_point_per_value(tmp_path, capsys):
         assert (tmp_path / "sweep" / point / "config.yaml").exists()
 
 
+def _learning(path) -> list[dict[str, str]]:
+    """A metrics.csv's rows without the clock's columns."""
+    with open(path) as f:
+        return [{k: v for k, v in row.items() if "second" not in k} for row in csv.DictReader(f)]
+
+
 def test_stage5_seeds_share_the_supervised_stages_and_write_table1s_layout(tmp_path):
     quiet = {"progress": False, "log": lambda *_: None}
     evals = ["rl.eval_every=20", "rl.eval_runs=1", "rl.eval_seconds=1.0", "rl.eval_p_decisions=10"]
-    over = [*ROUNDS_TINY, *evals, f"run_dir={tmp_path}", "rl.seed=3,4"]
+    over = [*ROUNDS_TINY, *evals, f"run_dir={tmp_path}", "rl.seed=3,4,5"]
     results = tmp_path / "results"
     first = sweep("quickstart", over, results=results, **quiet)
-    assert list(first) == ["shared", "rl.seed=3", "rl.seed=4"]
+    assert list(first) == ["shared", "rl.seed=3", "rl.seed=4", "rl.seed=5"]
     assert "rl" not in first["shared"] and first["shared"]["safety"]["status"] == "ran"
     for point in ("rl.seed=3", "rl.seed=4"):
         assert first[point]["rl"]["status"] == "ran"
@@ -88,13 +97,19 @@ def test_stage5_seeds_share_the_supervised_stages_and_write_table1s_layout(tmp_p
     # Rerun: every point is cached; --from a shared stage reruns it once and stage 5 per point.
     again = sweep("quickstart", over, **quiet)
     assert all(v["status"] == "cached" for s in again.values() for v in s.values())
-    redo = sweep("quickstart", over, from_stage="safety", **quiet)
+    before = {p: _learning(tmp_path / "sweep" / p / "rl" / "il_safety" / "metrics.csv")
+              for p in ("rl.seed=3", "rl.seed=4", "rl.seed=5")}  # fmt: skip
+    # --jobs 2: the first point alone, the other two side by side in processes of their own
+    redo = sweep("quickstart", over, from_stage="safety", jobs=2, **quiet)
     assert redo["shared"]["safety"]["status"] == "ran"
     assert redo["shared"]["imitation"]["status"] == "cached"
-    for point in ("rl.seed=3", "rl.seed=4"):
+    for point in ("rl.seed=3", "rl.seed=4", "rl.seed=5"):
         assert redo[point]["safety"]["status"] == "cached"  # the link, to the rerun one
         assert redo[point]["rl"]["status"] == "ran"
         assert (tmp_path / "sweep" / point / "safety").is_symlink()
+        # the same S (one seed, the same data): the same stage 5, in a process or not
+        after = _learning(tmp_path / "sweep" / point / "rl" / "il_safety" / "metrics.csv")
+        assert after == before[point]
 
 
 def test_rounds_over_stage5_seeds_each_label_their_own_agents_states(tmp_path):

@@ -163,6 +163,19 @@ def collect_results(point_dir: Path, cfg, point: Sequence[str], results: Path) -
     return copied
 
 
+def _run_point(name: str, args: list[str], from_stage, recipe_dirs, label: str) -> dict:
+    """One point in a process of its own (:func:`sweep` with ``jobs > 1``)."""
+
+    def log(*parts) -> None:
+        print(f"[{label}]", *parts, flush=True)
+
+    log("started")
+    summary = run_recipe(name, args, from_stage=from_stage, progress=False, log=log,
+                         recipe_dirs=recipe_dirs)  # fmt: skip
+    log("done")
+    return summary
+
+
 def sweep(
     name: str,
     overrides: Sequence[str],
@@ -171,13 +184,19 @@ def sweep(
     log=print,
     recipe_dirs: Sequence[str | Path] = (),
     results: str | Path | None = None,
+    jobs: int = 1,
 ) -> dict[str, Any]:
     """Run recipe ``name`` at every point of the swept ``overrides``; returns
     ``{point: summary}`` (``"shared"``: the shared stages' run), each as
     :func:`~steer_torchrl.pipeline.runner.run_recipe` returns it.
 
-    Every point is loaded and validated before any stage runs.
+    Every point is loaded and validated before any stage runs. The shared stages run first,
+    then the first point; with ``jobs > 1`` the other points run ``jobs`` at a time, each in a
+    spawned process of its own (its stages' own parallelism, e.g. ``rl.parallel_arms``, on
+    top), logging without progress bars.
     """
+    if jobs < 1:
+        raise RecipeError(f"--jobs {jobs}: give at least 1 (points side by side)")
     fixed, points = grid(overrides)
     if not points:
         raise RecipeError(
@@ -215,26 +234,54 @@ def sweep(
     from steer_torchrl.rl.evaluate import P_EVAL_SETTINGS  # torch's import, for a run only
 
     share_p_eval = all(k.startswith("rl.") and k.split(".")[1] not in P_EVAL_SETTINGS for k in keys)
-    first_dir = None
+    todo = []  # (point, cfg, point_dir, overrides): the points, in order
     for point, cfg in zip(points, cfgs):
         point_dir = run_dir / "sweep" / point_name(point)
         for stage in shared:
             _link(point_dir, run_dir, stage)
-        if share_p_eval and first_dir is not None:
-            for p_eval in (first_dir / ARTIFACTS["q"]).glob("*/p_eval.json"):
-                dest = point_dir / ARTIFACTS["q"] / p_eval.parent.name / "p_eval.json"
-                if not dest.exists():
-                    dest.parent.mkdir(parents=True, exist_ok=True)
-                    shutil.copyfile(p_eval, dest)
-        log(f"[sweep] {point_name(point)} in {point_dir}/")
         where = str(point_dir).replace("\\", "\\\\").replace("'", "\\'")
-        out[point_name(point)] = run_recipe(
-            name, [*fixed, *point, f"run_dir='{where}'"], from_stage=point_from,
-            progress=progress, log=log, recipe_dirs=recipe_dirs,
-        )  # fmt: skip
-        first_dir = first_dir or point_dir
+        todo.append((point, cfg, point_dir, [*fixed, *point, f"run_dir='{where}'"]))
+
+    def done(point, cfg, point_dir, summary) -> None:
+        out[point_name(point)] = summary
         if results is not None:
             collect_results(point_dir, cfg, point, Path(results))
+
+    # The first point alone first: where it makes P's shared evaluation, the others copy it.
+    point, cfg, first_dir, args = todo[0]
+    log(f"[sweep] {point_name(point)} in {first_dir}/")
+    done(point, cfg, first_dir, run_recipe(name, args, from_stage=point_from, progress=progress,
+                                           log=log, recipe_dirs=recipe_dirs))  # fmt: skip
+    for _, _, point_dir, _ in todo[1:] if share_p_eval else ():
+        for p_eval in (first_dir / ARTIFACTS["q"]).glob("*/p_eval.json"):
+            dest = point_dir / ARTIFACTS["q"] / p_eval.parent.name / "p_eval.json"
+            if not dest.exists():
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(p_eval, dest)
+    rest = todo[1:]
+    if jobs <= 1 or len(rest) <= 1:
+        for point, cfg, point_dir, args in rest:
+            log(f"[sweep] {point_name(point)} in {point_dir}/")
+            done(point, cfg, point_dir, run_recipe(name, args, from_stage=point_from,
+                                                   progress=progress, log=log,
+                                                   recipe_dirs=recipe_dirs))  # fmt: skip
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        from steer_torchrl.processes import die_with_parent  # an orphaned point must stop
+
+        log(f"[sweep] {len(rest)} more point(s), {jobs} side by side (one process each; "
+            "no progress bars)")  # fmt: skip
+        with ProcessPoolExecutor(
+            min(jobs, len(rest)), mp_context=mp.get_context("spawn"), initializer=die_with_parent
+        ) as pool:
+            futures = [
+                pool.submit(_run_point, name, args, point_from, recipe_dirs, point_name(point))
+                for point, _, _, args in rest
+            ]
+            for (point, cfg, point_dir, _), future in zip(rest, futures):
+                done(point, cfg, point_dir, future.result())
     if results is not None:
         log(f"[sweep] stage 5's metrics in {results}/ (python tools/table1.py {results})")
     return out
