@@ -510,9 +510,9 @@ def test_resuming_another_arms_checkpoint_is_a_user_error(nets, tmp_path):
 @pytest.mark.skipif(
     importlib.util.find_spec("ray") is None, reason="needs ray (pip install -e '.[dev]')"
 )
-# ray_sync=True is left out: its first push timed out in TorchRL's gloo rendezvous (60 s,
-# "wait timeout ... keys: /weight-sync/.../0/1") on a loaded 2-core machine, twice; open.
-@pytest.mark.parametrize("ray_sync", [False], ids=["ray_async"])
+# ray_sync=True: its first push timed out in TorchRL's gloo rendezvous (60 s, "wait timeout
+# ... keys: /weight-sync/.../0/1") on a loaded 2-core machine, before RAY_SYNC_TIMEOUT.
+@pytest.mark.parametrize("ray_sync", [False, True], ids=["ray_async", "ray_sync"])
 def test_il_safety_stage_on_ray_actors_with_daggers_channels_last_p(ray_sync, nets, tmp_path):
     # Stage 5 as a recipe runs it: the IL + Safety arm's SafeAgent (Q, P, S, the fused pass)
     # on Ray actors, its weights pushed over gloo after every batch. P comes as DAgger saves

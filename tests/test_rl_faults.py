@@ -1,4 +1,4 @@
-"""Stage 5 through faults (issue 24): a collector worker killed with SIGKILL, the learner
+"""Stage 5 through faults: a collector worker killed with SIGKILL, the learner
 stopped by SIGINT or SIGTERM. Each run is a subprocess under a hard timeout: a hang fails.
 
 The learner's children are its workers (and multiprocessing's resource tracker): the tests
@@ -127,7 +127,7 @@ if __name__ == "__main__":
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", PROC_BACKENDS)
 def test_a_weight_push_to_a_dead_worker_raises_rather_than_waits_for_ever(backend, tmp_path):
-    # The hang of issue 24: TorchRL 0.14.1's shared-memory weight sync waits for each
+    # The hang this guards against: TorchRL 0.14.1's shared-memory weight sync waits for each
     # worker's acknowledgement with no timeout; a worker killed while the learner updated
     # Q never acknowledges, and the learner sat in Queue.get() for ever.
     script = tmp_path / "push.py"
@@ -205,4 +205,56 @@ def test_a_signal_on_the_learner_is_one_line_no_orphan_and_a_resume(
     at = int(said.group(2))
     assert load_artifact(out / "checkpoint.pt")["frames"] == at
     assert not any(_alive(w) for w in workers), "a worker outlived the learner"
+    _resume_exactly(cmd, out, at)
+
+
+def _descendants(pid: int) -> dict[int, str]:
+    """Every process under ``pid`` (a local Ray instance's actors are its raylet's children)."""
+    ps = subprocess.run(["ps", "-eo", "pid=,ppid=,args="], capture_output=True, text=True).stdout
+    rows = [line.split(None, 2) for line in ps.splitlines() if len(line.split(None, 2)) == 3]
+    found, frontier = {}, {pid}
+    while frontier:
+        frontier = {int(p) for p, pp, _ in rows if int(pp) in frontier}
+        found |= {int(p): a for p, _, a in rows if int(p) in frontier}
+    return found
+
+
+def _ray_actors(pid: int) -> list[int]:
+    # Ray names an actor's process after its class (setproctitle): ray::<class>...
+    return sorted(
+        p for p, a in _descendants(pid).items() if a.startswith("ray::") and "Collector" in a
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.ray
+def test_a_killed_ray_actor_stops_the_run_in_one_line_and_the_rerun_resumes(nets, tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "run"
+    cmd = _cmd(out, nets, "ray") + ["--ray-address", "local"]
+    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, preexec_fn=_as_at_a_terminal)  # fmt: skip
+    deadline = time.monotonic() + WAIT
+    while not (out / "checkpoint.pt").exists() or len(_ray_actors(proc.pid)) < 2:
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            pytest.fail(f"no checkpoint within {WAIT} s: {proc.communicate()[1][-2000:]}")
+        time.sleep(0.2)
+    killed = _ray_actors(proc.pid)[0]
+    os.kill(killed, signal.SIGKILL)
+    try:
+        _, err = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail("the learner did not stop within 120 s of its actor's death")
+    lines = [line for line in _stderr_lines(err) if line.startswith("steer-torchrl rl:")]
+    assert proc.returncode == 1 and len(lines) == 1, err[-3000:]
+    said = re.fullmatch(
+        rf"steer-torchrl rl: collector worker [01] died \(Ray actor pid {killed}\b.*\) at (\d+) "
+        rf"of {FRAMES} frames; saved the run to (.+): rerun the same command to resume from it",
+        lines[0],
+    )
+    assert said and said.group(2) == str(out / "checkpoint.pt"), lines[0]
+    at = int(said.group(1))
+    assert 10 <= at < FRAMES and load_artifact(out / "checkpoint.pt")["frames"] == at
     _resume_exactly(cmd, out, at)

@@ -68,6 +68,8 @@ Examples:
 # real types, so the dataclass can serve as the recipes' ``collector`` schema.
 
 import dataclasses
+import datetime
+import functools
 import importlib.util
 import inspect
 import os
@@ -143,6 +145,8 @@ class CollectorConfig:
             cluster address; with ``ray_address=None`` Ray refuses it if it finds a cluster.
         ray_sync: ``True``: every batch holds a slice of every worker, like
             ``multiprocess``; ``False``: one worker's batch, first ready first, like ``async``.
+            With ``True`` the weights go over a gloo group, whose first push waits up to
+            :data:`RAY_SYNC_TIMEOUT` for every actor (TorchRL's own wait is 60 s).
         ray_worker_cpus: CPUs each collector actor reserves (Ray places actors by it).
         ray_worker_memory_mb: memory each actor reserves (``None``: none reserved).
         ray_worker_resources: Ray custom resources each actor reserves, e.g.
@@ -464,6 +468,9 @@ def make_collector(
             )
         if total_frames < 0:  # RayCollector stops at once on -1 (torchrl 0.14.1); endless is inf
             common["total_frames"] = float("inf")
+        if cfg.ray_sync:  # the gloo group's wait, in the learner and (before its env) each actor
+            _raise_ray_sync_timeout()
+            env_fns = [functools.partial(_in_ray_actor, fn) for fn in env_fns]
         remote = {"num_cpus": cfg.ray_worker_cpus}
         if cfg.ray_worker_memory_mb is not None:
             remote["memory"] = int(cfg.ray_worker_memory_mb) * 1024**2
@@ -478,9 +485,39 @@ def make_collector(
             backend_options={"ray_init_config": ray_init_config(cfg), "remote_configs": remote},
             **common,
         )
-        collector._actor_ids = [a._actor_id.hex() for a in collector.remote_collectors]  # noqa: SLF001 -- ours, for _ray_fault
+        collector._actors = list(collector.remote_collectors)  # noqa: SLF001 -- ours, for _ray_fault
+        collector._actor_ids = [a._actor_id.hex() for a in collector._actors]  # noqa: SLF001
     push_policy_weights(collector)  # Ray connects its weight sync on the first push
     return collector
+
+
+#: How long the learner and the actors of a ``ray_sync`` collector wait for each other at the
+#: first weight push. TorchRL's Ray weight sync (``torchrl.weight_update._ray``) joins them in
+#: a gloo process group with a fixed 60 s timeout (``_DIST_TIMEOUT``, no setting): an actor
+#: that is still importing torch and building its env on a loaded machine misses it, and the
+#: run stopped at its first push ("wait timeout ... keys: /weight-sync/...", twice on 2 cores).
+RAY_SYNC_TIMEOUT = datetime.timedelta(minutes=10)
+
+
+def _raise_ray_sync_timeout() -> None:
+    """Raise TorchRL's module-level gloo timeout to :data:`RAY_SYNC_TIMEOUT` in this process.
+
+    It is read when the group is made, so setting the module's attribute before the first
+    push is enough; a TorchRL without it is left alone."""
+    try:
+        from torchrl.weight_update import _ray
+    except ImportError:  # Ray is not installed: nothing waits
+        return
+    current = getattr(_ray, "_DIST_TIMEOUT", None)
+    if isinstance(current, datetime.timedelta) and current < RAY_SYNC_TIMEOUT:
+        _ray._DIST_TIMEOUT = RAY_SYNC_TIMEOUT  # noqa: SLF001 -- see RAY_SYNC_TIMEOUT
+
+
+def _in_ray_actor(env_fn: Callable[[], EnvBase]) -> EnvBase:
+    """A Ray actor's env, made after raising its gloo timeout (the actor makes its env in its
+    constructor, before TorchRL connects its weight sync)."""
+    _raise_ray_sync_timeout()
+    return env_fn()
 
 
 def _process_weight_sync() -> dict[str, Any]:
@@ -651,6 +688,26 @@ def _ray_fault(collector: BaseCollector, err: BaseException) -> WorkerDied | Non
     return WorkerDied(worker, how)
 
 
+def _dead_ray_actor(collector: BaseCollector, grace: float) -> WorkerDied | None:
+    """The first of a Ray collector's actors that no longer answers, as :class:`WorkerDied`.
+
+    A weight push to a dead actor fails in gloo ("Connection closed by peer"), not with Ray's
+    ``RayActorError``: each actor is then asked whether it is ready, and a dead one answers
+    with the error that says which it is and how it died. One that is only slow is left be.
+    """
+    import ray
+    from ray.exceptions import GetTimeoutError, RayActorError
+
+    for actor in collector._actors:  # noqa: SLF001 -- ours (make_collector)
+        try:
+            ray.get(actor.__ray_ready__.remote(), timeout=grace)
+        except RayActorError as err:
+            return _ray_fault(collector, err)
+        except GetTimeoutError:
+            continue
+    return None
+
+
 def _fault(collector: BaseCollector, err: BaseException, grace: float = 3.0) -> WorkerDied | None:
     """What ``err``, raised by the collector, says about a dead worker (``None``: nothing).
 
@@ -659,6 +716,8 @@ def _fault(collector: BaseCollector, err: BaseException, grace: float = 3.0) -> 
     if isinstance(err, WorkerDied):
         return err
     fault = _ray_fault(collector, err)
+    if fault is None and getattr(collector, "_actors", None):
+        fault = _dead_ray_actor(collector, grace)
     deadline = time.monotonic() + grace
     while fault is None and getattr(collector, "procs", None):
         fault = dead_worker(collector)
