@@ -73,7 +73,7 @@ def test_bad_recipe_or_override_is_one_line_and_exit_2(args, expect):
     assert len(lines) == 1 and expect in lines[0], res.stderr
 
 
-# Issue 14 section 5: settings only stage 5 reads, caught when the recipe loads. Each message
+# Settings only stage 5 reads, caught when the recipe loads. Each message
 # names the choices from the table the stage itself reads.
 BAD_STAGE_SETTINGS = [
     ("collector.backend=rya", f"collector backend must be one of {BACKENDS}, got 'rya'"),
@@ -147,7 +147,7 @@ print(json.dumps({"clash": clash, "same": alone == together, "theirs": theirs,
 
 
 def test_recipes_load_beside_torchrls_config_store():
-    """Issue 16: TorchRL's configs register groups of our names; recipes must not see them."""
+    """TorchRL's configs register groups of our names; recipes must not see them."""
     res = subprocess.run(
         [sys.executable, "-c", TORCHRL_CONFIGS_TOO], capture_output=True, text=True, timeout=300
     )
@@ -179,6 +179,10 @@ def test_rerun_is_cached_and_from_reruns_downstream(tmp_path):
     )
     assert changed["record_demos"]["status"] == "cached"
     assert changed["imitation"]["status"] == "ran" and changed["evaluate_policy"]["status"] == "ran"
+    # Another recording's budget is not the demonstrations': nothing reruns.
+    other = [*over, "stage.imitation.lr=0.0005", "record.safety_frames=7", "record.reward_frames=9"]
+    assert {v["status"] for v in run_recipe("quickstart", other, progress=False,
+                                            log=lambda *_: None).values()} == {"cached"}  # fmt: skip
     with pytest.raises(RecipeError, match="not a stage"):
         run_recipe("quickstart", over, from_stage="safety", progress=False)
 

@@ -34,6 +34,10 @@ def test_a_swept_key_reaches_its_stages_and_what_reads_them():
     assert reached(nodes, ["seed"]) == {n.name for n in nodes}
     assert "record_demos" not in reached(nodes, ["stage.imitation.lr"])
     assert reached(nodes, ["report"]) == set()
+    # a recording's own budget reaches it and what reads it, not the other recordings
+    assert reached(nodes, ["record.safety_frames"]) == {"record_safety", "safety", "rl"}
+    assert "record_demos" in reached(nodes, ["record.demos_frames"])
+    assert "record_demos" in reached(nodes, ["record.key_noise"])  # the section's other keys
 
 
 def test_a_comma_value_without_m_says_to_sweep(capsys):

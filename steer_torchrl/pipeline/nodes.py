@@ -58,6 +58,34 @@ class StageDef:
     settings: tuple[str, ...]
     help: str
 
+    def hashed(self) -> tuple[list[str], list[str]]:
+        """``settings`` split into the paths hashed and, marked ``-`` there, the paths left out
+        of them (e.g. ``-record.safety_frames`` where a stage reads ``record`` but not the
+        safety data's budget)."""
+        return ([k for k in self.settings if not k.startswith("-")],
+                [k[1:] for k in self.settings if k.startswith("-")])  # fmt: skip
+
+    def reads(self, key: str) -> bool:
+        """Whether a change of setting ``key`` (a dotted path) reaches this stage: it is, holds
+        or lies in one of its settings, and is not one of the paths left out.
+
+        Examples:
+            >>> STAGES["record_demos"].reads("record.demos_frames")
+            True
+            >>> STAGES["record_demos"].reads("record.safety_frames")
+            False
+            >>> STAGES["record_demos"].reads("record")
+            True
+        """
+        keep, drop = self.hashed()
+
+        def within(a: str, b: str) -> bool:
+            return a == b or a.startswith(b + ".")
+
+        return any(within(key, s) or within(s, key) for s in keep) and not any(
+            within(key, d) for d in drop
+        )
+
     def input_marks(self) -> list[tuple[str, str]]:
         """``inputs`` read: ``(artifact key, mark)``, the mark ``""``, ``"?"``, ``"<"`` or ``"*"``."""
         return [(need.rstrip("?<*"), need[len(need.rstrip("?<*")) :]) for need in self.inputs]
@@ -71,6 +99,19 @@ def frames_of(cfg: DictConfig, artifact: Path | list[Path], progress: bool):
     return FrameDataset.from_recordings(
         files, env_of(cfg), progress=progress, scratch_dir=files[0].parent
     )
+
+
+#: The recordings' own settings in ``record``: each one's budget and given files
+#: (``record.<kind>_frames``, ``record.<kind>_from``).
+_RECORDINGS = ("demos", "reward", "safety")
+
+
+def record_section(own: str | None = None) -> tuple[str, ...]:
+    """A stage's settings for the ``record`` section: all of it but the other recordings'
+    budgets and given files, so that changing the safety data's size re-records only the
+    safety data (``own``: this stage's recording; ``None``: none, e.g. DAgger's)."""
+    others = [k for k in _RECORDINGS if k != own]
+    return ("record", *(f"-record.{k}_{what}" for k in others for what in ("frames", "from")))
 
 
 def _record(kind: str, frames_key: str, name: str, multi_track: bool, from_key: str):
@@ -186,7 +227,8 @@ def rl_stage(cfg, out, inputs, progress, judge: Path | None = None):
 STAGES: dict[str, StageDef] = {
     "record_demos": StageDef(
         _record("demos", "demos_frames", "demos.mcap", True, "demos_from"), (), ("demos",),
-        ("env", "record", "instructor.kind", "seed"), "the demonstrator drives; its keys are recorded",
+        ("env", *record_section("demos"), "instructor.kind", "seed"),
+        "the demonstrator drives; its keys are recorded",
     ),
     "unsupervised": StageDef(
         _unsupervised, ("demos",), ("encoder",), ("env", "model", "stage.unsupervised", "seed", "device"),
@@ -199,7 +241,7 @@ STAGES: dict[str, StageDef] = {
     ),
     "dagger": StageDef(
         _dagger, ("demos", "policy"), ("corrected_policy",),
-        ("env", "model", "stage.imitation", "record", "dagger", "seed", "device"),
+        ("env", "model", "stage.imitation", *record_section(), "dagger", "seed", "device"),
         "DAgger: P drives, the instructor's keys correct it, P retrains (replaces P downstream)",
     ),
     "evaluate_policy": StageDef(
@@ -208,7 +250,7 @@ STAGES: dict[str, StageDef] = {
     ),
     "record_reward": StageDef(
         _record("reward-labels", "reward_frames", "reward-labels.mcap", False, "reward_from"),
-        ("policy",), ("reward_labels",), ("env", "record", "instructor.kind", "seed"),
+        ("policy",), ("reward_labels",), ("env", *record_section("reward"), "instructor.kind", "seed"),
         "the instructor labels states P visits: +1 designated lane, -1 elsewhere",
     ),
     "reward_induction": StageDef(
@@ -223,7 +265,7 @@ STAGES: dict[str, StageDef] = {
     ),
     "record_safety": StageDef(
         _record("safety", "safety_frames", "safety.mcap", True, "safety_from"), (),
-        ("safety_labels",), ("env", "record", "instructor.kind", "seed"),
+        ("safety_labels",), ("env", *record_section("safety"), "instructor.kind", "seed"),
         "the safety driver alternates edge conditions and safe driving, labelling them",
     ),
     "safety": StageDef(

@@ -25,7 +25,7 @@ from steer_torchrl.pipeline.configs import (
     reward_config_of,
     stage5_seed,
 )
-from steer_torchrl.pipeline.nodes import STAGE_OF, STAGES, StageDef, rl_stage
+from steer_torchrl.pipeline.nodes import STAGE_OF, STAGES, StageDef, record_section, rl_stage
 from steer_torchrl.pipeline.paths import ARTIFACTS, q_path, recordings, round_name
 from steer_torchrl.stages import reward_induction
 from steer_torchrl.stages.recording import agent_labeller, session
@@ -182,7 +182,7 @@ def round_stages(k: int) -> dict[str, StageDef]:
     return {
         "record_reward": StageDef(
             _record_agent(k), ("policy", "safety", "q<"), ("reward_labels",),
-            ("env", "record", "instructor.kind", "seed", "rl.seed", "rounds_arm",
+            ("env", *record_section("reward"), "instructor.kind", "seed", "rl.seed", "rounds_arm",
              "rl.safety_threshold", "rl.safety_hold"),
             f"round {k}: the instructor labels states round {k - 1}'s agent (rounds_arm) visits",
         ),

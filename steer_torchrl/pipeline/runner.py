@@ -58,15 +58,23 @@ def _file_digest(path: Path) -> str:
 
 
 def _hash(cfg: DictConfig, node: Node, inputs: dict[str, Any], run_dir: Path) -> str:
+    keep, drop = node.sdef.hashed()
     settings = {
         k: OmegaConf.to_container(OmegaConf.select(cfg, k), resolve=True)
         if isinstance(OmegaConf.select(cfg, k), DictConfig)
         else OmegaConf.select(cfg, k)
-        for k in node.sdef.settings
+        for k in keep
     }
-    if "record" in node.sdef.settings:  # the given recordings' content, not just their names
+    for path in drop:  # e.g. -record.safety_frames: not this stage's
+        top, _, rest = path.partition(".")
+        if isinstance(settings.get(top), dict):
+            settings[top].pop(rest, None)
+    if "record" in keep:  # the given recordings' content, not just their names
         settings["recordings_from"] = {
-            str(f): _file_digest(Path(f)) for key in RECORDED_FROM for f in cfg.record[key]
+            str(f): _file_digest(Path(f))
+            for key in RECORDED_FROM
+            if f"record.{key}" not in drop
+            for f in cfg.record[key]
         }
     deps = {
         name: [_dep_hash(p, run_dir) for p in path]

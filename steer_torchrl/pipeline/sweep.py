@@ -105,10 +105,6 @@ def _key(override: str) -> str:
     return override.partition("=")[0].lstrip("+~")
 
 
-def _overlaps(key: str, setting: str) -> bool:
-    return key == setting or key.startswith(setting + ".") or setting.startswith(key + ".")
-
-
 def reached(nodes: Sequence[Node], keys: Sequence[str]) -> set[str]:
     """The nodes a change of ``keys`` reaches: those with a setting that is, holds or lies in
     one of them, and those that read an artifact a reached node makes (DAgger's P stands in
@@ -119,9 +115,7 @@ def reached(nodes: Sequence[Node], keys: Sequence[str]) -> set[str]:
         needs = {key for key, _ in node.sdef.input_marks()}
         if "policy" in needs:
             needs.add("corrected_policy")
-        if any(_overlaps(k, s) for k in keys for s in node.sdef.settings) or (
-            needs & made_by_reached
-        ):
+        if any(node.sdef.reads(k) for k in keys) or (needs & made_by_reached):
             out.add(node.name)
             made_by_reached |= set(node.sdef.outputs)
     return out
