@@ -1,4 +1,4 @@
-"""Collectors (issue 7): in-process, two spawned workers (lock step and async), a local Ray.
+"""Collectors: in-process, two spawned workers (lock step and async), a local Ray.
 
 The policy is Q with a zeroed head, so its ``action_value`` is the head's bias whatever the
 screen: a worker's frames show which weights it drove with.

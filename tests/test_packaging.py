@@ -1,5 +1,5 @@
 """The package as users get it: recipes found inside it, their own recipe directories,
-``python -m steer_torchrl`` and ``--version`` (issue 14 section 3; `.ci/wheel` installs the
+``python -m steer_torchrl`` and ``--version`` (`.ci/wheel` installs the
 wheel into a fresh venv and runs it from outside the repository)."""
 
 import importlib.metadata

@@ -1,4 +1,4 @@
-"""Stage 5's collector on a real two-node Ray cluster on this machine (issue 24).
+"""Stage 5's collector on a real two-node Ray cluster on this machine.
 
 A keeper process holds a ``ray.cluster_utils.Cluster``: a head node (1 CPU, resource
 ``head_node``) and a second node (2 CPUs, resource ``collector_node``), each its own GCS /

@@ -1,4 +1,4 @@
-"""Issue 16: our parts in TorchRL's config store build what the Python API builds."""
+"""Our parts in TorchRL's config store build what the Python API builds."""
 
 import dataclasses
 import json

@@ -1,4 +1,4 @@
-"""Issue 16: stage 5 on TorchRL's DQNTrainer, from examples/torchrl_trainer's YAML."""
+"""Stage 5 on TorchRL's DQNTrainer, from examples/torchrl_trainer's YAML."""
 
 import csv
 import math

@@ -1,4 +1,4 @@
-"""Benchmark: frames per second of the RL stage's collection, 1 worker against 2 (issue 7).
+"""Benchmark: frames per second of the RL stage's collection, 1 worker against 2.
 
 What is collected is what stage 5 collects: ``make_rl_env`` (the game, the network input,
 LearnedReward R; with ``--safety`` also the SafetyArbiter's S and P) driven by Q's greedy

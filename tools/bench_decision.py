@@ -1,4 +1,4 @@
-"""Benchmark: decision latency, screen in, key out, at batch 1 (issue 7; run by hand).
+"""Benchmark: decision latency, screen in, key out, at batch 1 (run by hand).
 
 One decision of the RL agent on a real screen of the county track: Preprocess, the speed
 mask, FramePair, then the RL stage's :class:`~steer_torchrl.rl.SafeAgent` (S and Q, and

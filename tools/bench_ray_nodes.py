@@ -1,5 +1,5 @@
 """Benchmark: stage 5's frames per second with its collector actors on a second Ray node,
-against the local ``async`` backend (issue 24).
+against the local ``async`` backend.
 
 A two-node ``ray.cluster_utils.Cluster`` on this machine, each node its own GCS / raylet
 processes: a head (1 CPU, where the learner's driver joins) and a collector node

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU check of the frozen-trunk fast path (issue 22), at most ~10 minutes on one GPU:
+# The GPU check of the frozen-trunk fast path, at most ~10 minutes on one GPU:
 # 1. the device=cuda tests; 2. stage 5's frames per second, frozen_layers 0 and 4, at 8 and 16
 # collector workers (multiprocess: the learner, its batched R and Q on the GPU; the envs on
 # the CPUs). Run it from the repository root on a machine with a GPU, e.g. via the device tool:
