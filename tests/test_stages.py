@@ -58,6 +58,18 @@ def test_imitation_writes_policy_metrics_and_curve(recordings, tmp_path):
     assert runs[0]["decisions"] == 20
 
 
+def test_a_stages_threads_are_its_own(recordings, tmp_path):
+    # DAgger trains with 1 thread; the stages after it in the same process must not inherit it
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        imitation(ImitationConfig(train=TrainConfig(**{**TINY, "threads": 1})),
+                  recordings["demos"], tmp_path, progress=False)  # fmt: skip
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_resume_continues_after_the_last_epoch_without_duplicates(recordings, tmp_path):
     cfg = ImitationConfig(train=TrainConfig(**{**TINY, "epochs": 1}))
     imitation(cfg, recordings["demos"], tmp_path, progress=False)

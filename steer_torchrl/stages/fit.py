@@ -33,6 +33,7 @@ from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.devices import check_device, resolve_device, to_device
 from steer_torchrl.loggers import LoggerConfig, close_logger, log_row, make_logger
 from steer_torchrl.ranges import check_ranges, ranged
+from steer_torchrl.threads import torch_threads
 
 __all__ = ["TrainConfig", "fit", "plot_curves", "seed_everything", "split"]
 
@@ -186,10 +187,16 @@ def fit(
     Returns:
         ``{"best_epoch", "best": {val metrics}, "rows": [...], "resumed_from": epoch}``.
     """
-    out_dir = Path(out_dir)
+    # cfg.threads for this training only: a stage that set it for good (DAgger trains with
+    # 1) made every later stage of the same process train with it, so that R and S depended
+    # on whether the recipe ran in one command or two.
+    with torch_threads(cfg.threads):
+        return _fit(name, model, data, train_idx, val_idx, loss_fn, cfg, Path(out_dir),
+                    progress, params, logger)  # fmt: skip
+
+
+def _fit(name, model, data, train_idx, val_idx, loss_fn, cfg, out_dir, progress, params, logger):
     out_dir.mkdir(parents=True, exist_ok=True)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
     device = resolve_device(cfg.device)
     model.to(device)
     optim = torch.optim.Adam(params or model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
