@@ -166,6 +166,7 @@ def test_policy_evaluation_phase_leaves_the_trunk_as_p_made_it(nets, tmp_path):
     assert not torch.equal(q.fc.weight, p.fc.weight) and q.head.weight.abs().max() > 1e-3
 
 
+@pytest.mark.faults  # SIGKILLs the learner in real time: CI's fault step (.ci/run)
 @pytest.mark.parametrize("frozen_layers", [0, 4])
 def test_sigkill_then_rerun_continues_the_run(frozen_layers, nets, tmp_path):
     # frozen_layers=4: the fast path's memory (feature rows, not screens) resumes as well
@@ -324,6 +325,7 @@ def _alive(pid: int) -> bool:
         return False
 
 
+@pytest.mark.faults  # SIGKILLs the run in real time: CI's fault step (.ci/run)
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_arms_side_by_side_die_with_a_killed_run(nets, tmp_path):
     # rl.parallel_arms trains arms in spawned processes; a SIGKILLed run must not leave them

@@ -321,8 +321,9 @@ class WorkerEnv:
     """A worker's env factory: the user's factory, seeded, tagged, in a 1-thread worker.
 
     Called where the env lives: in this process for ``sync``, in the worker process or Ray
-    actor otherwise, where it first marks the process as a worker (:func:`is_learner`), sets
-    the torch thread count and seeds torch, numpy and ``random``. Picklable when
+    actor otherwise, where it first marks the process as a worker (:func:`is_learner`),
+    ignores SIGINT (the learner stops its workers), sets the torch thread count and seeds
+    torch, numpy and ``random``. Picklable when
     ``create_env_fn`` is.
 
     Args:
@@ -348,6 +349,11 @@ class WorkerEnv:
         seed = None if self.seed is None else worker_seed(self.seed, self.worker)
         if self.remote:
             os.environ[WORKER_ENV_VAR] = str(self.worker)
+            if threading.current_thread() is threading.main_thread():
+                # Ctrl-C at a terminal reaches the whole process group. The learner stops the
+                # workers itself; one interrupted on its own printed a KeyboardInterrupt
+                # traceback from its exit finalizers beside the learner's one line.
+                signal.signal(signal.SIGINT, signal.SIG_IGN)
             if self.threads:
                 torch.set_num_threads(self.threads)
             if seed is not None:  # exploration (EGreedy draws from torch's global RNG)
