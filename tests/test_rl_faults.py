@@ -71,11 +71,13 @@ def _as_at_a_terminal() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def _start_and_wait_for_checkpoint(cmd, out):
+def _start_and_wait_for_checkpoint(cmd, out, workers=None):
+    """The learner started, once it has a checkpoint and 2 workers (``workers(pid)``)."""
+    workers = workers or _workers
     proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, preexec_fn=_as_at_a_terminal)  # fmt: skip
     deadline = time.monotonic() + WAIT
-    while not (out / "checkpoint.pt").exists() or len(_workers(proc.pid)) < 2:
+    while not (out / "checkpoint.pt").exists() or len(workers(proc.pid)) < 2:
         if proc.poll() is not None or time.monotonic() > deadline:
             proc.kill()
             pytest.fail(f"no checkpoint within {WAIT} s: {proc.communicate()[1][-2000:]}")
@@ -85,6 +87,31 @@ def _start_and_wait_for_checkpoint(cmd, out):
 
 def _stderr_lines(text: str) -> list[str]:
     return [line for line in text.splitlines() if line.strip()]
+
+
+def _stopped_at(proc, out, died: str, timeout: float) -> int:
+    """The learner's one-line stop after a worker's death (``died``: the regex of how the
+    line names it); the frames of the checkpoint it names, checked against the file."""
+    try:
+        _, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail(f"the learner did not stop within {timeout} s of its worker's death")
+    lines = [line for line in _stderr_lines(err) if line.startswith("steer-torchrl rl:")]
+    assert (
+        proc.returncode == 1
+        and len(_stderr_lines(err)) == len(lines) == 1
+        or ("Ray" in died and proc.returncode == 1 and len(lines) == 1)
+    ), err[-3000:]  # Ray's own log lines may stand beside it; the processes print nothing else
+    said = re.fullmatch(
+        rf"steer-torchrl rl: collector worker [01] {died} at (\d+) of {FRAMES} frames; saved "
+        r"the run to (.+): rerun the same command to resume from it",
+        lines[0],
+    )
+    assert said and said.group(2) == str(out / "checkpoint.pt"), lines[0]
+    at = int(said.group(1))
+    assert 10 <= at < FRAMES and load_artifact(out / "checkpoint.pt")["frames"] == at
+    return at
 
 
 def _resume_exactly(cmd, out, at: int) -> None:
@@ -151,22 +178,8 @@ def test_a_killed_worker_stops_the_run_in_one_line_and_the_rerun_resumes(backend
     # Which index a pid has, only the learner knows: the order of pids is not the order of
     # the workers everywhere (CI's sandbox gave worker 0 the higher pid). The line names both.
     killed = workers[1]
-    os.kill(killed, signal.SIGKILL)
-    try:  # seconds on a quiet machine (~20 at a load of 12 on 2 cores, 45 at worst seen)
-        _, err = proc.communicate(timeout=90)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        pytest.fail("the learner did not stop within 90 s of its worker's death")
-    lines = _stderr_lines(err)
-    assert proc.returncode == 1 and len(lines) == 1, err[-3000:]
-    said = re.fullmatch(
-        rf"steer-torchrl rl: collector worker [01] \(pid {killed}\) died \(killed by SIGKILL\) at (\d+) "
-        rf"of {FRAMES} frames; saved the run to (.+): rerun the same command to resume from it",
-        lines[0],
-    )
-    assert said and said.group(2) == str(out / "checkpoint.pt"), lines[0]
-    at = int(said.group(1))
-    assert 10 <= at < FRAMES and load_artifact(out / "checkpoint.pt")["frames"] == at
+    os.kill(killed, signal.SIGKILL)  # seconds to the stop on a quiet machine, 45 at worst seen
+    at = _stopped_at(proc, out, rf"\(pid {killed}\) died \(killed by SIGKILL\)", 90)
     assert not any(_alive(w) for w in workers), "a worker outlived the learner"
     _resume_exactly(cmd, out, at)
 
@@ -232,29 +245,8 @@ def test_a_killed_ray_actor_stops_the_run_in_one_line_and_the_rerun_resumes(nets
     pytest.importorskip("ray")
     out = tmp_path / "run"
     cmd = _cmd(out, nets, "ray") + ["--ray-address", "local"]
-    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, preexec_fn=_as_at_a_terminal)  # fmt: skip
-    deadline = time.monotonic() + WAIT
-    while not (out / "checkpoint.pt").exists() or len(_ray_actors(proc.pid)) < 2:
-        if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            pytest.fail(f"no checkpoint within {WAIT} s: {proc.communicate()[1][-2000:]}")
-        time.sleep(0.2)
+    proc = _start_and_wait_for_checkpoint(cmd, out, _ray_actors)
     killed = _ray_actors(proc.pid)[0]
     os.kill(killed, signal.SIGKILL)
-    try:
-        _, err = proc.communicate(timeout=120)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        pytest.fail("the learner did not stop within 120 s of its actor's death")
-    lines = [line for line in _stderr_lines(err) if line.startswith("steer-torchrl rl:")]
-    assert proc.returncode == 1 and len(lines) == 1, err[-3000:]
-    said = re.fullmatch(
-        rf"steer-torchrl rl: collector worker [01] died \(Ray actor pid {killed}\b.*\) at (\d+) "
-        rf"of {FRAMES} frames; saved the run to (.+): rerun the same command to resume from it",
-        lines[0],
-    )
-    assert said and said.group(2) == str(out / "checkpoint.pt"), lines[0]
-    at = int(said.group(1))
-    assert 10 <= at < FRAMES and load_artifact(out / "checkpoint.pt")["frames"] == at
+    at = _stopped_at(proc, out, rf"died \(Ray actor pid {killed}\b.*\)", 120)
     _resume_exactly(cmd, out, at)
