@@ -134,6 +134,19 @@ def test_safety_threshold_reaches_the_unsafe_recall(recordings, tmp_path):
     assert res["test_accuracy_ci95_low"] <= res["test_accuracy"] <= res["test_accuracy_ci95_high"]
 
 
+def test_safety_lookahead_trains_on_the_labels_ahead(recordings, tmp_path):
+    data = recordings["safety"]
+    before = data.meta["label"].clone()
+    unsafe = float((before[data.meta["has_label"]] < 0).float().mean())
+    assert 0 < unsafe < 1  # the safety driver leaves the road and comes back
+    res = safety(SafetyConfig(train=TrainConfig(**TINY), lookahead=5), data, tmp_path / "la",
+                 progress=False)  # fmt: skip
+    assert torch.equal(data.meta["label"], before)  # the caller's labels are untouched
+    base = safety(SafetyConfig(train=TrainConfig(**TINY)), data, tmp_path / "base", progress=False)
+    # more of the training states are unsafe: each leaving of the road reaches 5 decisions back
+    assert res["train_fraction_pos"] < base["train_fraction_pos"]
+
+
 def test_threshold_and_interval_rules():
     scores = torch.tensor([-0.9, -0.5, -0.2, 0.1, 0.3, 0.8, 0.9])
     labels = torch.tensor([-1, -1, -1, -1, 1, 1, 1])

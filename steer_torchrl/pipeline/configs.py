@@ -101,6 +101,7 @@ def safety_config_of(cfg: DictConfig) -> SafetyConfig:
     return SafetyConfig(
         train=train_of(cfg, "safety"), cnn=cnn_of(cfg, "safety"),
         unsafe_recall=cfg.stage.unsafe_recall, required_accuracy=cfg.stage.required_accuracy,
+        lookahead=cfg.stage.safety_lookahead,
     )  # fmt: skip
 
 

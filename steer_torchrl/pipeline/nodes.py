@@ -270,7 +270,8 @@ STAGES: dict[str, StageDef] = {
     ),
     "safety": StageDef(
         _safety, ("safety_labels", "policy"), ("safety",),
-        ("env", "model", "stage.safety", "stage.unsafe_recall", "stage.required_accuracy", "seed", "device"),
+        ("env", "model", "stage.safety", "stage.unsafe_recall", "stage.required_accuracy",
+         "stage.safety_lookahead", "seed", "device"),
         "stage 4: S(s) and its threshold",
     ),
     "rl": StageDef(

@@ -160,6 +160,8 @@ class StageSchema:
     reward_ablation_fraction: float = ranged_as(RewardConfig, "data_fraction", 0.2)
     unsafe_recall: float = ranged_as(SafetyConfig, "unsafe_recall", 0.95)
     required_accuracy: float = ranged_as(SafetyConfig, "required_accuracy", 0.9)
+    #: S's labels reach this many decisions back (0: the paper's, the state's own)
+    safety_lookahead: int = ranged_as(SafetyConfig, "lookahead", 0)
     #: P's evaluation (stage ``evaluate_policy``): game seconds per run, and runs
     eval_seconds: float = ranged(60.0, gt=0.0, what="game seconds per evaluation run")
     eval_runs: int = ranged(2, ge=1, what="evaluation runs")
