@@ -58,6 +58,13 @@ def test_run_m_runs_a_point_per_value(tmp_path, capsys):
     for point in ("report_video_steps=1", "report_video_steps=2"):
         assert (tmp_path / "sweep" / point / "record_demos").is_symlink()
         assert (tmp_path / "sweep" / point / "config.yaml").exists()
+    # A recipe of later stages over this run's recording: each point reads it, as a run would
+    over = [f"run_dir={tmp_path}", "stages=[imitation]", "stage.imitation.epochs=1",
+            "stage.imitation.block_len=10", "report=false", "seed=0,1"]  # fmt: skip
+    assert main(["run", "quickstart", "--quiet", "-m", *over]) == 0
+    for point in ("seed=0", "seed=1"):
+        assert (tmp_path / "sweep" / point / "record_demos").is_symlink()
+        assert (tmp_path / "sweep" / point / "imitation" / "policy.pt").is_file()
 
 
 def _learning(path) -> list[dict[str, str]]:

@@ -43,7 +43,7 @@ from typing import Any
 
 from steer_torchrl.pipeline.configs import stage5_seed
 from steer_torchrl.pipeline.loading import RecipeError, graph, load_recipe
-from steer_torchrl.pipeline.paths import ARTIFACTS, round_name, run_dir_of
+from steer_torchrl.pipeline.paths import ARTIFACTS, existing, round_name, run_dir_of
 from steer_torchrl.pipeline.rounds import ROUND_STAGES, Node
 from steer_torchrl.pipeline.runner import run_recipe
 
@@ -228,10 +228,14 @@ def sweep(
     from steer_torchrl.rl.evaluate import P_EVAL_SETTINGS  # torch's import, for a run only
 
     share_p_eval = all(k.startswith("rl.") and k.split(".")[1] not in P_EVAL_SETTINGS for k in keys)
+    # What run_dir holds from earlier runs, of stages this recipe does not list (a recipe of
+    # `stages=[safety,rl]` over an earlier run's recordings and P): a point reads them as a
+    # run in run_dir would.
+    earlier = sorted({ARTIFACTS[k].split("/")[0] for k in existing(run_dir)} - set(names))
     todo = []  # (point, cfg, point_dir, overrides): the points, in order
     for point, cfg in zip(points, cfgs):
         point_dir = run_dir / "sweep" / point_name(point)
-        for stage in shared:
+        for stage in [*shared, *earlier]:
             _link(point_dir, run_dir, stage)
         where = str(point_dir).replace("\\", "\\\\").replace("'", "\\'")
         todo.append((point, cfg, point_dir, [*fixed, *point, f"run_dir='{where}'"]))
