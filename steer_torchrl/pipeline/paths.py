@@ -68,8 +68,22 @@ def existing(run_dir: str | Path) -> dict[str, Path]:
 
 def downstream_policy(made: Mapping[str, object], stages: Collection[str]) -> str:
     """The artifact key of the P the stages after imitation take: DAgger's P replaces
-    imitation's where the recipe runs stage ``dagger`` and it has made one."""
-    return "corrected_policy" if "dagger" in stages and "corrected_policy" in made else "policy"
+    imitation's where it has made one and the recipe runs stage ``dagger``, or trains no P of
+    its own (``stages=[safety,rl]`` over an earlier run: the P that run handed on).
+
+    Examples:
+        >>> made = {"policy": "imitation/policy.pt", "corrected_policy": "dagger/policy.pt"}
+        >>> downstream_policy(made, ["imitation", "dagger", "rl"])
+        'corrected_policy'
+        >>> downstream_policy(made, ["imitation", "rl"])  # a recipe without DAgger retrains P
+        'policy'
+        >>> downstream_policy(made, ["safety", "rl"])  # the earlier run's P, DAgger's
+        'corrected_policy'
+        >>> downstream_policy({"policy": "imitation/policy.pt"}, ["safety", "rl"])
+        'policy'
+    """
+    dagger_p = "corrected_policy" in made and ("dagger" in stages or "imitation" not in stages)
+    return "corrected_policy" if dagger_p else "policy"
 
 
 def networks_of(run_dir: str | Path, stages: Collection[str]) -> dict[str, Path]:
