@@ -3,6 +3,7 @@ results layout tools/table1.py reads."""
 
 import csv
 import json
+import os
 
 import pytest
 
@@ -105,6 +106,15 @@ def test_stage5_seeds_share_the_supervised_stages_and_write_table1s_layout(tmp_p
     for seed in (3, 4):
         final = json.loads((results / "il_safety" / f"seed{seed}" / "eval_final.json").read_text())
         assert final["frames"] == 20 and final["eval_decisions"] > 0
+    # a Q newer than its evaluation (stage 5 rerun with new settings) is evaluated again
+    run = tmp_path / "sweep" / "rl.seed=3" / "rl" / "il_safety"
+    before = (run / "eval_final.json").stat().st_mtime_ns
+    os.utime(run / "q.pt", ns=(before + 10**9, before + 10**9))
+    assert eval_final(points + ["--no-progress"]) == 0
+    assert (run / "eval_final.json").stat().st_mtime_ns > before
+    assert (
+        tmp_path / "sweep" / "rl.seed=4" / "rl" / "il_safety" / "eval_final.json"
+    ).stat().st_mtime_ns < before + 10**9
     # Rerun: every point is cached; --from a shared stage reruns it once and stage 5 per point.
     again = sweep("quickstart", over, **quiet)
     assert all(v["status"] == "cached" for s in again.values() for v in s.values())

@@ -5,7 +5,8 @@ keep them cheap during training. For the final comparison with P this drives eac
 ``q.pt`` (the last Q, not ``q_best.pt``) by the same protocol over as many starts as P's
 ``p_eval.json`` holds (``EVAL_SEED`` .. ``EVAL_SEED + n - 1``: P's starts exactly), with the
 arm's safety module and anchor, and writes ``eval_final.json`` beside it, which
-``tools/table1.py`` prefers to the last ``eval.csv`` row. Arms that have one are skipped.
+``tools/table1.py`` prefers to the last ``eval.csv`` row. Arms that have one newer than their
+Q are skipped.
 ``--best`` does the same for ``q_best.pt``, the checkpoint the loop kept for the best
 in-training evaluation by the learned reward R (never by truth), into
 ``eval_final_best.json``; ``tools/table1.py`` adds it as a row of its own.
@@ -82,7 +83,10 @@ def evaluate_run_dir(run_dir: Path, best: bool, progress: bool, log=print) -> in
             if not (run / "p_eval.json").exists():
                 log(f"skip {run}: no p_eval.json (its stage 5 ran without rl.eval_every)")
                 continue
-            if not (run / name).exists():
+            done_before = (run / name).exists() and (
+                (run / name).stat().st_mtime_ns >= (run / checkpoint).stat().st_mtime_ns
+            )  # a stage 5 rerun since (new settings) makes a new Q: evaluate it again
+            if not done_before:
                 p_eval = json.loads((run / "p_eval.json").read_text())
                 runs = int(p_eval["greedy"]["p_runs"])
                 write_json(run / name, evaluate_run(cfg, nets, run, runs, progress, checkpoint))
