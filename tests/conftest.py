@@ -39,3 +39,21 @@ def random_nets(directory, threshold: float) -> dict[str, str]:
     from steer_torchrl.artifacts import random_networks
 
     return random_networks(directory, threshold)
+
+
+def stopped_at(line: str, pattern: str, checkpoint) -> int:
+    """The frame count a run's one stop line names, after checking the line says what to do.
+
+    ``pattern`` must match the whole line, with the frame count at which the checkpoint was
+    saved as its second-to-last group and the checkpoint's path as its last; the checkpoint on
+    disk must hold that frame count, so that rerunning the command resumes from it.
+    """
+    import re
+
+    from steer_torchrl.checkpoint import load_artifact
+
+    said = re.fullmatch(pattern, line)
+    assert said and said.groups()[-1] == str(checkpoint), line
+    at = int(said.groups()[-2])
+    assert load_artifact(checkpoint)["frames"] == at, line
+    return at

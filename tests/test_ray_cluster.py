@@ -17,7 +17,6 @@ addopts); CI runs them in a step of their own (``python -m pytest -q -m cluster`
 import csv
 import json
 import os
-import re
 import select
 import shutil
 import signal
@@ -29,9 +28,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import TINY_RL, random_nets
-
-from steer_torchrl.checkpoint import load_artifact
+from conftest import TINY_RL, random_nets, stopped_at
 
 pytestmark = pytest.mark.cluster
 ray = pytest.importorskip("ray")
@@ -294,14 +291,13 @@ def test_losing_the_collector_node_stops_the_run_in_one_line_and_resumes_on_a_ne
             proc.communicate()
     lines = [line for line in err.splitlines() if line.startswith("steer-torchrl rl:")]
     assert proc.returncode == 1 and len(lines) == 1, err[-3000:]
-    said = re.fullmatch(
-        rf"steer-torchrl rl: collector worker 0 died \((.+)\) at (\d+) of {FRAMES * 20} "
-        r"frames; saved the run to (.+): rerun the same command to resume from it",
+    at = stopped_at(
         lines[0],
+        rf"steer-torchrl rl: collector worker 0 died \(.+\) at (\d+) of {FRAMES * 20} "
+        r"frames; saved the run to (.+): rerun the same command to resume from it",
+        out / "checkpoint.pt",
     )
-    assert said and said.group(3) == str(out / "checkpoint.pt"), lines[0]
-    at = int(said.group(2))
-    assert 10 <= at < FRAMES * 20 and load_artifact(out / "checkpoint.pt")["frames"] == at
+    assert 10 <= at < FRAMES * 20, lines[0]
     # While no node has collector_node, the same command would wait (Ray queues an actor it
     # cannot place). With a new node in the lost one's place, it resumes from the checkpoint
     # and ends the run: every epoch once, in order, none lost or counted twice.

@@ -16,9 +16,7 @@ import textwrap
 import time
 
 import pytest
-from conftest import TINY_RL, random_nets
-
-from steer_torchrl.checkpoint import load_artifact
+from conftest import TINY_RL, random_nets, stopped_at
 
 pytestmark = pytest.mark.faults  # their own CI step (.ci/run): out of the 15-minute suite
 
@@ -103,14 +101,13 @@ def _stopped_at(proc, out, died: str, timeout: float) -> int:
         and len(_stderr_lines(err)) == len(lines) == 1
         or ("Ray" in died and proc.returncode == 1 and len(lines) == 1)
     ), err[-3000:]  # Ray's own log lines may stand beside it; the processes print nothing else
-    said = re.fullmatch(
+    at = stopped_at(
+        lines[0],
         rf"steer-torchrl rl: collector worker [01] {died} at (\d+) of {FRAMES} frames; saved "
         r"the run to (.+): rerun the same command to resume from it",
-        lines[0],
+        out / "checkpoint.pt",
     )
-    assert said and said.group(2) == str(out / "checkpoint.pt"), lines[0]
-    at = int(said.group(1))
-    assert 10 <= at < FRAMES and load_artifact(out / "checkpoint.pt")["frames"] == at
+    assert 10 <= at < FRAMES, lines[0]
     return at
 
 
@@ -209,14 +206,12 @@ def test_a_signal_on_the_learner_is_one_line_no_orphan_and_a_resume(
         pytest.fail(f"the learner did not stop within 60 s of {name}")
     lines = _stderr_lines(err)
     assert proc.returncode == code and len(lines) == 1, err[-3000:]  # no leaked-semaphore warning
-    said = re.fullmatch(
-        rf"steer-torchrl rl: stopped by {name} at (\d+) of {FRAMES} frames; the last "
-        r"checkpoint, at (\d+) frames, is (.+): rerun the same command to resume from it",
+    at = stopped_at(
         lines[0],
+        rf"steer-torchrl rl: stopped by {name} at \d+ of {FRAMES} frames; the last "
+        r"checkpoint, at (\d+) frames, is (.+): rerun the same command to resume from it",
+        out / "checkpoint.pt",
     )
-    assert said and said.group(3) == str(out / "checkpoint.pt"), lines[0]
-    at = int(said.group(2))
-    assert load_artifact(out / "checkpoint.pt")["frames"] == at
     assert not any(_alive(w) for w in workers), "a worker outlived the learner"
     _resume_exactly(cmd, out, at)
 
