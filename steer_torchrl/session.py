@@ -69,6 +69,10 @@ class RecordConfig:
         beta: in a ``corrections`` session, the probability per decision that the
             instructor's key is executed instead of the policy's (DAgger's mixture; 0: the
             policy always drives).
+        lapses: in a ``corrections`` session, the probability per decision that a lapse of the
+            driving policy begins, a random steering key held for 3-8 decisions while the
+            instructor goes on labelling (:class:`~steer_torchrl.instructors.Corrector`), so
+            that the corrections show recoveries (0: none).
     """
 
     demo_kmh: float = ranged(60.0, ge=0.0, what="the demonstrator's cruise speed")
@@ -79,6 +83,7 @@ class RecordConfig:
     burst_prob: float = ranged(0.02, ge=0.0, le=1.0, what="a probability")
     explore: float = ranged(0.03, ge=0.0, le=1.0, what="a probability")
     beta: float = ranged(0.0, ge=0.0, le=1.0, what="a probability")
+    lapses: float = ranged(0.0, ge=0.0, le=1.0, what="a probability")
 
     def __post_init__(self) -> None:
         check_ranges(self, "record.")
@@ -104,7 +109,7 @@ def make_instructor(kind: str, env, seed: int = 0, policy=None, config: RecordCo
             raise ValueError("a corrections session needs the policy that drives: pass policy=")
         # The demonstrator's line, without its lapses and key noise: the key it means.
         cfg = DriverConfig(reaction_delay=config.reaction_delay, wander_std=config.wander)
-        return Corrector(env, policy, beta=config.beta, config=cfg, seed=seed)
+        return Corrector(env, policy, beta=config.beta, config=cfg, seed=seed, lapses=config.lapses)
     raise ValueError(f"unknown recording kind {kind!r}; choose one of {list(KINDS)}")
 
 
@@ -196,6 +201,8 @@ def record(
     corrections = kind == "corrections"
     if corrections:
         meta |= {"session": "corrections", "beta": config.beta}
+        if config.lapses:
+            meta |= {"lapses": config.lapses}
     bar = None
     if progress:
         from tqdm import tqdm

@@ -162,6 +162,45 @@ def test_corrector_executes_the_learners_key_and_mixes_at_beta():
         Corrector(env, left, beta=1.5)
 
 
+def test_corrector_lapses_hold_a_random_key_while_the_instructor_labels_every_state():
+    from steer_torchrl.instructors import Corrector
+
+    env = make_env()
+
+    def straight(td):  # the learner never steers
+        return td.set("action", torch.nn.functional.one_hot(torch.tensor(0), 3))
+
+    env.set_seed(5)
+    corrector = Corrector(env, straight, seed=5, lapses=0.1)
+    rollout = env.rollout(300, corrector, break_when_any_done=False)
+    keys = rollout["action"].argmax(-1).tolist()
+    # A lapse is one steering key held for 3-8 decisions, where the learner pressed none (two
+    # lapses of the same key back to back make one longer run).
+    runs, i = [], 0
+    while i < len(keys):
+        j = i
+        while j < len(keys) and keys[j] == keys[i]:
+            j += 1
+        if keys[i] != 0:
+            runs.append(j - i)
+        i = j
+    inner = runs[1:-1]  # the first and last may be cut by the rollout's ends
+    assert len(runs) >= 5 and corrector.lapsed == sum(runs)
+    assert all(n >= 3 for n in inner) and any(n <= 8 for n in inner)
+    assert not rollout["instructor_drove"].any()
+    # The instructor labels every state, lapses included: its keys are its own on the states.
+    driver = ScriptedDriver(env, DriverConfig(), seed=5)
+    expected = [driver.act(rollout[i]["truth"]) for i in range(300)]
+    assert rollout["instructor_action"].argmax(-1).tolist() == expected
+    # The lapses take the car off its line: the instructor corrects more states than it would.
+    env.set_seed(5)
+    calm = env.rollout(300, Corrector(env, straight, seed=5), break_when_any_done=False)
+    spread = rollout["truth", "lateral_offset"].abs().mean()
+    assert spread > calm["truth", "lateral_offset"].abs().mean()
+    with pytest.raises(ValueError, match="lapses is a probability"):
+        Corrector(env, straight, lapses=2.0)
+
+
 def _panel(kb):
     """The window's status panel (below the game's screen), as an RGB array."""
     shown = pygame.surfarray.array3d(pygame.display.get_surface()).transpose(1, 0, 2)

@@ -219,7 +219,7 @@ def _schemas():
 
     return [  # (recipe section schema, the stage's config, what the recipe sets elsewhere)
         (schema.RLSchema, RLConfig, {"arm", "env", "seed", "collector", "device"}),
-        (schema.RecordSchema, RecordConfig, {"label_kmh", "beta"}),
+        (schema.RecordSchema, RecordConfig, {"label_kmh", "beta", "lapses"}),
         (schema.DaggerSchema, DAggerConfig,
          {"imitation", "record", "seed", "eval_runs", "eval_seconds"}),
         (schema.TrainSchema, TrainConfig, {"seed", "device"}),

@@ -8,6 +8,7 @@ import torch
 from steer_torchrl.artifacts import load_network
 from steer_torchrl.data.frames import FrameDataset
 from steer_torchrl.data.recording.reader import read_recordings
+from steer_torchrl.data.recording.summary import summarize
 from steer_torchrl.models import make_policy_module
 from steer_torchrl.session import record
 from steer_torchrl.stages import (
@@ -255,3 +256,12 @@ def test_dagger_round_records_corrections_and_retrains_p(recordings, tmp_path):
     assert "executed_steer" in corr["truth"].keys()
     _, art = load_network(res["artifact"], head="policy")
     assert art["metrics"]["initialised_from_policy"]
+    # dagger.lapses reaches the corrections session: P's driving lapses, the file says so.
+    cfg.lapses, cfg.eval_runs = 0.3, 0
+    dagger(cfg, recordings["demos"], first["artifact"], tmp_path / "lapses", progress=False)
+    meta = summarize(tmp_path / "lapses" / "round1" / "corrections.mcap")["metadata"]
+    assert (
+        float(meta["lapses"]) == 0.3
+        and "lapses"
+        not in summarize(tmp_path / "dagger" / "round1" / "corrections.mcap")["metadata"]
+    )

@@ -13,6 +13,13 @@ instructor's key is executed, otherwise the learner's (Ross et al.'s mixture
 ``beta * pi_star + (1 - beta) * pi_hat``). ``action`` is the executed key, what the game
 gets; ``instructor_action`` is the instructor's, the demonstration to record.
 
+With ``lapses``, the executed key is now and then a lapse instead: one random steering key held
+for ``lapse_len`` decisions, as the demonstrator's lapses (``DriverConfig.burst_prob``), while
+the instructor goes on labelling every state. A good learner rarely leaves its line by itself,
+so its corrections rarely show a recovery; injecting the disturbance into the executed keys and
+keeping the instructor's labels puts the recoveries into the data (DART, Laskey et al. 2017,
+which injects noise into the supervisor's demonstrations for the same reason).
+
 Examples:
     >>> import torch
     >>> from steer_torchrl.envs import make_env
@@ -33,6 +40,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
+from steer_torchrl.game.dynamics import STEER_LEFT, STEER_NONE, STEER_RIGHT
 from steer_torchrl.instructors.scripted import DriverConfig, ScriptedDriver
 
 __all__ = ["Corrector"]
@@ -50,9 +58,12 @@ class Corrector:
             and no key noise: a correction is the key the instructor means to press
             (:func:`steer_torchrl.session.make_instructor` gives the demonstrator's line).
         seed: seeds the instructor and the mixture.
+        lapses: probability per decision that a lapse begins (0: none).
+        lapse_len: (min, max) decisions of a lapse.
 
     Writes ``action`` (executed, one-hot), ``instructor_action`` (one-hot) and
-    ``instructor_drove`` (bool: the executed key is the instructor's by the mixture).
+    ``instructor_drove`` (bool: the executed key is the instructor's by the mixture). A lapse's
+    decisions are neither the learner's nor the instructor's; ``lapsed`` counts them.
     """
 
     needs_observation = True  # the learner reads the network input
@@ -65,13 +76,17 @@ class Corrector:
         beta: float = 0.0,
         config: DriverConfig | None = None,
         seed: int = 0,
+        lapses: float = 0.0,
+        lapse_len: tuple[int, int] = (3, 8),
     ) -> None:
-        if not 0.0 <= beta <= 1.0:
-            raise ValueError(f"beta is a probability, got {beta}")
-        self.policy, self.beta = policy, beta
+        for name, value in (("beta", beta), ("lapses", lapses)):
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} is a probability, got {value}")
+        self.policy, self.beta, self.lapses, self.lapse_len = policy, beta, lapses, lapse_len
         self.instructor = ScriptedDriver(env, config or DriverConfig(), seed=seed)
         self.rng = np.random.default_rng(seed + 3)
-        self.decisions = self.disagreements = 0
+        self.decisions = self.disagreements = self.lapsed = 0
+        self._lapse, self._lapse_key = 0, STEER_NONE
 
     def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
         # The instructor reads the state first (its own reset on is_init included) ...
@@ -83,6 +98,19 @@ class Corrector:
         mine = torch.nn.functional.one_hot(torch.tensor(key), 3).to(action.dtype)
         if drove:
             tensordict.set("action", mine)
+        if tensordict.get("is_init", torch.zeros(1, dtype=torch.bool)).any():
+            self._lapse = 0
+        if not self._lapse and self.lapses and self.rng.random() < self.lapses:
+            lo, hi = self.lapse_len
+            self._lapse = int(self.rng.integers(lo, hi + 1))
+            self._lapse_key = int(self.rng.choice([STEER_LEFT, STEER_RIGHT]))
+        if self._lapse:
+            self._lapse -= 1
+            self.lapsed += 1
+            drove = False
+            key_held = torch.nn.functional.one_hot(torch.tensor(self._lapse_key), 3)
+            action = key_held.to(action.dtype)
+            tensordict.set("action", action)
         self.decisions += 1
         self.disagreements += int(int(action.argmax()) != key)
         tensordict.set("instructor_action", mine)

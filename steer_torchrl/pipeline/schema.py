@@ -81,7 +81,8 @@ def _record_schema() -> type:
         """What the scripted instructors record (paper: ~70 000 demos, ~30 000 reward labels).
 
     :class:`~steer_torchrl.session.RecordConfig`'s fields, less ``label_kmh`` (the env's
-    ``cruise_kmh``) and ``beta`` (``dagger.beta``), after the recipe's own:
+    ``cruise_kmh``), ``beta`` and ``lapses`` (``dagger.beta``, ``dagger.lapses``), after the
+    recipe's own:
 
     ``tracks``: where demonstrations and safety data are recorded, the frames split evenly
     (paper: Black Cat County, Imola and Nurburgring); empty = ``env.game.track`` alone. Reward
@@ -90,7 +91,7 @@ def _record_schema() -> type:
     records: ``demos_frames=0 'demos_from=[me.mcap]'`` trains on a person's demonstrations.
     ``*_frames``: each recording stage's budget.
     """,
-        exclude=("label_kmh", "beta"),
+        exclude=("label_kmh", "beta", "lapses"),
         extra=[
             ("tracks", list[str], files()),
             ("demos_from", list[str], files()),

@@ -58,6 +58,10 @@ class DAggerConfig:
         frames: corrections recorded per round (10 per second of P's driving).
         beta: probability per decision that the instructor's key is executed (Ross et al.'s
             mixture; 0: P always drives, the instructor only labels).
+        lapses: probability per decision that a lapse of P begins while it drives for
+            corrections: a random steering key held for 3-8 decisions, the instructor labelling
+            throughout, so that the corrections show P how to recover (DART's injected noise;
+            0: P drives as it would, Ross et al.'s DAgger).
         warm_start: each round's training starts from the previous P.
         imitation: the retraining (paper's settings; few epochs suffice from a warm start).
         record: the instructor's settings (``wander``, ``reaction_delay``); ``label_kmh`` is
@@ -70,6 +74,7 @@ class DAggerConfig:
     rounds: int = ranged(2, ge=1, what="correct-and-retrain rounds")
     frames: int = ranged(5000, ge=1, what="corrections per round")
     beta: float = ranged(0.0, ge=0.0, le=1.0, what="a probability")
+    lapses: float = ranged(0.0, ge=0.0, le=1.0, what="a probability")
     warm_start: bool = True
     imitation: ImitationConfig = dataclasses.field(
         default_factory=lambda: ImitationConfig(
@@ -142,7 +147,9 @@ def dagger(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     env = env or EnvConfig()
-    rcfg = dataclasses.replace(cfg.record, label_kmh=env.cruise_kmh, beta=cfg.beta)
+    rcfg = dataclasses.replace(
+        cfg.record, label_kmh=env.cruise_kmh, beta=cfg.beta, lapses=cfg.lapses
+    )
     parts, rows = [demos], []
     hz = env.game.decision_hz
     current = Path(policy)
