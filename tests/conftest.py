@@ -57,3 +57,18 @@ def stopped_at(line: str, pattern: str, checkpoint) -> int:
     at = int(said.groups()[-2])
     assert load_artifact(checkpoint)["frames"] == at, line
     return at
+
+
+def cli_main(args, capsys) -> tuple[int, str, str]:
+    """``steer-torchrl ARGS`` in this process: the CLI's ``main``, the console script's code
+    after its imports (a process of its own costs ~7 s of imports a case). The exit code, what
+    it printed to stdout and to stderr. The tests that run the command itself keep it honest."""
+    from steer_torchrl.cli import main
+
+    capsys.readouterr()
+    try:
+        code = main([str(a) for a in args])
+    except SystemExit as exit:  # argparse's errors
+        code = exit.code
+    out, err = capsys.readouterr()
+    return code, out, err

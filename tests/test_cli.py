@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import cli_main
 
 import steer_torchrl
 from steer_torchrl import cli
@@ -223,7 +224,7 @@ def test_keyboard_without_a_display_is_one_line_and_exit_2(tmp_path):
 @pytest.mark.parametrize(
     ("override", "says"),
     [
-        # The cases, through the real command: -10 is not a multiple of the batch,
+        # The cases, through the CLI's main: -10 is not a multiple of the batch,
         # and -50 is one, but what is wrong with both is the sign.
         ("rl.frames=-10", r"rl\.frames=-10 is out of range: frames to collect must be > 0$"),
         ("rl.frames=-50", r"rl\.frames=-50 is out of range: .*must be > 0$"),
@@ -236,11 +237,11 @@ def test_keyboard_without_a_display_is_one_line_and_exit_2(tmp_path):
         ("rl.pe_target=mean", "rl.pe_target must be"),
     ],
 )
-def test_out_of_range_stage_5_settings_are_one_line_at_show(override, says):
-    res = _cli("show", "quickstart", override)
-    assert res.returncode == 2, res.stderr
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and re.search(says, lines[0]) and "Traceback" not in res.stderr, lines
+def test_out_of_range_stage_5_settings_are_one_line_at_show(override, says, capsys):
+    code, _, err = cli_main(["show", "quickstart", override], capsys)
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and re.search(says, lines[0]) and "Traceback" not in err, lines
 
 
 def _ranged_keys(cls: type, prefix: str = "") -> list[tuple[str, type, object]]:

@@ -5,7 +5,7 @@ import subprocess
 import sys
 
 import pytest
-from conftest import TINY_SUPERVISED
+from conftest import TINY_SUPERVISED, cli_main
 
 from steer_torchrl.cli import main
 from steer_torchrl.errors import UserError
@@ -61,16 +61,27 @@ def test_list_names_every_recipe(capsys):
         (["show", "rounds", "stages=[record_demos,imitation]"], "repeats stages"),
     ],
 )
-def test_bad_recipe_or_override_is_one_line_and_exit_2(args, expect):
+def test_bad_recipe_or_override_is_one_line_and_exit_2(args, expect, capsys):
+    code, _, err = cli_main(args, capsys)
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and expect in lines[0], err
+
+
+def test_the_command_itself_says_a_bad_recipe_in_one_line_and_exits_2():
+    # The cases above run the CLI's main in this process; this one runs the console script's
+    # module as a user would, in a process of its own: nothing else reaches stderr.
     res = subprocess.run(
-        [sys.executable, "-m", "steer_torchrl.cli", *args],
+        [sys.executable, "-m", "steer_torchrl.cli", "run", "quickstrat"],
         capture_output=True,
         text=True,
         timeout=120,
     )
-    assert res.returncode == 2, res.stderr
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and expect in lines[0], res.stderr
+    assert res.returncode == 2 and res.stdout == "", res.stderr
+    assert res.stderr == (
+        "steer-torchrl run: error: unknown recipe 'quickstrat'; choose one of "
+        "['imitation', 'paper', 'paper_plus', 'quickstart', 'rounds']\n"
+    )
 
 
 # Settings only stage 5 reads, caught when the recipe loads. Each message
@@ -99,17 +110,12 @@ def test_free_form_collector_mappings_take_the_plain_override():
 
 
 @pytest.mark.parametrize("override, expect", BAD_STAGE_SETTINGS)
-def test_a_bad_stage_setting_fails_show_in_one_line_with_exit_2(override, expect):
-    res = subprocess.run(
-        [sys.executable, "-m", "steer_torchrl.cli", "show", "quickstart", override],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert res.returncode == 2, res.stderr
-    assert res.stdout == ""  # no config printed before the error
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and expect in lines[0], res.stderr
+def test_a_bad_stage_setting_fails_show_in_one_line_with_exit_2(override, expect, capsys):
+    code, out, err = cli_main(["show", "quickstart", override], capsys)
+    assert code == 2, err
+    assert out == ""  # no config printed before the error
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and expect in lines[0], err
 
 
 @pytest.mark.parametrize("override, expect", BAD_STAGE_SETTINGS)
