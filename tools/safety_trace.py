@@ -65,16 +65,12 @@ def trace(run_dir: Path, policy: Path, runs: int, seconds: float) -> list[dict]:
 
 def segments(rows: list[dict]) -> list[tuple[int, int]]:
     """(first, last) decision of each run of consecutive takeovers, within one run."""
-    out, i = [], 0
-    while i < len(rows):
-        if not rows[i]["take"]:
-            i += 1
-            continue
-        j = i
-        while j + 1 < len(rows) and rows[j + 1]["take"] and rows[j + 1]["run"] == rows[i]["run"]:
-            j += 1
-        out.append((i, j))
-        i = j + 1
+    from steer_torchrl.stages.evaluate import takeover_segments
+
+    out = []
+    for k in dict.fromkeys(r["run"] for r in rows):  # each run's rows, in order
+        idx = [i for i, r in enumerate(rows) if r["run"] == k]
+        out += [(idx[a], idx[b]) for a, b in takeover_segments([rows[i]["take"] for i in idx])]
     return out
 
 

@@ -18,7 +18,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from steer_torchrl.envs import EnvConfig, make_env
 from steer_torchrl.threads import torch_threads
 
-__all__ = ["drive_policy", "lead_times"]
+__all__ = ["drive_policy", "lead_times", "takeover_segments"]
 
 
 def drive_policy(
@@ -123,6 +123,26 @@ def drive_policy(
     return runs
 
 
+def takeover_segments(takeover: list[bool]) -> list[tuple[int, int]]:
+    """(first, last) decision of each run of consecutive takeovers.
+
+    Examples:
+        >>> takeover_segments([False, True, True, False, True])
+        [(1, 2), (4, 4)]
+    """
+    out, i, n = [], 0, len(takeover)
+    while i < n:
+        if not takeover[i]:
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and takeover[j + 1]:
+            j += 1
+        out.append((i, j))
+        i = j + 1
+    return out
+
+
 def lead_times(
     takeover: list[bool],
     accident: list[bool],
@@ -157,23 +177,13 @@ def lead_times(
     for t in (i for i in range(n) if accident[i]):
         before = [i for i in range(max(0, t - window), t + 1) if takeover[i]]
         leads.append(t - before[0] if before else 0)
-    segments = recovered = 0
-    i = 0
-    while i < n:
-        if not takeover[i]:
-            i += 1
-            continue
-        j = i
-        while j + 1 < n and takeover[j + 1]:
-            j += 1
-        segments += 1
-        recovered += on_road[j] and not any(restart[i : j + 1])
-        i = j + 1
+    segments = takeover_segments(takeover)
+    recovered = sum(on_road[j] and not any(restart[i : j + 1]) for i, j in segments)
     soon = [any(accident[i : i + window + 1]) for i in range(n)]
     return {
         "lead_times": leads,
         "accidents_warned": sum(lead >= ahead for lead in leads),
-        "takeover_segments": segments,
+        "takeover_segments": len(segments),
         "recovered": int(recovered),
         "clean_takeovers": sum(takeover[i] and not soon[i] for i in range(n)),
     }
