@@ -471,6 +471,54 @@ def test_cached_target_loss_is_torchrls_double_dqn_loss_across_target_updates():
             assert loss.target_lookups == 0  # dropout on: TorchRL's own forward throughout
 
 
+@pytest.mark.parametrize("dropout", [0.0, 0.5])  # our cached forward; TorchRL's (dropout on)
+def test_an_interrupt_inside_the_loss_stays_an_interrupt_and_the_loss_still_works(dropout):
+    # Ctrl-C (KeyboardInterrupt) or SIGTERM (Terminated) while the loss runs Q: tensordict
+    # 0.15's to_module context turned them into "RuntimeError: Converting a tensordict to
+    # boolean value", so `steer-torchrl run` said "internal error" instead of where it stopped.
+    from steer_torchrl.models import make_qvalue_module
+    from steer_torchrl.rl.loss import CachedTargetDQNLoss
+
+    torch.manual_seed(5)
+    q = PaperCNN(head="q", dropout=dropout, height=72, width=96)
+    loss = CachedTargetDQNLoss(make_qvalue_module(q), loss_function="l2", delay_value=True,
+                               double_dqn=True)  # fmt: skip
+    loss.make_value_estimator(gamma=0.9)
+    idx = torch.arange(4)
+    sample = TensorDict(
+        {
+            "observation": torch.rand(4, 6, 72, 96),
+            "action": torch.nn.functional.one_hot(idx % 3, 3),
+            "index": idx,
+            "next": {
+                "observation": torch.rand(4, 6, 72, 96),
+                "reward": torch.ones(4, 1),
+                "done": torch.zeros(4, 1, dtype=torch.bool),
+                "terminated": torch.zeros(4, 1, dtype=torch.bool),
+            },
+        },
+        batch_size=[4],
+    )
+    assert loss._stochastic() == (dropout > 0)
+    torch.manual_seed(0)  # the same dropout masks for the loss before and after
+    before = loss(sample.clone())["loss"].detach()
+    calls = {"n": 0}
+
+    def interrupt(*_):
+        calls["n"] += 1
+        if calls["n"] in (1, 3):  # the online pass, then (second try) the target's
+            raise KeyboardInterrupt
+
+    hook = q.register_forward_pre_hook(interrupt)
+    loss._cache.clear()  # the target values are computed again, under the hook
+    for _ in range(2):
+        with pytest.raises(KeyboardInterrupt):
+            loss(sample.clone())
+    hook.remove()
+    torch.manual_seed(0)
+    torch.testing.assert_close(loss(sample.clone())["loss"].detach(), before)
+
+
 def test_bfloat16_convolutions_in_the_stage(nets, tmp_path):
     # rl.conv_dtype=bfloat16: Q learns and R, S, P, Q act with bf16 convolutions; the saved Q
     # says so (and keeps float32 weights), so whoever loads it runs it as it was trained.

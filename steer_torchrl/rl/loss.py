@@ -24,6 +24,9 @@ on the online argmax, :data:`~steer_torchrl.rl.anchor.ANCHOR_KEY`, and falls bac
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import dispatch
@@ -52,6 +55,25 @@ __all__ = [
 PE_POLICY_KEY = ("next", "pe_policy")
 #: ``rl.pe_target``: how policy evaluation's target picks a' (see :func:`pe_policy`).
 PE_TARGETS = ("max", "sarsa", "expected")
+
+
+@contextlib.contextmanager
+def params_on(params: TensorDictBase, module: nn.Module) -> Iterator[None]:
+    """``with params.to_module(module, preserve_module_state=False):``, but an interrupt inside
+    the block stays that interrupt.
+
+    tensordict 0.15's ``TensorDictBase.__exit__`` undoes ``to_module`` on an ``Exception``; on
+    any other ``BaseException`` (Ctrl-C's ``KeyboardInterrupt``, SIGTERM's ``Terminated``) it
+    returns a TensorDict, whose truth test by the ``with`` statement raises ``RuntimeError`` in
+    the interrupt's place: a stop during a loss became an internal error, without the
+    checkpoint line. Here the swap is undone as on success, whatever ends the block.
+    """
+    swapped = params.to_module(module, preserve_module_state=False)
+    swapped.__enter__()
+    try:
+        yield
+    finally:
+        swapped.__exit__(None, None, None)
 
 
 class CachedTargetDQNLoss(DQNLoss):
@@ -115,9 +137,7 @@ class CachedTargetDQNLoss(DQNLoss):
         if first:
             rows = torch.tensor(list(first.values()))
             sub = next_td.apply(lambda x: index_rows(x, rows), batch_size=[len(rows)])
-            with self.target_value_network_params.to_module(
-                self.value_network, preserve_module_state=False
-            ):
+            with params_on(self.target_value_network_params, self.value_network):
                 self.value_network(sub)
             for key, value in zip(first, sub.get(self.tensor_keys.action_value).unbind(0)):
                 self._cache[key] = value
@@ -147,10 +167,16 @@ class CachedTargetDQNLoss(DQNLoss):
             for key in (PE_POLICY_KEY, ANCHOR_KEY):
                 if key in tensordict.keys(True):
                     raise ValueError(f"{key} needs a replay sample with 'index' and no dropout")
-            return super().forward(tensordict)
+            try:  # TorchRL's own forward, whose to_module blocks have the bug params_on avoids
+                return super().forward(tensordict)
+            except RuntimeError as err:
+                interrupt = err.__context__
+                if isinstance(interrupt, BaseException) and not isinstance(interrupt, Exception):
+                    raise interrupt from None  # the swap was undone before the truth test
+                raise
         self._check_target()
         td_copy = tensordict.clone(False)
-        with self.value_network_params.to_module(self.value_network, preserve_module_state=False):
+        with params_on(self.value_network_params, self.value_network):
             self.value_network(td_copy)
         action = tensordict.get(self.tensor_keys.action)
         pred_val = td_copy.get(self.tensor_keys.action_value)
@@ -160,8 +186,8 @@ class CachedTargetDQNLoss(DQNLoss):
         if fixed is not None:  # a fixed policy's value (rl.pe_target): E_{a' ~ pi}[Q~(s', a')]
             next_action = fixed.to(next_pred_val.dtype)
         else:
-            with self.value_network_params.data.to_module(
-                self.value_network, preserve_module_state=False
+            with params_on(
+                self.value_network_params.data, self.value_network
             ):  # the online network picks a' (double DQN)
                 self.value_network(step_td)
                 next_action = step_td.get(self.tensor_keys.action)
