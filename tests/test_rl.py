@@ -327,9 +327,11 @@ def _alive(pid: int) -> bool:
 
 @pytest.mark.faults  # SIGKILLs the run in real time: CI's fault step (.ci/run)
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-def test_arms_side_by_side_die_with_a_killed_run(nets, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
+def test_arms_side_by_side_die_with_a_killed_run(sig, nets, tmp_path):
     # rl.parallel_arms trains arms in spawned processes; a SIGKILLed run must not leave them
-    # training (and writing checkpoints) behind while a rerun resumes the same arms.
+    # training (and writing checkpoints) behind while a rerun resumes the same arms. A SIGTERMed
+    # one stops them and exits (it waited for each arm's whole budget).
     import shutil
 
     for name, stage in (("policy", "imitation"), ("reward", "reward_induction"),
@@ -347,8 +349,16 @@ def test_arms_side_by_side_die_with_a_killed_run(nets, tmp_path):
         assert time.monotonic() < deadline, "the arms did not start within 150 s"
         time.sleep(0.2)
     workers = _spawned_children(proc.pid)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    proc.send_signal(sig)
+    try:
+        _, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail(f"the run did not stop within 60 s of {sig.name}")
+    if sig == signal.SIGTERM:
+        assert proc.returncode == 143, err.decode()[-2000:]
+        said = err.decode()  # after the arms' progress bars (stderr, no newline)
+        assert "steer-torchrl run: interrupted" in said and "Traceback" not in said, said[-2000:]
     deadline = time.monotonic() + 20
     while any(_alive(w) for w in workers):
         assert time.monotonic() < deadline, "arm processes outlived the killed run"

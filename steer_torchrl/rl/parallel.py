@@ -27,11 +27,34 @@ def run_arms(
 
     from steer_torchrl.processes import die_with_parent  # an orphaned arm must not write on
 
-    with ProcessPoolExecutor(
+    ex = ProcessPoolExecutor(
         min(parallel, len(jobs)), mp_context=mp.get_context("spawn"), initializer=die_with_parent
-    ) as ex:
+    )
+    try:
         futures = [
-            ex.submit(rl, *job[:5], progress, i % parallel, **kwargs(job))
+            ex.submit(_arm, *job[:5], progress, i % parallel, **kwargs(job))
             for i, job in enumerate(jobs)
         ]
         return [f.result() for f in futures]
+    except KeyboardInterrupt:
+        # Ctrl-C reaches the arms too (the terminal signals the whole group), SIGTERM only this
+        # process: a plain shutdown would wait for every running arm to train out its budget.
+        # Stop them too, by SIGTERM, which each arm takes as this process does (_arm): it stops
+        # at its last checkpoint, the rerun resumes from it, and the pool's processes exit
+        # cleanly. (ProcessPoolExecutor has no public handle on its processes.)
+        for proc in list(ex._processes.values()):
+            if proc.is_alive():
+                proc.terminate()
+        raise
+    finally:
+        ex.shutdown(wait=True, cancel_futures=True)
+
+
+def _arm(*args, **kwargs) -> dict[str, Any]:
+    """One arm in a pool's process: :func:`~steer_torchrl.rl.rl`, SIGTERM unwinding it as
+    Ctrl-C does (the CLI's handling, :func:`~steer_torchrl.errors.sigterm_as_interrupt`)."""
+    from steer_torchrl.errors import sigterm_as_interrupt
+    from steer_torchrl.rl import rl
+
+    with sigterm_as_interrupt():
+        return rl(*args, **kwargs)
