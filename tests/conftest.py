@@ -72,3 +72,18 @@ def cli_main(args, capsys) -> tuple[int, str, str]:
         code = exit.code
     out, err = capsys.readouterr()
     return code, out, err
+
+
+def stderr_once_stopped(proc, timeout: float, who: str, after: str):
+    """``proc``'s stderr once it has exited; fails the test (after killing it) if it is still
+    running ``timeout`` s later: "``who`` did not stop within ``timeout`` s of ``after``"."""
+    import subprocess
+
+    import pytest
+
+    try:
+        return proc.communicate(timeout=timeout)[1]
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        pytest.fail(f"{who} did not stop within {timeout} s of {after}")

@@ -12,7 +12,7 @@ import time
 
 import pytest
 import torch
-from conftest import TINY_RL, random_nets
+from conftest import TINY_RL, random_nets, stderr_once_stopped
 from tensordict import TensorDict
 
 from steer_torchrl.artifacts import load_network
@@ -350,11 +350,7 @@ def test_arms_side_by_side_die_with_a_killed_run(sig, nets, tmp_path):
         time.sleep(0.2)
     workers = _spawned_children(proc.pid)
     proc.send_signal(sig)
-    try:
-        _, err = proc.communicate(timeout=60)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        pytest.fail(f"the run did not stop within 60 s of {sig.name}")
+    err = stderr_once_stopped(proc, 60, "the run", sig.name)
     if sig == signal.SIGTERM:
         assert proc.returncode == 143, err.decode()[-2000:]
         said = err.decode()  # after the arms' progress bars (stderr, no newline)

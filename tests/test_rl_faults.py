@@ -16,7 +16,7 @@ import textwrap
 import time
 
 import pytest
-from conftest import TINY_RL, random_nets, stopped_at
+from conftest import TINY_RL, random_nets, stderr_once_stopped, stopped_at
 
 pytestmark = pytest.mark.faults  # their own CI step (.ci/run): out of the 15-minute suite
 
@@ -90,11 +90,7 @@ def _stderr_lines(text: str) -> list[str]:
 def _stopped_at(proc, out, died: str, timeout: float) -> int:
     """The learner's one-line stop after a worker's death (``died``: the regex of how the
     line names it); the frames of the checkpoint it names, checked against the file."""
-    try:
-        _, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        pytest.fail(f"the learner did not stop within {timeout} s of its worker's death")
+    err = stderr_once_stopped(proc, timeout, "the learner", "its worker's death")
     lines = [line for line in _stderr_lines(err) if line.startswith("steer-torchrl rl:")]
     assert (
         proc.returncode == 1
@@ -199,11 +195,7 @@ def test_a_signal_on_the_learner_is_one_line_no_orphan_and_a_resume(
             os.kill(pid, sig)
     else:
         proc.send_signal(sig)
-    try:
-        _, err = proc.communicate(timeout=60)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        pytest.fail(f"the learner did not stop within 60 s of {name}")
+    err = stderr_once_stopped(proc, 60, "the learner", name)
     lines = _stderr_lines(err)
     assert proc.returncode == code and len(lines) == 1, err[-3000:]  # no leaked-semaphore warning
     at = stopped_at(
