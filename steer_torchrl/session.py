@@ -64,7 +64,8 @@ class RecordConfig:
         wander: how far the demonstrator's racing line wanders across the road (a fraction
             of the usable half width; 0 holds the centre). A line the network cannot see makes
             the keys look random to it: keep it small.
-        burst_prob: the demonstrator's lapses (see ``DriverConfig.burst_prob``).
+        burst_prob: the demonstrator's lapses (see ``DriverConfig.burst_prob``; not acted on
+            yet: the demonstrations hold no lapses).
         explore: the reward labeller's probability of a random-key burst per decision.
         beta: in a ``corrections`` session, the probability per decision that the
             instructor's key is executed instead of the policy's (DAgger's mixture; 0: the

@@ -14,8 +14,7 @@ instructor's key is executed, otherwise the learner's (Ross et al.'s mixture
 gets; ``instructor_action`` is the instructor's, the demonstration to record.
 
 With ``lapses``, the executed key is now and then a lapse instead: one random steering key held
-for ``lapse_len`` decisions, as the demonstrator's lapses (``DriverConfig.burst_prob``), while
-the instructor goes on labelling every state. A good learner rarely leaves its line by itself,
+for ``lapse_len`` decisions, while the instructor goes on labelling every state. A good learner rarely leaves its line by itself,
 so its corrections rarely show a recovery; injecting the disturbance into the executed keys and
 keeping the instructor's labels puts the recoveries into the data (DART, Laskey et al. 2017,
 which injects noise into the supervisor's demonstrations for the same reason).

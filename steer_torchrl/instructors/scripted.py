@@ -48,8 +48,10 @@ class DriverConfig:
         burst_prob: probability per decision of a lapse: holding one random steering key for
             ``burst_len`` decisions. The recovery that follows is what an imitator needs to
             see: demonstrations that never leave the centre line teach nothing about coming
-            back to it (the covariate shift of behavioural cloning).
-        burst_len: (min, max) decisions of a lapse.
+            back to it (the covariate shift of behavioural cloning). Not acted on yet:
+            ``act`` never starts a lapse, so the setting changes nothing (DAgger's ``lapses``
+            does act).
+        burst_len: (min, max) decisions of a lapse (not acted on yet, as ``burst_prob``).
     """
 
     target_lane: int | None = None
