@@ -146,3 +146,38 @@ def test_the_documented_hook_runs_as_written(nets, tmp_path):
        progress=False, hooks=[hook])  # fmt: skip
     rows = _rows(tmp_path / "doc" / "metrics.csv")
     assert len(rows) == 2 and all(float(r["q_penalty"]) > 0 for r in rows)
+
+
+class Rewards(LoopHook):
+    """The rewards Q learns from (each update's sample) and the ones the batches carry."""
+
+    def __init__(self) -> None:
+        self.learnt: list[torch.Tensor] = []
+
+    def on_loss(self, sample, loss, evaluating):
+        self.learnt.append(sample["next", "reward"].flatten())  # the sampler's transitions
+        return loss
+
+
+@pytest.mark.parametrize("threshold, taken", [(float("inf"), True), (float("-inf"), False)])
+def test_takeover_cost_is_what_q_learns_in_taken_over_states_and_the_metrics_keep_r(
+    nets, tmp_path, threshold, taken
+):
+    """rl.takeover_cost: with S taking over everywhere (threshold +inf) every reward Q learns
+    from is R - cost, outside R's [-1, 1]; with no takeover (-inf) it changes nothing."""
+    runs = {}
+    for cost in (0.0, 5.0):
+        hook = Rewards()
+        cfg = RLConfig(arm="random_safety", safety_threshold=threshold, takeover_cost=cost, **TINY)
+        rl(cfg, tmp_path / str(cost), **nets, progress=False, hooks=[hook])
+        runs[cost] = (torch.cat(hook.learnt), _rows(tmp_path / str(cost) / "metrics.csv"))
+    (plain, plain_rows), (costly, costly_rows) = runs[0.0], runs[5.0]
+    assert plain.numel() > 0 and plain.abs().max() <= 1.0  # R is a tanh
+    if taken:
+        assert costly.max() <= -4.0  # R - 5
+    else:
+        assert torch.equal(plain, costly)
+    # what is logged is R's: the same driving (P drives, or greedy Q with the same seed)
+    assert [r["avg_reward"] for r in plain_rows] == [r["avg_reward"] for r in costly_rows]
+    q0, q5 = _q(tmp_path / "0.0" / "q.pt"), _q(tmp_path / "5.0" / "q.pt")
+    assert any(not torch.equal(q0[k], q5[k]) for k in q0) == taken

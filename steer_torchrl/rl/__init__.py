@@ -35,6 +35,7 @@ _WHERE = {
     "make_learner": "loss",
     "margin_loss": "loss",
     "restart_penalty": "loss",
+    "takeover_cost": "loss",
     "batch_sums": "metrics",
     "epoch_row": "metrics",
     "plot_rl_curves": "metrics",

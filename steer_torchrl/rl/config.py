@@ -70,6 +70,11 @@ class RLConfig:
         checkpoint_frames: frames between checkpoints (and at every epoch's end).
         safety_threshold: overrides ``safety.pt``'s threshold. safety_hold: decisions P keeps
             driving after S recovers (0: the paper's equation).
+        takeover_cost: the safety arms: what Q learns costs a state the safety module takes
+            over in, ``R(s) - takeover_cost`` (not in the paper; 0, the default, is the paper).
+            R scores the state acted in, so every key there pays it and Q learns to keep out of
+            the states S hands to P, as Saunders et al. (2018) penalise the actions a human
+            blocks. Only what Q learns from changes: the metrics' ``avg_reward`` stays R's.
         q_dropout: Q's dropout (see the module docstring). init_bound: IL head U[-b, b] (1e-3).
         restart: how a restart (RestartDetector: stuck, wrong way) enters the TD target (the
             paper does not say): ``truncate`` (default) ends the episode without terminating
@@ -152,6 +157,7 @@ class RLConfig:
         None, ge=-1.0, le=1.0, also=(None, *INFINITIES), what="the safety threshold"
     )
     safety_hold: int = ranged(0, ge=0, what="decisions P holds")
+    takeover_cost: float = ranged(0.0, ge=0.0, what="the cost of a takeover state")
     q_dropout: float = ranged(0.0, ge=0.0, lt=1.0, what="Q's dropout")
     init_bound: float = ranged(1e-3, ge=0.0, what="the IL head's init bound")
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)

@@ -58,6 +58,7 @@ from steer_torchrl.rl.loss import (
     margin_loss,
     pe_policy,
     restart_penalty,
+    takeover_cost,
 )
 from steer_torchrl.rl.metrics import LIVE, batch_sums, epoch_row, plot_rl_curves
 from steer_torchrl.rl.replay import FeatureReplay, StreamReplay
@@ -324,7 +325,7 @@ def _train_q(
             for batch in watch_workers(collector):  # frames_per_batch decisions of the driver
                 for worker, part in worker_batches(batch):  # each worker's frames in time order
                     learned_reward(part)  # ("next", "reward") = R(s_t), the only reward there is
-                    memory.extend(part, worker)
+                    memory.extend(takeover_cost(part, cfg.takeover_cost), worker)
                 if judge_reward is not None:  # for the metrics only: nothing learns from it
                     judge_reward(batch)
                 for key, value in batch_sums(batch, evaluating, p, p_features).items():

@@ -39,6 +39,7 @@ from torchrl.objectives.utils import distance_loss
 from steer_torchrl.models import PaperCNN, make_qvalue_module
 from steer_torchrl.rl.anchor import ANCHOR_KEY
 from steer_torchrl.rl.replay import index_rows
+from steer_torchrl.transforms.safety_arbiter import TAKEOVER_KEY
 
 __all__ = [
     "PE_POLICY_KEY",
@@ -48,6 +49,7 @@ __all__ = [
     "margin_loss",
     "pe_policy",
     "restart_penalty",
+    "takeover_cost",
 ]
 
 #: A sample's fixed policy at s' (``[B, 3]``, probabilities or one-hot): where it is set, the
@@ -318,6 +320,33 @@ def restart_penalty(sample, gamma: float):
     ended = sample.get(("next", "terminated")).to(reward.dtype)
     sample.set(("next", "reward"), reward - ended * (gamma / (1.0 - gamma)))
     return sample
+
+
+def takeover_cost(frames, cost: float):
+    """``rl.takeover_cost``: what Q learns from, ``R(s_t) - cost`` where the safety module
+    took over in ``s_t`` (``("safety", "takeover")``, the driver's decision there).
+
+    Returns a new tensordict for the replay memory; ``frames`` keeps R, so the metrics read
+    R alone. Frames without the key (arms without S) are returned as they are. Since R is the
+    reward of the state acted in, the cost lands on every key pressed there, so Q's values of
+    the states before it fall too (Saunders et al. 2018, "Trial without Error", penalise
+    what a human blocker stops in the same way).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> f = TensorDict({"safety": {"takeover": torch.tensor([[False], [True]])},
+        ...                 "next": {"reward": torch.tensor([[0.5], [0.5]])}}, [2])
+        >>> takeover_cost(f, 1.0)["next", "reward"].squeeze(-1), f["next", "reward"].squeeze(-1)
+        (tensor([ 0.5000, -0.5000]), tensor([0.5000, 0.5000]))
+    """
+    taken = frames.get(TAKEOVER_KEY, None)
+    if not cost or taken is None:
+        return frames
+    reward = frames.get(("next", "reward"))
+    shaped = frames.exclude(("next", "reward"))
+    shaped.set(("next", "reward"), reward - cost * taken.reshape(reward.shape).to(reward.dtype))
+    return shaped
 
 
 def margin_loss(values: torch.Tensor, action: torch.Tensor, margin: float) -> torch.Tensor:
