@@ -11,6 +11,7 @@ an accident; ``R`` a restart).
 Examples:
     python tools/safety_trace.py runs/ft_nets                      # its safety/safety.pt
     python tools/safety_trace.py runs/la5 --policy runs/la5/imitation/policy.pt
+    python tools/safety_trace.py runs/la5 --q runs/la5/sweep/rl.seed=1/rl/random_safety/q.pt
 """
 
 from __future__ import annotations
@@ -23,13 +24,23 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from anywhere
 
 
-def trace(run_dir: Path, policy: Path, runs: int, seconds: float) -> list[dict]:
+def trace(
+    run_dir: Path,
+    policy: Path,
+    runs: int,
+    seconds: float,
+    q_path: Path | None = None,
+    threshold: float | None = None,
+    hold: int = 0,
+    oracle: bool = False,
+) -> list[dict]:
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from steer_torchrl.artifacts import load_network, safety_threshold
     from steer_torchrl.envs import make_env
     from steer_torchrl.envs.make_env import EnvConfig
+    from steer_torchrl.instructors.scripted import ScriptedDriver
     from steer_torchrl.models import PaperCNN
     from steer_torchrl.rl import SafeAgent
     from steer_torchrl.rl.evaluate import EVAL_SEED
@@ -37,7 +48,12 @@ def trace(run_dir: Path, policy: Path, runs: int, seconds: float) -> list[dict]:
     s, s_art = load_network(run_dir / "safety" / "safety.pt", head="safety")
     p, _ = load_network(policy, head="policy")
     torch.manual_seed(0)
-    agent = SafeAgent.deployed(PaperCNN(head="q"), s, p, safety_threshold(s_art))
+    q, trunk = PaperCNN(head="q"), 0
+    if q_path is not None:  # a trained arm's Q instead (its frozen trunk's layers as it ran)
+        q, q_art = load_network(q_path, head="q", what=f"{q_path}'s Q")
+        trunk = int(q_art["metrics"].get("frozen_layers", 0))
+    limit = safety_threshold(s_art, threshold, run_dir / "safety" / "safety.pt")
+    agent = SafeAgent.deployed(q, s, p, limit, hold, trunk_layers=trunk)
     cfg = dataclasses.replace(EnvConfig(), network_input=True)
     steps = int(round(seconds * cfg.game.decision_hz))
     rows = []
@@ -45,9 +61,16 @@ def trace(run_dir: Path, policy: Path, runs: int, seconds: float) -> list[dict]:
         env = make_env(cfg)
         env.set_seed(EVAL_SEED + k)
         td = env.reset()
+        driver = ScriptedDriver(env, reaction_delay=0)  # --oracle: it drives the takeovers
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             for _ in range(steps):
                 td = agent(td)
+                if td.get("is_init", torch.zeros(1, dtype=torch.bool)).any():
+                    driver.reset()
+                safe_key = driver.act(td["truth"])  # every decision, for its reaction queue
+                if oracle and td["safety", "takeover"].any():
+                    one_hot = torch.nn.functional.one_hot(torch.tensor(safe_key), 3)
+                    td["action"] = one_hot.to(td["action"].dtype)
                 key = int(td["action"].argmax())
                 td, nxt = env.step_and_maybe_reset(td)
                 truth = td["next", "truth"]
@@ -79,6 +102,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("run_dir", type=Path, help="a run directory with safety/safety.pt")
     parser.add_argument("--policy", type=Path,
                         help="P (default: the run's dagger/policy.pt, else imitation/policy.pt)")  # fmt: skip
+    parser.add_argument("--q", type=Path, help="a trained arm's q.pt (default: random weights)")
+    parser.add_argument("--threshold", type=float, help="S's threshold (default: safety.pt's)")
+    parser.add_argument("--hold", type=int, default=0, help="decisions P holds after S recovers")
+    parser.add_argument("--oracle", action="store_true",
+                        help="the scripted instructor drives the takeovers instead of P: it reads "
+                             "the simulator's truth, so this bounds what any P could do from "
+                             "the states S hands over; it is not an agent")  # fmt: skip
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--show", type=int, default=12, help="segments to print in full")
@@ -88,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
          if p.exists()), None)  # fmt: skip
     if policy is None or not (args.run_dir / "safety" / "safety.pt").exists():
         parser.error(f"{args.run_dir}: no safety/safety.pt and P; give a run directory")
-    rows = trace(args.run_dir, policy, args.runs, args.seconds)
+    rows = trace(args.run_dir, policy, args.runs, args.seconds, args.q, args.threshold,
+                 args.hold, args.oracle)  # fmt: skip
     segs = segments(rows)
     began_on = sum(rows[i - 1]["on_road"] if i and rows[i - 1]["run"] == rows[i]["run"] else True
                    for i, _ in segs)  # fmt: skip
