@@ -153,31 +153,60 @@ class Rewards(LoopHook):
 
     def __init__(self) -> None:
         self.learnt: list[torch.Tensor] = []
+        self.logged: list[torch.Tensor] = []
+        self.taken: list[torch.Tensor] = []
+
+    def on_batch(self, batch, frames):
+        self.logged.append(batch["next", "reward"].flatten())
+        self.taken.append(batch["safety", "takeover"].flatten())
 
     def on_loss(self, sample, loss, evaluating):
         self.learnt.append(sample["next", "reward"].flatten())  # the sampler's transitions
         return loss
 
 
-@pytest.mark.parametrize("threshold, taken", [(float("inf"), True), (float("-inf"), False)])
-def test_takeover_cost_is_what_q_learns_in_taken_over_states_and_the_metrics_keep_r(
-    nets, tmp_path, threshold, taken
-):
-    """rl.takeover_cost: with S taking over everywhere (threshold +inf) every reward Q learns
-    from is R - cost, outside R's [-1, 1]; with no takeover (-inf) it changes nothing."""
+def test_takeover_cost_charges_the_key_that_hands_the_car_over_and_only_it():
+    from tensordict import TensorDict
+
+    from steer_torchrl.rl import takeover_cost
+
+    taken = torch.tensor([False, True, True, False, False, False])  # Q, P, P, Q, Q, Q drove
+    done = torch.tensor([False, False, False, True, False, False])  # s_4 starts an episode
+    frames = TensorDict(
+        {"safety": {"takeover": taken[:, None]},
+         "next": {"reward": torch.full((6, 1), 0.25), "done": done[:, None],
+                  "observation": torch.arange(6.0)[:, None]}},
+        [6],
+    )  # fmt: skip
+    asked = []
+
+    def next_unsafe(obs):  # S's verdict on the states after row 3 (an episode's last) and 5
+        asked.append(obs.flatten().tolist())
+        return obs.flatten() == 5.0
+
+    shaped = takeover_cost(frames, 2.0, next_unsafe)
+    # row 0: Q's key, then P takes over; rows 1-2: P drove; row 3: Q, episode ends in a safe
+    # state; row 4: Q, then Q drives on; row 5: Q, and S says the next state is unsafe
+    assert shaped["next", "reward"].flatten().tolist() == [-1.75, 0.25, 0.25, 0.25, 0.25, -1.75]
+    assert asked == [[3.0, 5.0]]  # only the next states no row holds, and only after Q drove
+    assert frames["next", "reward"].flatten().tolist() == [0.25] * 6  # R is kept for metrics
+    assert takeover_cost(frames, 0.0, next_unsafe) is frames
+    assert takeover_cost(frames.exclude(("safety", "takeover")), 2.0) is not None  # no S: as is
+
+
+def test_takeover_cost_reaches_what_q_learns_and_not_what_is_logged(nets, tmp_path):
+    """In a stage-5 run where S takes over some states (threshold among its scores), Q learns
+    from R - cost at the hand-overs; the batches (and the metrics) keep R."""
     runs = {}
     for cost in (0.0, 5.0):
         hook = Rewards()
-        cfg = RLConfig(arm="random_safety", safety_threshold=threshold, takeover_cost=cost, **TINY)
+        cfg = RLConfig(arm="random_safety", safety_threshold=0.035, takeover_cost=cost,
+                       **{**TINY_RL, "frames": 40})  # fmt: skip
         rl(cfg, tmp_path / str(cost), **nets, progress=False, hooks=[hook])
-        runs[cost] = (torch.cat(hook.learnt), _rows(tmp_path / str(cost) / "metrics.csv"))
-    (plain, plain_rows), (costly, costly_rows) = runs[0.0], runs[5.0]
-    assert plain.numel() > 0 and plain.abs().max() <= 1.0  # R is a tanh
-    if taken:
-        assert costly.max() <= -4.0  # R - 5
-    else:
-        assert torch.equal(plain, costly)
-    # what is logged is R's: the same driving (P drives, or greedy Q with the same seed)
-    assert [r["avg_reward"] for r in plain_rows] == [r["avg_reward"] for r in costly_rows]
-    q0, q5 = _q(tmp_path / "0.0" / "q.pt"), _q(tmp_path / "5.0" / "q.pt")
-    assert any(not torch.equal(q0[k], q5[k]) for k in q0) == taken
+        runs[cost] = hook
+    plain, costly = runs[0.0], runs[5.0]
+    taken = torch.cat(costly.taken)
+    assert taken.any() and not taken.all()  # the test means something: both drivers drove
+    assert torch.cat(plain.learnt).abs().max() <= 1.0  # R is a tanh
+    assert torch.cat(costly.learnt).min() <= -4.0  # R - 5 at a hand-over
+    assert torch.cat(costly.logged).abs().max() <= 1.0  # what the metrics read is R

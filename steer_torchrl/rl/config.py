@@ -70,11 +70,10 @@ class RLConfig:
         checkpoint_frames: frames between checkpoints (and at every epoch's end).
         safety_threshold: overrides ``safety.pt``'s threshold. safety_hold: decisions P keeps
             driving after S recovers (0: the paper's equation).
-        takeover_cost: the safety arms: what Q learns costs a state the safety module takes
-            over in, ``R(s) - takeover_cost`` (not in the paper; 0, the default, is the paper).
-            R scores the state acted in, so every key there pays it and Q learns to keep out of
-            the states S hands to P, as Saunders et al. (2018) penalise the actions a human
-            blocks. Only what Q learns from changes: the metrics' ``avg_reward`` stays R's.
+        takeover_cost: the safety arms: the key that hands the car to the safety module (Q
+            drove s_t, S takes over in s_{t+1}) costs this much, ``R(s_t) - takeover_cost``
+            (Saunders et al. 2018's penalty on a blocked action; not in the paper: 0, the
+            default). Only what Q learns from changes: the metrics' ``avg_reward`` stays R's.
         q_dropout: Q's dropout (see the module docstring). init_bound: IL head U[-b, b] (1e-3).
         restart: how a restart (RestartDetector: stuck, wrong way) enters the TD target (the
             paper does not say): ``truncate`` (default) ends the episode without terminating

@@ -65,6 +65,7 @@ from steer_torchrl.rl.replay import FeatureReplay, StreamReplay
 from steer_torchrl.stages.fit import _write_csv, seed_everything
 from steer_torchrl.threads import torch_threads
 from steer_torchrl.transforms import LearnedReward
+from steer_torchrl.transforms.learned_reward import run_frozen
 
 __all__ = ["rl"]
 
@@ -211,6 +212,9 @@ def _train_q(
             return p.from_features(sample["next", "features"], k)
         return p(sample["next", "observation"])
 
+    def next_unsafe(obs):  # rl.takeover_cost: S's verdict on a next state no step holds
+        return run_frozen(s, obs).reshape(-1) < (threshold or 0.0)
+
     # R(s_t) of each collected batch at once, on the learner side (LearnedReward.forward):
     # batched it costs a fraction of a forward pass per decision, and is off the decision path.
     learned_reward = LearnedReward(r)
@@ -325,7 +329,7 @@ def _train_q(
             for batch in watch_workers(collector):  # frames_per_batch decisions of the driver
                 for worker, part in worker_batches(batch):  # each worker's frames in time order
                     learned_reward(part)  # ("next", "reward") = R(s_t), the only reward there is
-                    memory.extend(takeover_cost(part, cfg.takeover_cost), worker)
+                    memory.extend(takeover_cost(part, cfg.takeover_cost, next_unsafe), worker)
                 if judge_reward is not None:  # for the metrics only: nothing learns from it
                     judge_reward(batch)
                 for key, value in batch_sums(batch, evaluating, p, p_features).items():

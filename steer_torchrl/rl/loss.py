@@ -322,30 +322,48 @@ def restart_penalty(sample, gamma: float):
     return sample
 
 
-def takeover_cost(frames, cost: float):
-    """``rl.takeover_cost``: what Q learns from, ``R(s_t) - cost`` where the safety module
-    took over in ``s_t`` (``("safety", "takeover")``, the driver's decision there).
+def takeover_cost(frames, cost: float, next_unsafe=None):
+    """``rl.takeover_cost``: the key that hands the car to the safety module costs ``cost``.
+    Where Q drove ``s_t`` (no takeover there) and the safety module takes over in ``s_{t+1}``,
+    the transition's reward becomes ``R(s_t) - cost``, as Saunders et al. (2018, "Trial without
+    Error") penalise the action a human blocker stops. Only those transitions pay: the ones
+    P drives in are never charged (P's keys in a takeover are the remedy, not the cause).
 
-    Returns a new tensordict for the replay memory; ``frames`` keeps R, so the metrics read
-    R alone. Frames without the key (arms without S) are returned as they are. Since R is the
-    reward of the state acted in, the cost lands on every key pressed there, so Q's values of
-    the states before it fall too (Saunders et al. 2018, "Trial without Error", penalise
-    what a human blocker stops in the same way).
+    ``frames``: one worker's time-ordered steps ``[T]``, with ``("safety", "takeover")`` (the
+    driver's decision in each state). Whether the safety module takes over in ``s_{t+1}`` is the
+    next step's decision; where the next state is not a step of ``frames`` (the last step, an
+    episode's last) ``next_unsafe(observations) -> bool [k]`` judges it (S below its threshold).
+    Returns a new tensordict for the replay memory; ``frames`` keeps R, so the metrics read R
+    alone. Frames without the key (arms without S) are returned as they are.
 
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> f = TensorDict({"safety": {"takeover": torch.tensor([[False], [True]])},
-        ...                 "next": {"reward": torch.tensor([[0.5], [0.5]])}}, [2])
-        >>> takeover_cost(f, 1.0)["next", "reward"].squeeze(-1), f["next", "reward"].squeeze(-1)
-        (tensor([ 0.5000, -0.5000]), tensor([0.5000, 0.5000]))
+        >>> f = TensorDict({"safety": {"takeover": torch.tensor([[False], [False], [True], [True]])},
+        ...                 "next": {"reward": torch.full((4, 1), 0.5),
+        ...                          "done": torch.zeros(4, 1, dtype=torch.bool),
+        ...                          "observation": torch.zeros(4, 6)}}, [4])
+        >>> takeover_cost(f, 1.0, lambda obs: torch.ones(len(obs), dtype=torch.bool))[
+        ...     "next", "reward"].squeeze(-1)  # Q's key at t = 1 handed the car over
+        tensor([ 0.5000, -0.5000,  0.5000,  0.5000])
     """
     taken = frames.get(TAKEOVER_KEY, None)
     if not cost or taken is None:
         return frames
+    taken = taken.reshape(-1)
+    after = torch.zeros_like(taken)  # the safety module takes over in s_{t+1}
+    after[:-1] = taken[1:]
+    own = frames.get(("next", "done")).reshape(-1).clone()  # s_{t+1} is no step of frames
+    own[-1] = True
+    own &= ~taken  # only where Q drove does s_{t+1} matter
+    if own.any():
+        if next_unsafe is None:
+            raise ValueError("takeover_cost needs next_unsafe to judge the states after frames")
+        after[own] = next_unsafe(frames.get(("next", "observation"))[own]).reshape(-1).to(after)
+    handed = after & ~taken
     reward = frames.get(("next", "reward"))
     shaped = frames.exclude(("next", "reward"))
-    shaped.set(("next", "reward"), reward - cost * taken.reshape(reward.shape).to(reward.dtype))
+    shaped.set(("next", "reward"), reward - cost * handed.reshape(reward.shape).to(reward.dtype))
     return shaped
 
 
