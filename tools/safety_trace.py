@@ -61,16 +61,17 @@ def trace(
         env = make_env(cfg)
         env.set_seed(EVAL_SEED + k)
         td = env.reset()
-        driver = ScriptedDriver(env, reaction_delay=0)  # --oracle: it drives the takeovers
+        driver = ScriptedDriver(env, reaction_delay=0) if oracle else None  # drives takeovers
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             for _ in range(steps):
                 td = agent(td)
-                if td.get("is_init", torch.zeros(1, dtype=torch.bool)).any():
-                    driver.reset()
-                safe_key = driver.act(td["truth"])  # every decision, for its reaction queue
-                if oracle and td["safety", "takeover"].any():
-                    one_hot = torch.nn.functional.one_hot(torch.tensor(safe_key), 3)
-                    td["action"] = one_hot.to(td["action"].dtype)
+                if oracle:  # it sees every decision, for its reaction queue
+                    if td.get("is_init", torch.zeros(1, dtype=torch.bool)).any():
+                        driver.reset()
+                    safe_key = driver.act(td["truth"])
+                    if td["safety", "takeover"].any():
+                        one_hot = torch.nn.functional.one_hot(torch.tensor(safe_key), 3)
+                        td["action"] = one_hot.to(td["action"].dtype)
                 key = int(td["action"].argmax())
                 td, nxt = env.step_and_maybe_reset(td)
                 truth = td["next", "truth"]
