@@ -11,16 +11,30 @@
 # - P as an anchor for Q's greedy step after the hand-off (rl.anchor_tau=0.8: only the keys to
 #   which P gives at least 0.8 of its top probability, discrete BCQ), in acting and in the TD
 #   target's argmax. It removes the collapse at the hand-off (BENCHMARKS.md, "Stage 5 against
-#   its teacher"); Table 1's paper_plus runs in results/ predate it.
+#   its teacher"); Table 1's paper_plus runs in results/ predate it;
+# - S's unsafe labels looking ahead (stage.safety_lookahead=5: a state is unsafe where an unsafe
+#   label follows within 5 decisions): S warns 95% of Random + Safety's accidents 5 decisions
+#   ahead (the paper's labels: 68%) and IL + Safety is not harmed (BENCHMARKS.md, "A safety
+#   module that looks ahead"). Alone it did not halve the accidents;
+# - P's lapses while DAgger records corrections (dagger.lapses=0.05, DART): the best P measured
+#   on those networks, no accident on its 17 starts; alone not separated from plain rounds
+#   (BENCHMARKS.md, "A P that recovers");
+# - a Q that pays for hand-overs (rl.takeover_cost=5: Q's key that hands the car to the safety
+#   module costs 5, Saunders et al. 2018): with the two above, Random + Safety has 37% of
+#   Random's accidents, and IL + Safety drives exactly as without it (BENCHMARKS.md, "What limits
+#   the safety module"). These three came in together: the final runs have all three.
 # Everything else is recipe `paper`.
 defaults:
   - paper
   - _self_
 
-description: the paper plus DAgger, DQfD's margin in policy evaluation, P as an anchor for Q's greedy step, and the frozen-trunk fast path (the additions measured to help)
+description: the paper plus DAgger with lapses, DQfD's margin in policy evaluation, P as an anchor for Q's greedy step, the frozen-trunk fast path, S's labels looking ahead and a cost on hand-overs to S (the additions measured to help)
 stages: [record_demos, imitation, dagger, evaluate_policy, record_reward, reward_induction, reward_ablation, record_safety, safety, rl]
-dagger: {rounds: 2, frames: 5000, epochs: 3}
+dagger: {rounds: 2, frames: 5000, epochs: 3, lapses: 0.05}
+stage:
+  safety_lookahead: 5
 rl:
   pe_margin: 0.8
   frozen_layers: 4
   anchor_tau: 0.8
+  takeover_cost: 5.0
