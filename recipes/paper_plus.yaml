@@ -6,23 +6,24 @@
 # - the frozen-trunk fast path (rl.frozen_layers=4): Q's conv blocks stay P's after the
 #   hand-off, the replay stores their features, the learner trains FC100 and the head. 5.4x the
 #   frames per hour of the full network on 2 cores, and no worse per frame at 6 000 frames x 3
-#   seeds (BENCHMARKS.md, "The frozen-trunk fast path"). Table 1's paper_plus runs in results/
-#   predate it (frozen_layers=0);
+#   seeds (BENCHMARKS.md, "The frozen-trunk fast path"). results/table1/paper_plus predates it
+#   (frozen_layers=0);
 # - P as an anchor for Q's greedy step after the hand-off (rl.anchor_tau=0.8: only the keys to
 #   which P gives at least 0.8 of its top probability, discrete BCQ), in acting and in the TD
 #   target's argmax. It removes the collapse at the hand-off (BENCHMARKS.md, "Stage 5 against
-#   its teacher"); Table 1's paper_plus runs in results/ predate it;
+#   its teacher"); results/table1/paper_plus predates it;
 # - S's unsafe labels looking ahead (stage.safety_lookahead=5: a state is unsafe where an unsafe
 #   label follows within 5 decisions): S warns 95% of Random + Safety's accidents 5 decisions
 #   ahead (the paper's labels: 68%) and IL + Safety is not harmed (BENCHMARKS.md, "A safety
 #   module that looks ahead"). Alone it did not halve the accidents;
 # - P's lapses while DAgger records corrections (dagger.lapses=0.05, DART): the best P measured
-#   on those networks, no accident on its 17 starts; alone not separated from plain rounds
-#   (BENCHMARKS.md, "A P that recovers");
+#   on those networks (2 plain rounds, then 2 with lapses), no accident on its 17 starts; alone
+#   not separated from plain rounds (BENCHMARKS.md, "A P that recovers");
 # - a Q that pays for hand-overs (rl.takeover_cost=5: Q's key that hands the car to the safety
 #   module costs 5, Saunders et al. 2018): with the two above, Random + Safety has 37% of
-#   Random's accidents, and IL + Safety drives exactly as without it (BENCHMARKS.md, "What limits
-#   the safety module"). These three came in together: the final runs have all three.
+#   Random's accidents, and IL + Safety drives exactly as without it on the 3 seeds run both
+#   ways (BENCHMARKS.md, "What limits the safety module"). These three came in together: the
+#   final runs have all three (BENCHMARKS.md, "The final runs: paper_plus with every survivor").
 # Everything else is recipe `paper`.
 defaults:
   - paper
