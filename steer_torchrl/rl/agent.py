@@ -87,6 +87,8 @@ class SafeAgent(TensorDictModuleBase):
         compile: bool = False,
         trunk_layers: int = 0,
         anchor: tuple[float, float] = (0.0, 0.0),
+        pe_epsilon: float = 0.0,
+        jump_period: int = 0,
     ):
         super().__init__()
         self.trunk_layers = int(trunk_layers)
@@ -122,7 +124,19 @@ class SafeAgent(TensorDictModuleBase):
         self.fused = FusedCNNs(pair, tap=self.trunk_layers) if fusable else None
         self.threshold, self.hold = float(threshold), int(hold)
         self.explore = EGreedyModule(action_spec(), eps_init=epsilon, eps_end=epsilon)
+        # rl.pe_epsilon: P's keys explored while it drives for policy evaluation (None: greedy)
+        self.explore_p = (
+            EGreedyModule(action_spec(), eps_init=pe_epsilon, eps_end=pe_epsilon)
+            if pe_epsilon > 0 else None
+        )  # fmt: skip
         self.register_buffer("_hold_left", torch.zeros((), dtype=torch.long))
+        # rl.jump_start: P drives each episode's first `jump_horizon` decisions (Uchendu et
+        # al. 2023's guide policy); buffers, so that workers receive them with the weights.
+        # jump_period > 0: each run of that many decisions counts as an episode's start (a
+        # task whose episodes never end, as a good P's: no restart in a run)
+        self.register_buffer("_jump", torch.zeros((), dtype=torch.long))
+        self.jump_period = int(jump_period)
+        self.register_buffer("_age", torch.zeros((), dtype=torch.long))
         self.counting = False
         self.decisions = self.takeovers = 0
         self.train()
@@ -178,6 +192,29 @@ class SafeAgent(TensorDictModuleBase):
     @p_drives.setter
     def p_drives(self, on: bool) -> None:
         self._p_drives.fill_(bool(on))
+
+    @property
+    def jump_horizon(self) -> int:
+        """P drives the first this many decisions of each episode (``rl.jump_start``; 0: none)."""
+        return int(self._jump)
+
+    @jump_horizon.setter
+    def jump_horizon(self, h: int) -> None:
+        self._jump.fill_(int(h))
+
+    def _jump_rows(self, td, shape: torch.Size) -> torch.Tensor | None:
+        """Where P drives as the jump start's guide (each episode's first ``jump_horizon``
+        decisions, or each ``jump_period``'s), or None; counts each episode's decisions in
+        ``_age``."""
+        age = self._age
+        if age.shape != shape:
+            age = torch.zeros(shape, dtype=torch.long)
+        is_init = td.get("is_init", None)
+        if is_init is not None:
+            age = torch.where(is_init.reshape(shape), torch.zeros_like(age), age)
+        guided = (age % self.jump_period if self.jump_period else age) < self._jump
+        self._age = age + 1
+        return guided if bool(guided.any()) and not self.p_drives else None
 
     def train(self, mode: bool = True) -> SafeAgent:
         super().train(mode)
@@ -237,10 +274,13 @@ class SafeAgent(TensorDictModuleBase):
         else:
             values = net(obs)
         td.set("action_value", values)
+        guided = self._jump_rows(td, values.shape[:-1]) if self.training else None
         if self.p_drives:
             logits = partner if self.safety_net is None else None
             keys = self._p_keys(obs.reshape(-1, *obs.shape[-3:]), logits, features)
             td.set("action", keys.reshape(values.shape))
+            if self.explore_p is not None:
+                td = self.explore_p(td)
         else:
             greedy = values
             if self.anchoring:  # argmax of Q + P's offset (rl.anchor_tau / anchor_beta)
@@ -254,6 +294,13 @@ class SafeAgent(TensorDictModuleBase):
                 greedy = values + offset.reshape(values.shape).to(values.device)
             td.set("action", nn.functional.one_hot(greedy.argmax(-1), values.shape[-1]))
             td = self.explore(td)
+            if guided is not None:  # the jump start's guide: P's greedy keys there
+                action = td["action"].clone()
+                flat = guided.reshape(-1)
+                rows = features[flat] if features is not None else None
+                keys = self._p_keys(obs.reshape(-1, *obs.shape[-3:])[flat], features=rows)
+                action.view(-1, action.shape[-1])[flat] = keys.to(action.dtype)
+                td.set("action", action)
         if self.safety_net is None:
             if self.counting:
                 self.decisions += values[..., 0].numel()

@@ -61,11 +61,33 @@ class RLConfig:
             the paper's written loss), ``sarsa`` (the key P pressed at s', P's greedy key
             where none was logged) or ``expected`` (P's softmax at s'); see
             :func:`~steer_torchrl.rl.loss.pe_policy`.
+        pe_epsilon: IL arms, policy evaluation only: P's keys epsilon-greedy while it drives
+            (not in the paper: 0, P greedy), so that the keys P never presses get TD targets
+            of their own instead of keeping their initial values; the margin (``pe_margin``)
+            then applies only to the transitions whose key is P's.
+        init_value: IL arms: every key's initial value, Q's head bias (not in the paper:
+            ``None``, the default, is its U[-init_bound, init_bound]). P's value under R is
+            about ``R_P / (1 - gamma)`` (``p_eval.json``'s ``avg_reward``): a value below it
+            is pessimistic for the keys P never presses, so that they do not win the argmax
+            before they are tried.
+        jump_start, jump_start_frames, jump_start_period: IL arms, after policy evaluation: a
+            gradual hand-off (Jump-Start RL, Uchendu et al. 2023; not in the paper: 0, the
+            hand-off at once). P, greedy, drives the first ``jump_start`` decisions of each
+            episode, and that horizon shrinks linearly to 0 over ``jump_start_frames`` frames
+            (0: it stays). With ``jump_start_period`` = n > 0 it is the first ``jump_start``
+            of every n decisions of an episode: a good P's episodes do not end (no restart
+            in a run), so the episode's start alone would hand over nothing. The transitions
+            go to the memory as any other; the safety module still acts.
         anchor_tau, anchor_beta: IL arms, after policy evaluation: P as an anchor for Q's
             greedy step, in acting and in the TD target's argmax (not in the paper; 0 and 0,
             the default, are the paper): only keys with ``P(a|s) >= anchor_tau * max P``
             (discrete BCQ), scored ``Q(s, a) + anchor_beta * log P(a|s)``
             (:mod:`~steer_torchrl.rl.anchor`). Epsilon still explores all keys.
+        n_step: n-step returns (DQfD's, Rainbow's; not in the paper: 1, its one-step
+            target): ``sum_{m<n} gamma^m R(s_{t+m}) + gamma^n Q~(s_{t+n}, a')``, shorter where
+            the episode ends first (:class:`~steer_torchrl.rl.replay.FeaturePairs`). The
+            fast path's memory only (``frozen_layers`` > 0), and not with
+            ``restart=penalty``, which rewrites a one-step reward.
         frames_per_batch: collector batch; every other frame count must be a multiple.
         checkpoint_frames: frames between checkpoints (and at every epoch's end).
         safety_threshold: overrides ``safety.pt``'s threshold. safety_hold: decisions P keeps
@@ -147,8 +169,16 @@ class RLConfig:
     pe_utd: float | None = ranged(
         None, ge=0.0, also=(None,), what="updates per frame in policy evaluation (None: utd)"
     )
+    pe_epsilon: float = ranged(0.0, ge=0.0, le=1.0, what="P's exploration in policy evaluation")
+    init_value: float | None = ranged(
+        None, ge=-1e3, le=1e3, also=(None,), what="every key's initial value"
+    )
+    jump_start: int = ranged(0, ge=0, what="decisions P drives at each episode's start")
+    jump_start_frames: int = ranged(0, ge=0, what="frames over which the jump start shrinks")
+    jump_start_period: int = ranged(0, ge=0, what="decisions per jump start (0: episodes)")
     anchor_tau: float = ranged(0.0, ge=0.0, le=1.0, what="the anchor's share of P's best key")
     anchor_beta: float = ranged(0.0, ge=0.0, what="the weight of log P")
+    n_step: int = ranged(1, ge=1, what="the return's steps")
     frames_per_batch: int = ranged(50, ge=1, what="the collector's batch")
     checkpoint_frames: int = ranged(5000, ge=1, what="frames between checkpoints")
     # S is a tanh, in [-1, 1]; -inf turns takeovers off, inf makes P drive throughout.
@@ -191,6 +221,16 @@ class RLConfig:
             )
         if self.restart not in RESTART_MODES:
             raise ValueError(f"rl.restart must be one of {RESTART_MODES}, got {self.restart!r}")
+        if self.n_step > 1 and not self.frozen_layers:
+            raise ValueError(
+                f"rl.n_step={self.n_step} needs the fast path's memory: set rl.frozen_layers "
+                "(4: all of Q's conv blocks), or rl.n_step=1"
+            )
+        if self.n_step > 1 and self.restart == "penalty":
+            raise ValueError(
+                "rl.restart=penalty rewrites a one-step reward: use rl.restart=truncate or "
+                f"terminal with rl.n_step={self.n_step}, or rl.n_step=1"
+            )
         # "auto": bf16 only where this CPU has bf16 units and a probe measures it faster
         # (cached per machine); the resolved choice is what the stage runs and records.
         if self.conv_dtype not in ("auto", *CONV_DTYPES):
@@ -223,6 +263,23 @@ class RLConfig:
     def anchoring(self) -> bool:
         """P anchors Q's greedy step in this arm."""
         return self.anchor != (0.0, 0.0)
+
+    def jump_horizon_at(self, frames: int) -> int:
+        """The jump start's horizon after ``frames`` frames (``rl.jump_start``): the IL arms'
+        only, after policy evaluation, shrinking linearly to 0 over ``jump_start_frames``.
+
+        Examples:
+            >>> cfg = RLConfig(arm="il", policy_eval_frames=1000, jump_start=40,
+            ...                jump_start_frames=2000)
+            >>> [cfg.jump_horizon_at(f) for f in (500, 1000, 2000, 3000, 5000)]
+            [0, 40, 20, 0, 0]
+        """
+        if not self.il_init or frames < self.policy_eval_frames or not self.jump_start:
+            return 0
+        if not self.jump_start_frames:
+            return self.jump_start
+        left = 1.0 - (frames - self.policy_eval_frames) / self.jump_start_frames
+        return max(0, round(self.jump_start * left))
 
     @property
     def uses_safety(self) -> bool:

@@ -177,6 +177,9 @@ def _train_q(
     ).to(dev)
     if cfg.il_init:
         init_q_from_policy(q, p, bound=cfg.init_bound)
+        if cfg.init_value is not None:  # every key starts at this value (rl.init_value)
+            with torch.no_grad():
+                q.head.bias.fill_(cfg.init_value)
     k = cfg.frozen_layers  # the fast path: Q's first k conv blocks a frozen trunk
     if k > len(q.cfg.conv_channels):
         raise ValueError(f"rl.frozen_layers={k}, but Q has {len(q.cfg.conv_channels)} conv blocks")
@@ -189,7 +192,8 @@ def _train_q(
             return q.features_at(to_device(obs, dev), k)
 
         memory = StreamReplay(cfg.memory_frames, workers=cfg.collector.num_collectors,
-                              stream=lambda n: FeatureReplay(n, encoder, cfg.feature_dtype))  # fmt: skip
+                              stream=lambda n: FeatureReplay(n, encoder, cfg.feature_dtype,
+                                                                   cfg.n_step, cfg.gamma))  # fmt: skip
     else:
         # Each sample is consumed by one update before the next is drawn: reuse its buffers.
         # Samples come uint8 in Q's memory layout; the recipe's observation transforms run on
@@ -198,8 +202,9 @@ def _train_q(
                               reuse_sample_buffer=True, channels_last=q.cfg.channels_last,
                               transform=observation_transforms(cfg.env, offline=True))  # fmt: skip
     driver = SafeAgent(q, cfg.epsilon, p, s if cfg.uses_safety else None, threshold or 0.0,
-                       cfg.safety_hold, compile=cfg.compile, trunk_layers=k,
-                       anchor=cfg.anchor)  # fmt: skip
+                       cfg.safety_hold, compile=cfg.compile, trunk_layers=k, anchor=cfg.anchor,
+                       pe_epsilon=cfg.pe_epsilon if cfg.il_init else 0.0,
+                       jump_period=cfg.jump_start_period)  # fmt: skip
 
     def q_values(sample):  # Q on a sample's s, as the loss reads it
         return q.from_features(sample["features"], k) if k else q(sample["observation"])
@@ -207,10 +212,15 @@ def _train_q(
     # P's key from the trunk's features where P shares it (the IL arms): its head only
     p_features = k if driver.p_shares_trunk else 0
 
-    def p_next_logits(sample):  # P on a sample's s' (rl.pe_target), from the features if shared
-        if p_features:
-            return p.from_features(sample["next", "features"], k)
-        return p(sample["next", "observation"])
+    def p_logits(td):  # P on a sample's s, or s' (td: its "next"); from the features if shared
+        return p.from_features(td["features"], k) if p_features else p(td["observation"])
+
+    def p_next_logits(sample):  # P on a sample's s' (rl.pe_target, the anchor)
+        return p_logits(sample["next"])
+
+    def p_pressed(sample):  # rl.pe_epsilon: the transitions whose key is P's greedy one
+        with torch.no_grad():
+            return p_logits(sample).argmax(-1) == sample["action"].argmax(-1)
 
     def next_unsafe(obs):  # rl.takeover_cost: S's verdict on a next state no step holds
         return run_frozen(s, obs).reshape(-1) < (threshold or 0.0)
@@ -313,6 +323,7 @@ def _train_q(
         # Only the safety arms get the module (in the driver): others ignore a safety.pt.
         evaluating = cfg.il_init and frames < cfg.policy_eval_frames
         set_policy_evaluation(q, driver, evaluating, k)
+        driver.jump_horizon = cfg.jump_horizon_at(frames)
         # TorchRL's Collector in this process, in worker processes or on Ray actors
         # (cfg.collector); a resumed run drives on from fresh episodes (seed + frames).
         on_gpu = {} if dev.type == "cpu" else {"policy_device": dev, "env_device": "cpu",
@@ -359,9 +370,10 @@ def _train_q(
                                 offset = anchor_offset(p_next_logits(sample), *cfg.anchor)
                             sample.set(ANCHOR_KEY, offset)
                         loss = td_loss = loss_fn(sample)["loss"]
-                        if evaluating and cfg.pe_margin > 0:  # every stored key is P's (P drove)
+                        if evaluating and cfg.pe_margin > 0:  # on P's keys (P drove)
+                            mine = None if not cfg.pe_epsilon else p_pressed(sample)
                             loss = loss + margin_loss(q_values(sample), sample["action"],
-                                                      cfg.pe_margin)  # fmt: skip
+                                                      cfg.pe_margin, mine)  # fmt: skip
                         loss = hooks.on_loss(sample, loss, evaluating)
                         optim.zero_grad(set_to_none=True)
                         loss.backward()
@@ -395,6 +407,7 @@ def _train_q(
                     raise fault
                 evaluating = cfg.il_init and frames < cfg.policy_eval_frames
                 set_policy_evaluation(q, driver, evaluating, k)
+                driver.jump_horizon = cfg.jump_horizon_at(frames)
                 if bar is not None:
                     bar.update(batch.numel())
                     live = epoch_row(epoch, len(rows), frames, updates) if epoch else rows[-1]

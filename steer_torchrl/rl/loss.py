@@ -367,12 +367,15 @@ def takeover_cost(frames, cost: float, next_unsafe=None):
     return shaped
 
 
-def margin_loss(values: torch.Tensor, action: torch.Tensor, margin: float) -> torch.Tensor:
+def margin_loss(
+    values: torch.Tensor, action: torch.Tensor, margin: float, mask: torch.Tensor | None = None
+) -> torch.Tensor:
     """DQfD's supervised large-margin loss (Hester et al. 2018, eq. 2), batch mean.
 
     ``max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E)`` with ``l = margin`` for ``a != a_E``, 0 for the
     demonstrator's key ``a_E`` (here P's, one-hot ``action``): zero once Q ranks ``a_E`` first
-    by at least ``margin``.
+    by at least ``margin``. ``mask`` (bool ``[B]``): only those rows are the demonstrator's
+    (the others count 0 in the mean, as DQfD's loss on its agent's own transitions).
 
     Examples:
         >>> import torch
@@ -383,4 +386,5 @@ def margin_loss(values: torch.Tensor, action: torch.Tensor, margin: float) -> to
     """
     index = action.argmax(-1, keepdim=True)
     penalty = torch.full_like(values, margin).scatter(-1, index, 0.0)
-    return ((values + penalty).max(-1).values - values.gather(-1, index).squeeze(-1)).mean()
+    gap = (values + penalty).max(-1).values - values.gather(-1, index).squeeze(-1)
+    return gap.mean() if mask is None else (gap * mask.reshape(gap.shape)).mean()

@@ -452,49 +452,76 @@ class FrameReplay:
 
 
 class FeaturePairSampler(FramePairSampler):
-    """Uniform over stored transitions of a :class:`FeatureReplay`: ``[B, 2]`` ring indices
-    (t, t+1). A feature row is a whole observation (the frame pair is inside it), so only
-    the successor must be written; no earlier frame is needed."""
+    """Uniform over stored transitions of a :class:`FeatureReplay`: ``[B, n + 1]`` ring
+    indices (t, ..., t+n; n = 1: t and t+1). A feature row is a whole observation (the frame
+    pair is inside it), so only the successors must be written; no earlier frame is needed.
+    With ``n`` > 1 a transition is sampleable once its n successors are written (an
+    episode's end among them shortens the return, :class:`FeaturePairs`), so that its
+    n-step target never changes while it is in the memory (the loss caches it per index)."""
 
-    def __init__(self) -> None:
+    def __init__(self, n: int = 1) -> None:
         super().__init__(gap=0)
+        self.n = int(n)
 
     def valid(self, storage) -> torch.Tensor:
         if len(storage) == 0:
             return torch.zeros(0, dtype=torch.bool)
         pos, _, has = self._meta(storage)
-        return has & (pos < pos.max())
+        return has & (pos + self.n <= pos.max())
 
     def quadruples(self, storage, slots: torch.Tensor) -> torch.Tensor:
-        """Ring indices ``[B, 2]`` of observations t and t+1 (the name is the frames')."""
+        """Ring indices ``[B, n + 1]`` of observations t, ..., t+n (the name is the frames')."""
         p = self._meta(storage)[0][slots]
-        return self.ring_index(storage, torch.stack([p, p + 1], -1))
+        return self.ring_index(storage, p.unsqueeze(-1) + torch.arange(self.n + 1))
 
 
 class FeaturePairs(Transform):
     """Sample transform of a :class:`FeatureReplay`: slots ``[B, 2]`` (t, t+1) to transitions
     ``[B]`` with ``features`` and ``("next", "features")`` (as stored: float16 by default),
-    ``action``, ``("next", "reward" | "done" | "terminated")`` and ``index``."""
+    ``action``, ``("next", "reward" | "done" | "terminated")`` and ``index``.
 
-    def __init__(self) -> None:
+    With ``n`` > 1 (slots ``[B, n + 1]``: ``rl.n_step``, not in the paper), the transition
+    is the n-step one (DQfD's, Rainbow's): ``("next", "reward")`` is
+    ``sum_{m<k} gamma^m r_{t+m}``, s' is s_{t+k} and ``steps_to_next_obs`` is k, where
+    k = n, or fewer where the episode ends first (its done and terminated are then the last
+    step's). TorchRL's TD(0) estimator discounts the bootstrap by ``gamma ** k`` when a
+    sample carries ``steps_to_next_obs``, as it does for its own ``MultiStepTransform``.
+    """
+
+    def __init__(self, n: int = 1, gamma: float = 0.9) -> None:
         super().__init__(in_keys=[FEATURES_KEY], out_keys=[FEATURES_KEY])
+        self.n, self.gamma = int(n), float(gamma)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         rows = tensordict.get(FEATURES_KEY)
         first = tensordict.exclude(FEATURES_KEY)[:, 0].contiguous()
-        second = tensordict.get("action")[:, 1], tensordict.get("has_transition")[:, 1]
+        nxt = {"reward": first.get("reward"), "done": first.get("done"),
+               "terminated": first.get("terminated")}  # fmt: skip
+        extra, k = {}, torch.ones(len(rows), dtype=torch.long)
+        if self.n > 1:
+            done = tensordict.get("done")[:, : self.n].reshape(len(rows), self.n)
+            has = tensordict.get("has_transition")[:, 1 : self.n].reshape(len(rows), -1)
+            # step m is in the return while no earlier step ended its episode and each
+            # screen up to it was acted in (a stream's break closes an episode without done)
+            more = ~done[:, :-1] & has
+            alive = torch.cat([torch.ones_like(done[:, :1]), more], 1).long().cumprod(1)
+            k = alive.sum(1)  # steps in the return: n, or up to the episode's end
+            disc = self.gamma ** torch.arange(self.n, dtype=torch.float32)
+            reward = tensordict.get("reward")[:, : self.n].reshape(len(rows), self.n)
+            nxt["reward"] = (reward * disc * alive).sum(1, keepdim=True)
+            last = (k - 1).view(-1, 1, 1)  # the return's last step
+            for key in ("done", "terminated"):
+                nxt[key] = tensordict.get(key)[:, : self.n].gather(1, last).reshape(-1, 1)
+            extra = {"steps_to_next_obs": k.view(-1, 1).to(torch.float32)}
+        at = torch.arange(len(rows))
+        second = tensordict.get("action")[at, k], tensordict.get("has_transition")[at, k]
         return TensorDict(
             {
                 FEATURES_KEY: rows[:, 0],
                 "action": first.get("action"),
                 "index": first.get("pos"),
-                "next": {
-                    FEATURES_KEY: rows[:, 1],
-                    "reward": first.get("reward"),
-                    "done": first.get("done"),
-                    "terminated": first.get("terminated"),
-                    **_logged_next(*second),
-                },
+                **extra,
+                "next": {FEATURES_KEY: rows[at, k], **nxt, **_logged_next(*second)},
             },
             batch_size=tensordict.shape[:1],
         )
@@ -524,6 +551,8 @@ class FeatureReplay(FrameReplay):
         encoder: observations ``[n, 6, h, w]`` to features ``[n, c, h', w']`` (the trunk).
         dtype: ``"float16"`` (default: 864 values a row at k = 4 are 1.7 KB; Q's values
             move by ~1e-4, ``tests/test_rl_frozen.py``), ``"bfloat16"`` or ``"float32"``.
+        n_step, gamma: n-step transitions (:class:`FeaturePairs`; 1, the default, is the
+            paper's one-step), discounted by ``gamma``.
 
     Examples:
         >>> import torch
@@ -546,14 +575,23 @@ class FeatureReplay(FrameReplay):
 
     key = FEATURES_KEY
 
-    def __init__(self, capacity: int = 5000, encoder=None, dtype: str = "float16") -> None:
+    def __init__(
+        self,
+        capacity: int = 5000,
+        encoder=None,
+        dtype: str = "float16",
+        n_step: int = 1,
+        gamma: float = 0.9,
+    ) -> None:
         if dtype not in FEATURE_DTYPES:
             raise ValueError(f"feature dtype must be one of {list(FEATURE_DTYPES)}, got {dtype!r}")
         self.capacity, self.gap = int(capacity), 0
         self.encoder, self.dtype = encoder, FEATURE_DTYPES[dtype]
-        self.sampler = FeaturePairSampler()
+        self.sampler = FeaturePairSampler(n_step)
         self.buffer = ReplayBuffer(
-            storage=FrameStorage(self.capacity), sampler=self.sampler, transform=FeaturePairs()
+            storage=FrameStorage(self.capacity),
+            sampler=self.sampler,
+            transform=FeaturePairs(n_step, gamma),
         )
         self.written, self._episode_start, self._last_was_end = 0, 0, True
         self._pending: torch.Tensor | None = None
