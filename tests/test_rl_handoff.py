@@ -1,4 +1,7 @@
-"""The hand-off from P to Q: rl.pe_epsilon, rl.init_value, rl.jump_start (not in the paper)."""
+"""The hand-off from P to Q: rl.pe_epsilon, rl.init_value, rl.jump_start, rl.demo_share (not
+in the paper)."""
+
+import dataclasses
 
 import pytest
 import torch
@@ -122,3 +125,41 @@ def test_the_stage_runs_the_hand_off_options(tmp_path_factory):
     assert torch.equal(after[:5], after_p[:5]) and not torch.equal(after[5:], after_p[5:])
     q, _ = load_network(res["artifact"], head="q")  # lr 0: Q is as it started
     assert torch.allclose(q.head.bias, torch.full((3,), -3.0))
+
+
+class _Samples:
+    """A hook that keeps each update's (policy evaluation?, streams, keys of the sample)."""
+
+    def __init__(self):
+        self.rows = []
+
+    def on_loss(self, sample, loss, evaluating):
+        self.rows.append((evaluating, sample["stream"].clone(), sample["action"].argmax(-1)))
+        return loss
+
+
+def test_dqfd_keeps_ps_transitions_in_a_share_of_every_batch_after_the_hand_off(tmp_path_factory):
+    from steer_torchrl.checkpoint import load_artifact
+
+    nets = random_nets(tmp_path_factory.mktemp("nets"), threshold=-1e9)
+    out = tmp_path_factory.mktemp("run")
+    cfg = RLConfig(arm="il_safety", demo_share=0.5, frozen_layers=4, **TINY_RL)
+    seen = _Samples()
+    res = rl(cfg, out, **nets, progress=False, hooks=[seen])
+    assert res["updates"] > 0
+    during = [streams for pe, streams, _ in seen.rows if pe]
+    after = [streams for pe, streams, _ in seen.rows if not pe]
+    assert during and after
+    assert all((st == 0).all() for st in during)  # policy evaluation: the one memory
+    # after it: the minibatch's second half from P's kept transitions (their own stream id)
+    half = TINY_RL["batch_size"] // 2
+    assert all((st[:half] == 0).all() and (st[half:] == 1).all() for st in after)
+    kept = load_artifact(out / "checkpoint.pt")["demos"]["streams"][0]
+    assert int(kept["written"]) == TINY_RL["policy_eval_frames"]  # P's 10 decisions, no end
+    # a resume restores them: 10 more frames, and the kept share is still P's
+    more = _Samples()
+    again = rl(dataclasses.replace(cfg, frames=40), out, **nets, progress=False, hooks=[more])
+    assert again["resumed_from"] == 30 and again["updates"] > res["updates"]
+    assert all((st[half:] == 1).all() for _, st, _ in more.rows)
+    with pytest.raises(ValueError, match="rl.demo_share"):
+        RLConfig(demo_share=1.0)

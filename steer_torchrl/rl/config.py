@@ -78,6 +78,10 @@ class RLConfig:
             of every n decisions of an episode: a good P's episodes do not end (no restart
             in a run), so the episode's start alone would hand over nothing. The transitions
             go to the memory as any other; the safety module still acts.
+        demo_share: IL arms, after policy evaluation: DQfD's demonstrations kept (Hester et
+            al. 2018; not in the paper: 0). P's policy-evaluation transitions stay in a memory
+            of their own, and this share of every minibatch is drawn from it, with the
+            margin (``pe_margin``) on them, averaged over the whole minibatch.
         anchor_tau, anchor_beta: IL arms, after policy evaluation: P as an anchor for Q's
             greedy step, in acting and in the TD target's argmax (not in the paper; 0 and 0,
             the default, are the paper): only keys with ``P(a|s) >= anchor_tau * max P``
@@ -176,6 +180,7 @@ class RLConfig:
     jump_start: int = ranged(0, ge=0, what="decisions P drives at each episode's start")
     jump_start_frames: int = ranged(0, ge=0, what="frames over which the jump start shrinks")
     jump_start_period: int = ranged(0, ge=0, what="decisions per jump start (0: episodes)")
+    demo_share: float = ranged(0.0, ge=0.0, lt=1.0, what="the minibatch's share of P's transitions")
     anchor_tau: float = ranged(0.0, ge=0.0, le=1.0, what="the anchor's share of P's best key")
     anchor_beta: float = ranged(0.0, ge=0.0, what="the weight of log P")
     n_step: int = ranged(1, ge=1, what="the return's steps")

@@ -191,16 +191,25 @@ def _train_q(
         def encoder(obs: torch.Tensor) -> torch.Tensor:
             return q.features_at(to_device(obs, dev), k)
 
-        memory = StreamReplay(cfg.memory_frames, workers=cfg.collector.num_collectors,
-                              stream=lambda n: FeatureReplay(n, encoder, cfg.feature_dtype,
-                                                                   cfg.n_step, cfg.gamma))  # fmt: skip
+        def make_memory(capacity: int) -> StreamReplay:
+            return StreamReplay(capacity, workers=cfg.collector.num_collectors,
+                                stream=lambda n: FeatureReplay(n, encoder, cfg.feature_dtype,
+                                                               cfg.n_step, cfg.gamma))  # fmt: skip
     else:
         # Each sample is consumed by one update before the next is drawn: reuse its buffers.
         # Samples come uint8 in Q's memory layout; the recipe's observation transforms run on
         # them as on the live env's observation (env.extra_transforms).
-        memory = StreamReplay(cfg.memory_frames, cfg.env.frame_gap, cfg.collector.num_collectors,
-                              reuse_sample_buffer=True, channels_last=q.cfg.channels_last,
-                              transform=observation_transforms(cfg.env, offline=True))  # fmt: skip
+        def make_memory(capacity: int) -> StreamReplay:
+            return StreamReplay(capacity, cfg.env.frame_gap, cfg.collector.num_collectors,
+                                reuse_sample_buffer=True, channels_last=q.cfg.channels_last,
+                                transform=observation_transforms(cfg.env, offline=True))  # fmt: skip
+
+    memory = make_memory(cfg.memory_frames)
+    # rl.demo_share (DQfD after the hand-off): P's policy-evaluation transitions, all kept
+    # (a slot more per episode end, and one per worker's open end), a share of every batch
+    demos = make_memory(cfg.policy_eval_frames + 64 * cfg.collector.num_collectors) if (
+        cfg.demo_share > 0 and cfg.il_init and cfg.policy_eval_frames
+    ) else None  # fmt: skip
     driver = SafeAgent(q, cfg.epsilon, p, s if cfg.uses_safety else None, threshold or 0.0,
                        cfg.safety_hold, compile=cfg.compile, trunk_layers=k, anchor=cfg.anchor,
                        pe_epsilon=cfg.pe_epsilon if cfg.il_init else 0.0,
@@ -249,6 +258,8 @@ def _train_q(
         optim.load_state_dict(ck["optim"])
         target.load_state_dict(ck["target"])
         memory.load_state_dict(ck["memory"])
+        if demos is not None and ck.get("demos"):
+            demos.load_state_dict(ck["demos"])
         frames, updates, credit, rows = ck["frames"], ck["updates"], ck["credit"], ck["rows"]
         evals = ck.get("evals", [])
         hooks.load_state_dict(ck.get("hooks", {"hooks": [{}] * len(hooks.hooks)}))
@@ -296,6 +307,7 @@ def _train_q(
                 "optim": optim.state_dict(),
                 "target": target.state_dict(),
                 "memory": memory.state_dict(),
+                "demos": demos.state_dict() if demos is not None else None,
                 "frames": frames,
                 "updates": updates,
                 "credit": credit,
@@ -340,7 +352,10 @@ def _train_q(
             for batch in watch_workers(collector):  # frames_per_batch decisions of the driver
                 for worker, part in worker_batches(batch):  # each worker's frames in time order
                     learned_reward(part)  # ("next", "reward") = R(s_t), the only reward there is
-                    memory.extend(takeover_cost(part, cfg.takeover_cost, next_unsafe), worker)
+                    part = takeover_cost(part, cfg.takeover_cost, next_unsafe)
+                    memory.extend(part, worker)
+                    if demos is not None and evaluating:  # P drove: DQfD's demonstrations
+                        demos.extend(part, worker)
                 if judge_reward is not None:  # for the metrics only: nothing learns from it
                     judge_reward(batch)
                 for key, value in batch_sums(batch, evaluating, p, p_features).items():
@@ -356,9 +371,14 @@ def _train_q(
                         and len(memory) >= cfg.batch_size
                     ):
                         credit -= 1
-                        sample = to_device(
-                            memory.sample(cfg.batch_size), dev
-                        )  # (s, a, R(s), s') ~ B
+                        shown = 0 if evaluating or demos is None else round(
+                            cfg.demo_share * cfg.batch_size)  # fmt: skip
+                        sample = memory.sample(cfg.batch_size - shown)  # (s, a, R(s), s') ~ B
+                        if shown:  # DQfD: a share of P's own transitions, kept since PE
+                            shown_td = demos.sample(shown)
+                            shown_td["stream"] += len(memory.streams)  # their own target cache
+                            sample = torch.cat([sample, shown_td])
+                        sample = to_device(sample, dev)
                         if cfg.restart == "penalty":
                             restart_penalty(sample, cfg.gamma)
                         if evaluating and cfg.pe_target != "max":  # the value of P, not of greedy Q
@@ -372,6 +392,12 @@ def _train_q(
                         loss = td_loss = loss_fn(sample)["loss"]
                         if evaluating and cfg.pe_margin > 0:  # on P's keys (P drove)
                             mine = None if not cfg.pe_epsilon else p_pressed(sample)
+                            loss = loss + margin_loss(q_values(sample), sample["action"],
+                                                      cfg.pe_margin, mine)  # fmt: skip
+                        if shown and cfg.pe_margin > 0:  # DQfD's margin, on P's keys only
+                            mine = (
+                                torch.arange(cfg.batch_size, device=dev) >= cfg.batch_size - shown
+                            )
                             loss = loss + margin_loss(q_values(sample), sample["action"],
                                                       cfg.pe_margin, mine)  # fmt: skip
                         loss = hooks.on_loss(sample, loss, evaluating)
