@@ -163,3 +163,24 @@ def test_dqfd_keeps_ps_transitions_in_a_share_of_every_batch_after_the_hand_off(
     assert all((st[half:] == 1).all() for _, st, _ in more.rows)
     with pytest.raises(ValueError, match="rl.demo_share"):
         RLConfig(demo_share=1.0)
+
+
+def test_what_goes_out_with_the_weights_keeps_each_workers_decision_counters():
+    """push_policy_weights sends the policy's parameters and buffers: the jump start's horizon
+    must go with them, each env's episode age and safety hold must not (the learner's copy
+    would reset a worker's every batch)."""
+    from tensordict import TensorDict as TD
+
+    q, p = _nets()
+    agent = SafeAgent(q, 0.0, p, PaperCNN(head="safety").eval(), threshold=2.0, hold=3)
+    agent.jump_horizon = 4
+    sent = TD.from_module(agent).flatten_keys(".").keys()
+    assert "_jump" in sent
+    assert not any(k.endswith(("_hold_left", "_age")) for k in sent)
+    # and the worker's counters survive an update from the learner's weights
+    obs = _obs(2)
+    _step(agent, obs, torch.ones(2, dtype=torch.bool))
+    learner = SafeAgent(q, 0.0, p, PaperCNN(head="safety").eval(), threshold=2.0, hold=3)
+    TD.from_module(learner).to_module(agent)
+    assert agent._hold_left.tolist() == [3, 3] and agent._age.tolist() == [1, 1]
+    assert agent.jump_horizon == 0  # the learner's horizon arrived

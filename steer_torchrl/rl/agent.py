@@ -129,14 +129,16 @@ class SafeAgent(TensorDictModuleBase):
             EGreedyModule(action_spec(), eps_init=pe_epsilon, eps_end=pe_epsilon)
             if pe_epsilon > 0 else None
         )  # fmt: skip
-        self.register_buffer("_hold_left", torch.zeros((), dtype=torch.long))
+        # Per-decision state of this process's envs, plain tensors: a buffer would go out with
+        # the weights (push_policy_weights), and the learner's copy would reset the workers'.
+        self._hold_left = torch.zeros((), dtype=torch.long)
         # rl.jump_start: P drives each episode's first `jump_horizon` decisions (Uchendu et
-        # al. 2023's guide policy); buffers, so that workers receive them with the weights.
+        # al. 2023's guide policy); a buffer, so that workers receive it with the weights.
         # jump_period > 0: each run of that many decisions counts as an episode's start (a
         # task whose episodes never end, as a good P's: no restart in a run)
         self.register_buffer("_jump", torch.zeros((), dtype=torch.long))
         self.jump_period = int(jump_period)
-        self.register_buffer("_age", torch.zeros((), dtype=torch.long))
+        self._age = torch.zeros((), dtype=torch.long)  # each env's decisions in its episode
         self.counting = False
         self.decisions = self.takeovers = 0
         self.train()
@@ -207,8 +209,8 @@ class SafeAgent(TensorDictModuleBase):
         decisions, or each ``jump_period``'s), or None; counts each episode's decisions in
         ``_age``."""
         age = self._age
-        if age.shape != shape:
-            age = torch.zeros(shape, dtype=torch.long)
+        if age.shape != shape or age.device != self._jump.device:
+            age = torch.zeros(shape, dtype=torch.long, device=self._jump.device)
         is_init = td.get("is_init", None)
         if is_init is not None:
             age = torch.where(is_init.reshape(shape), torch.zeros_like(age), age)
@@ -307,8 +309,8 @@ class SafeAgent(TensorDictModuleBase):
             return td
         score = partner if partner is not None else run_frozen(self.safety_net, obs)
         left = self._hold_left
-        if left.shape != score.shape[:-1]:
-            left = torch.zeros(score.shape[:-1], dtype=torch.long)
+        if left.shape != score.shape[:-1] or left.device != score.device:
+            left = torch.zeros(score.shape[:-1], dtype=torch.long, device=score.device)
         is_init = td.get("is_init", None)
         if is_init is not None:
             left = torch.where(is_init.reshape(left.shape), torch.zeros_like(left), left)
