@@ -149,3 +149,27 @@ def test_pe_curve_sets_q_at_the_hand_off_against_ps_value(tmp_path):
     assert "| utd4 | IL + Safety | 0 | 3000 | 2.50 | 5.00 | 0.50 | 0.80 → 0.90 | 2 |" in pe_curve(
         tmp_path
     )
+
+
+def test_the_screen_table_reads_each_runs_final_q_and_only_the_seeds_asked(tmp_path):
+    import json
+
+    from tools.frozen_table import table as screen_table
+
+    for setting, rewards in (("base", [0.1, 0.2, 0.3, 0.9]), ("cand", [0.4, 0.5, 0.6])):
+        for seed, r in enumerate(rewards):
+            run = tmp_path / setting / "il_safety" / f"seed{seed}"
+            run.mkdir(parents=True)
+            (run / "eval.csv").write_text(
+                "frames,train_seconds,eval_avg_reward,eval_lane_fraction,eval_accidents_per_1k,"
+                f"eval_takeover_fraction\n6000,90,{r - 1},0.1,9.0,0.0\n"
+            )
+            final = {"frames": 6000, "eval_avg_reward": r, "eval_lane_fraction": 0.6,
+                     "eval_accidents_per_1k": 0.0, "eval_takeover_fraction": 0.0}  # fmt: skip
+            (run / "eval_final.json").write_text(json.dumps(final))
+    text = screen_table(tmp_path, final=True, seeds={0, 1, 2})
+    assert "final Q on P's fixed starts" in text
+    # the base's seed 3 (0.9) is left out, and the in-training rows (r - 1) are not read
+    assert "| base | IL + Safety | 3 | 6000 | 90 | 0.200 ± 0.248 |" in text
+    assert "| cand | IL + Safety | 3 | 6000 | 90 | 0.500 ± 0.248 |" in text
+    assert "| base | IL + Safety | 4 |" in screen_table(tmp_path, final=True)

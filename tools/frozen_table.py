@@ -21,6 +21,7 @@ Examples:
     python tools/frozen_table.py results/frozen --out results/frozen/table.md
     python tools/frozen_table.py results/screen --frames-only --out results/screen/table.md
     python tools/frozen_table.py results/screen/pe_curve --pe-curve
+    python tools/frozen_table.py results/screen_handoff --final --seeds 0,1,2
 """
 
 from __future__ import annotations
@@ -47,14 +48,27 @@ ARM_LABELS = {"il_safety": "IL + Safety", "random_safety": "Random + Safety", "i
               "random": "Random"}  # fmt: skip
 
 
-def read(root: Path) -> dict[str, dict[str, dict[int, list[dict[str, float]]]]]:
-    """``{setting: {arm: {seed: eval rows}}}``."""
+def read(
+    root: Path, final: bool = False, seeds: set[int] | None = None
+) -> dict[str, dict[str, dict[int, list[dict[str, float]]]]]:
+    """``{setting: {arm: {seed: eval rows}}}``. ``final``: each run's one row is its final Q
+    on P's fixed starts (``eval_final.json``, ``tools/eval_final.py``), with the training
+    seconds of its last in-training evaluation; runs without one are left out. ``seeds``:
+    only these."""
     out: dict = {}
     for path in sorted(root.glob("*/*/seed*/eval.csv")):
         seed = int(path.parent.name.removeprefix("seed"))
+        if seeds is not None and seed not in seeds:
+            continue
         arm, setting = path.parent.parent.name, path.parent.parent.parent.name
         with path.open() as f:
             rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+        if final:
+            done = path.parent / "eval_final.json"
+            if not rows or not done.exists():
+                continue
+            row = {k: float(v) for k, v in json.loads(done.read_text()).items()}
+            rows = [{**row, "train_seconds": rows[-1]["train_seconds"]}]
         if rows:
             out.setdefault(setting, {}).setdefault(arm, {})[seed] = rows
     return out
@@ -68,10 +82,12 @@ def _cells(rows: list[dict[str, float]]) -> list[str]:
     return cells
 
 
-def _handoff(root: Path, setting: str, arm: str) -> list[str]:
+def _handoff(root: Path, setting: str, arm: str, seeds: set[int] | None = None) -> list[str]:
     """The first Q-driven epoch's training accidents / 1k frames and lane fraction."""
     first = []
-    for rows in read_runs(root / setting).get(arm, {}).values():
+    for seed, rows in read_runs(root / setting).get(arm, {}).items():
+        if seeds is not None and seed not in seeds:
+            continue
         prev = 0.0
         for row in rows:
             if row.get("policy_evaluation_fraction", 1.0) == 0.0:
@@ -89,14 +105,17 @@ def _handoff(root: Path, setting: str, arm: str) -> list[str]:
     ]
 
 
-def table(root: Path, frames_only: bool = False) -> str:
-    runs = read(root)
+def table(
+    root: Path, frames_only: bool = False, final: bool = False, seeds: set[int] | None = None
+) -> str:
+    runs = read(root, final, seeds)
     if not runs:
         raise SystemExit(f"error: no */<arm>/seed*/eval.csv under {root}: sweep stage 5 "
                          "(steer-torchrl run ... rl.eval_every=... -m rl.seed=... --results DIR) first")  # fmt: skip
     head = "| setting | arm | seeds | frames | train s | " + " | ".join(n for _, n, _ in FIGURES)
     rule = "|---" * (5 + len(FIGURES)) + "|"
-    lines = ["## At equal frames (each run's last evaluation)", "",
+    what = "each run's final Q on P's fixed starts" if final else "each run's last evaluation"
+    lines = [f"## At equal frames ({what})", "",
              head + " | hand-off accidents / 1k | hand-off lane |", rule + "---|---|"]  # fmt: skip
     last_time = {}
     for setting, arms in runs.items():
@@ -106,7 +125,7 @@ def table(root: Path, frames_only: bool = False) -> str:
             secs = statistics.median(r["train_seconds"] for r in at)
             last_time[setting, arm] = secs
             lines.append(f"| {setting} | {ARM_LABELS.get(arm, arm)} | {len(at)} | {frames:.0f} | "
-                         f"{secs:.0f} | " + " | ".join(_cells(at) + _handoff(root, setting, arm))
+                         f"{secs:.0f} | " + " | ".join(_cells(at) + _handoff(root, setting, arm, seeds))
                          + " |")  # fmt: skip
     if frames_only:
         return "\n".join(lines + _p_lines(root)) + "\n"
@@ -183,8 +202,16 @@ def main(argv: list[str] | None = None) -> int:
                         help="only the equal-frames table (settings at one budget)")  # fmt: skip
     parser.add_argument("--pe-curve", action="store_true",
                         help="Q at the end of policy evaluation against P's value (metrics.csv)")  # fmt: skip
+    parser.add_argument("--final", action="store_true",
+                        help="each run's final Q on P's fixed starts (eval_final.json) in place "
+                             "of its last in-training evaluation; implies --frames-only")  # fmt: skip
+    parser.add_argument("--seeds", help="only these seeds, e.g. 0,1,2 (a baseline with more)")
     args = parser.parse_args(argv)
-    text = pe_curve(args.root) if args.pe_curve else table(args.root, args.frames_only)
+    seeds = {int(x) for x in args.seeds.split(",")} if args.seeds else None
+    if args.pe_curve:
+        text = pe_curve(args.root)
+    else:
+        text = table(args.root, args.frames_only or args.final, args.final, seeds)
     print(text)
     if args.out:
         args.out.write_text(text)
