@@ -173,3 +173,6 @@ def test_the_screen_table_reads_each_runs_final_q_and_only_the_seeds_asked(tmp_p
     assert "| base | IL + Safety | 3 | 6000 | 90 | 0.200 ± 0.248 |" in text
     assert "| cand | IL + Safety | 3 | 6000 | 90 | 0.500 ± 0.248 |" in text
     assert "| base | IL + Safety | 4 |" in screen_table(tmp_path, final=True)
+    # paired with the base on the seeds both ran: 0.3 more on each, lane the same
+    paired = screen_table(tmp_path, final=True, baseline="base")
+    assert "| cand | IL + Safety | 3 | 0.300 ± 0.000 | 0.000 ± 0.000 | no |" in paired

@@ -21,7 +21,7 @@ Examples:
     python tools/frozen_table.py results/frozen --out results/frozen/table.md
     python tools/frozen_table.py results/screen --frames-only --out results/screen/table.md
     python tools/frozen_table.py results/screen/pe_curve --pe-curve
-    python tools/frozen_table.py results/screen_handoff --final --seeds 0,1,2
+    python tools/frozen_table.py results/screen_handoff --final --seeds 0,1,2 --paired-with paper_plus
 """
 
 from __future__ import annotations
@@ -105,8 +105,39 @@ def _handoff(root: Path, setting: str, arm: str, seeds: set[int] | None = None) 
     ]
 
 
+def _paired(runs, baseline: str) -> list[str]:
+    """Each setting minus ``baseline`` on the seeds both ran (the same seed: the same P's
+    starts, the same exploration until the settings part), at each run's last row."""
+    if baseline not in runs:
+        raise SystemExit(f"error: no setting {baseline!r} under the root (have: {sorted(runs)})")
+    keys = FIGURES[:2]
+    lines = ["", f"## Paired with `{baseline}` (the seeds both ran; mean difference ± 95% t)", "",
+             "| setting | arm | seeds | " + " | ".join(f"{n} minus" for _, n, _ in keys)
+             + " | better on every seed |", "|---" * (4 + len(keys)) + "|"]  # fmt: skip
+    for setting, arms in runs.items():
+        if setting == baseline:
+            continue
+        for arm, seeds in arms.items():
+            base = runs[baseline].get(arm, {})
+            both = sorted(set(seeds) & set(base))
+            if not both:
+                continue
+            cells, every = [], True
+            for key, _, digits in keys:
+                diffs = [seeds[k][-1][key] - base[k][-1][key] for k in both]
+                every &= all(d > 0 for d in diffs)
+                cells.append(_fmt(*mean_ci(diffs)[:2], digits))
+            lines.append(f"| {setting} | {ARM_LABELS.get(arm, arm)} | {len(both)} | "
+                         + " | ".join(cells) + f" | {'yes' if every else 'no'} |")  # fmt: skip
+    return lines
+
+
 def table(
-    root: Path, frames_only: bool = False, final: bool = False, seeds: set[int] | None = None
+    root: Path,
+    frames_only: bool = False,
+    final: bool = False,
+    seeds: set[int] | None = None,
+    baseline: str | None = None,
 ) -> str:
     runs = read(root, final, seeds)
     if not runs:
@@ -127,6 +158,8 @@ def table(
             lines.append(f"| {setting} | {ARM_LABELS.get(arm, arm)} | {len(at)} | {frames:.0f} | "
                          f"{secs:.0f} | " + " | ".join(_cells(at) + _handoff(root, setting, arm, seeds))
                          + " |")  # fmt: skip
+    if baseline is not None:
+        lines += _paired(runs, baseline)
     if frames_only:
         return "\n".join(lines + _p_lines(root)) + "\n"
     lines += ["", "## At equal training time (the fastest setting's last evaluation)", ""]
@@ -206,12 +239,15 @@ def main(argv: list[str] | None = None) -> int:
                         help="each run's final Q on P's fixed starts (eval_final.json) in place "
                              "of its last in-training evaluation; implies --frames-only")  # fmt: skip
     parser.add_argument("--seeds", help="only these seeds, e.g. 0,1,2 (a baseline with more)")
+    parser.add_argument("--paired-with", metavar="SETTING",
+                        help="add each setting's R and lane minus this one's, seed by seed")  # fmt: skip
     args = parser.parse_args(argv)
     seeds = {int(x) for x in args.seeds.split(",")} if args.seeds else None
     if args.pe_curve:
         text = pe_curve(args.root)
     else:
-        text = table(args.root, args.frames_only or args.final, args.final, seeds)
+        text = table(args.root, args.frames_only or args.final, args.final, seeds,
+                     args.paired_with)  # fmt: skip
     print(text)
     if args.out:
         args.out.write_text(text)
