@@ -89,6 +89,7 @@ class SafeAgent(TensorDictModuleBase):
         anchor: tuple[float, float] = (0.0, 0.0),
         pe_epsilon: float = 0.0,
         jump_period: int = 0,
+        jump_start: bool = False,
     ):
         super().__init__()
         self.trunk_layers = int(trunk_layers)
@@ -138,6 +139,9 @@ class SafeAgent(TensorDictModuleBase):
         # task whose episodes never end, as a good P's: no restart in a run)
         self.register_buffer("_jump", torch.zeros((), dtype=torch.long))
         self.jump_period = int(jump_period)
+        # count episode ages only where a jump start will use them: off the decision's path
+        # otherwise (a horizon set later turns the count on)
+        self.jump_start = bool(jump_start)
         self._age = torch.zeros((), dtype=torch.long)  # each env's decisions in its episode
         self.counting = False
         self.decisions = self.takeovers = 0
@@ -203,17 +207,13 @@ class SafeAgent(TensorDictModuleBase):
     @jump_horizon.setter
     def jump_horizon(self, h: int) -> None:
         self._jump.fill_(int(h))
+        self.jump_start |= int(h) > 0
 
     def _jump_rows(self, td, shape: torch.Size) -> torch.Tensor | None:
         """Where P drives as the jump start's guide (each episode's first ``jump_horizon``
         decisions, or each ``jump_period``'s), or None; counts each episode's decisions in
         ``_age``."""
-        age = self._age
-        if age.shape != shape or age.device != self._jump.device:
-            age = torch.zeros(shape, dtype=torch.long, device=self._jump.device)
-        is_init = td.get("is_init", None)
-        if is_init is not None:
-            age = torch.where(is_init.reshape(shape), torch.zeros_like(age), age)
+        age = _per_env(self._age, td, shape, self._jump.device)
         guided = (age % self.jump_period if self.jump_period else age) < self._jump
         self._age = age + 1
         return guided if bool(guided.any()) and not self.p_drives else None
@@ -276,7 +276,9 @@ class SafeAgent(TensorDictModuleBase):
         else:
             values = net(obs)
         td.set("action_value", values)
-        guided = self._jump_rows(td, values.shape[:-1]) if self.training else None
+        guided = (
+            self._jump_rows(td, values.shape[:-1]) if self.training and self.jump_start else None
+        )
         if self.p_drives:
             logits = partner if self.safety_net is None else None
             keys = self._p_keys(obs.reshape(-1, *obs.shape[-3:]), logits, features)
@@ -297,23 +299,13 @@ class SafeAgent(TensorDictModuleBase):
             td.set("action", nn.functional.one_hot(greedy.argmax(-1), values.shape[-1]))
             td = self.explore(td)
             if guided is not None:  # the jump start's guide: P's greedy keys there
-                action = td["action"].clone()
-                flat = guided.reshape(-1)
-                rows = features[flat] if features is not None else None
-                keys = self._p_keys(obs.reshape(-1, *obs.shape[-3:])[flat], features=rows)
-                action.view(-1, action.shape[-1])[flat] = keys.to(action.dtype)
-                td.set("action", action)
+                self._p_takes(td, guided, obs, features)
         if self.safety_net is None:
             if self.counting:
                 self.decisions += values[..., 0].numel()
             return td
         score = partner if partner is not None else run_frozen(self.safety_net, obs)
-        left = self._hold_left
-        if left.shape != score.shape[:-1] or left.device != score.device:
-            left = torch.zeros(score.shape[:-1], dtype=torch.long, device=score.device)
-        is_init = td.get("is_init", None)
-        if is_init is not None:
-            left = torch.where(is_init.reshape(left.shape), torch.zeros_like(left), left)
+        left = _per_env(self._hold_left, td, score.shape[:-1], score.device)
         takeover, self._hold_left = takeover_rule(score, left, self.threshold, self.hold)
         td.set(SCORE_KEY, score)
         td.set(TAKEOVER_KEY, takeover)
@@ -322,13 +314,28 @@ class SafeAgent(TensorDictModuleBase):
             self.takeovers += int(takeover.sum())
         mask = takeover.squeeze(-1)
         if mask.any() and not self.p_drives:
-            action = td["action"].clone()
-            flat = mask.reshape(-1)
-            rows = features[flat] if features is not None else None
-            keys = self._p_keys(obs.reshape(-1, *obs.shape[-3:])[flat], features=rows)
-            action.view(-1, action.shape[-1])[flat] = keys.to(action.dtype)
-            td.set("action", action)
+            self._p_takes(td, mask, obs, features)
         return td
+
+    def _p_takes(self, td, mask: torch.Tensor, obs: torch.Tensor, features) -> None:
+        """P's greedy keys in place of ``td``'s action where ``mask`` (the envs' shape)."""
+        action = td["action"].clone()
+        flat = mask.reshape(-1)
+        rows = features[flat] if features is not None else None
+        keys = self._p_keys(obs.reshape(-1, *obs.shape[-3:])[flat], features=rows)
+        action.view(-1, action.shape[-1])[flat] = keys.to(action.dtype)
+        td.set("action", action)
+
+
+def _per_env(counter: torch.Tensor, td, shape: torch.Size, device) -> torch.Tensor:
+    """A per-env decision counter of the envs' ``shape``, 0 where an episode starts
+    (``is_init``), and 0 everywhere when the envs' shape or device is new."""
+    if counter.shape != shape or counter.device != device:
+        counter = torch.zeros(shape, dtype=torch.long, device=device)
+    is_init = td.get("is_init", None)
+    if is_init is not None:
+        counter = torch.where(is_init.reshape(shape), torch.zeros_like(counter), counter)
+    return counter
 
 
 def set_policy_evaluation(q: PaperCNN, driver: SafeAgent, on: bool, frozen_layers: int = 0) -> None:

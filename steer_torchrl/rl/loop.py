@@ -213,7 +213,8 @@ def _train_q(
     driver = SafeAgent(q, cfg.epsilon, p, s if cfg.uses_safety else None, threshold or 0.0,
                        cfg.safety_hold, compile=cfg.compile, trunk_layers=k, anchor=cfg.anchor,
                        pe_epsilon=cfg.pe_epsilon if cfg.il_init else 0.0,
-                       jump_period=cfg.jump_start_period)  # fmt: skip
+                       jump_period=cfg.jump_start_period,
+                       jump_start=cfg.il_init and cfg.jump_start > 0)  # fmt: skip
 
     def q_values(sample):  # Q on a sample's s, as the loss reads it
         return q.from_features(sample["features"], k) if k else q(sample["observation"])
