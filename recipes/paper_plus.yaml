@@ -23,13 +23,17 @@
 #   module costs 5, Saunders et al. 2018): with the two above, Random + Safety has 37% of
 #   Random's accidents, and IL + Safety drives exactly as without it on the 3 seeds run both
 #   ways (BENCHMARKS.md, "What limits the safety module"). These three came in together: the
-#   final runs have all three (BENCHMARKS.md, "The final runs: paper_plus with every survivor").
+#   final runs have all three (BENCHMARKS.md, "The final runs: paper_plus with every survivor");
+# - 3-step returns in the fast path's memory (rl.n_step=3, DQfD's and Rainbow's): the one
+#   candidate of the hand-off screen that separated from the recipe without it on IL + Safety
+#   (BENCHMARKS.md, "The candidates still unscreened, on the final runs' networks"). Needs the
+#   fast path (rl.frozen_layers > 0) and a restart that is not a penalty (the default).
 # Everything else is recipe `paper`.
 defaults:
   - paper
   - _self_
 
-description: the paper plus DAgger with lapses, DQfD's margin in policy evaluation, P as an anchor for Q's greedy step, the frozen-trunk fast path, S's labels looking ahead and a cost on hand-overs to S (the additions measured to help)
+description: the paper plus DAgger with lapses, DQfD's margin in policy evaluation, P as an anchor for Q's greedy step, the frozen-trunk fast path, S's labels looking ahead, a cost on hand-overs to S and 3-step returns (the additions measured to help)
 stages: [record_demos, imitation, dagger, evaluate_policy, record_reward, reward_induction, reward_ablation, record_safety, safety, rl]
 dagger: {rounds: 2, frames: 5000, epochs: 3, lapses: 0.05}
 stage:
@@ -39,3 +43,4 @@ rl:
   frozen_layers: 4
   anchor_tau: 0.8
   takeover_cost: 5.0
+  n_step: 3
