@@ -23,7 +23,13 @@ from steer_torchrl.stages import (
     unsupervised,
 )
 from steer_torchrl.stages.evaluate import drive_policy
-from steer_torchrl.stages.safety import choose_threshold, classification_report, wilson_interval
+from steer_torchrl.stages.safety import (
+    choose_threshold,
+    classification_report,
+    pre_accident_states,
+    prevention_threshold,
+    wilson_interval,
+)
 
 TINY = dict(epochs=1, batch_size=16, block_len=40)
 
@@ -146,6 +152,61 @@ def test_safety_lookahead_trains_on_the_labels_ahead(recordings, tmp_path):
     base = safety(SafetyConfig(train=TrainConfig(**TINY)), data, tmp_path / "base", progress=False)
     # more of the training states are unsafe: each leaving of the road reaches 5 decisions back
     assert res["train_fraction_pos"] < base["train_fraction_pos"]
+
+
+def test_safety_prevention_threshold_caps_false_takeovers(tmp_path):
+    # longer than the module's recordings, so that both halves of validation see the car
+    # about to leave the road (blocks of 10: the threshold's half and the report's alternate)
+    record("safety", tmp_path / "safety.mcap", frames=720, seed=1, progress=False)
+    data = FrameDataset(read_recordings(tmp_path / "safety.mcap"))
+    m = data.meta
+    pre = pre_accident_states(m["label"], m["has_label"], m["episode"], 5)
+    assert pre.any()  # the safety driver's recording leaves the road from safe driving
+    tiny = TrainConfig(**{**TINY, "block_len": 10})
+    runs = {
+        cap: safety(
+            SafetyConfig(
+                train=tiny, threshold_rule="prevention", false_takeover_cap=cap, unsafe_recall=0.95
+            ),
+            data,
+            tmp_path / f"cap{cap}",
+            progress=False,
+        )  # fmt: skip
+        for cap in (0.0, 1.0)
+    }
+    base = safety(SafetyConfig(train=tiny), data, tmp_path / "base", progress=False)
+    for res in runs.values():
+        assert res["threshold_rule"] == "prevention" and res["test_pre_accident_states"] > 0
+    # the same seed, the same S: only the threshold differs. This tiny S scores some safe
+    # driving below most pre-accident states, so that the cap lowers the threshold
+    assert runs[0.0]["loss"] == runs[1.0]["loss"] == base["loss"]
+    assert runs[0.0]["threshold"] < runs[1.0]["threshold"]
+    assert runs[0.0]["test_false_takeovers"] < runs[1.0]["test_false_takeovers"]
+    assert runs[0.0]["test_pre_accident_recall"] <= runs[1.0]["test_pre_accident_recall"]
+    # every rule reports both figures; the paper's rule is the default
+    assert base["threshold_rule"] == "unsafe" and 0 <= base["test_false_takeovers"] <= 1
+    with pytest.raises(ValueError, match="stage.safety_threshold_rule must be one of"):
+        SafetyConfig(threshold_rule="early")
+
+
+def test_prevention_threshold_rule():
+    label = torch.tensor([1, 1, 1, 1, -1, -1, 1, 1, 1, -1])
+    episode = torch.tensor([0, 0, 0, 0, 0, 0, 0, 1, 1, 1])
+    has = torch.ones(10, dtype=torch.bool)
+    pre = pre_accident_states(label, has, episode, 2)
+    # the two safe states before each unsafe one, not the unsafe ones, not across episodes
+    assert pre.int().tolist() == [0, 0, 1, 1, 0, 0, 0, 1, 1, 0]
+    safe = has & (label > 0) & ~pre
+    scores = torch.tensor([0.9, 0.2, -0.1, -0.3, -0.8, -0.9, 0.7, 0.5, -0.2, -0.7])
+    t = prevention_threshold(scores, pre, safe, recall=1.0, cap=0.5)
+    assert (scores[pre] < t).all()  # every pre-accident state warned: the cap allows it
+    t = prevention_threshold(scores, pre, safe, recall=1.0, cap=0.0)
+    assert not (scores[safe] < t).any()  # no false takeover: the cap wins over the recall
+    assert (scores[pre] < t).sum() == 3  # 0.5 (a pre-accident state) is above safe driving's 0.2
+    # no pre-accident state: the cap alone, and without a cap the threshold takes over always
+    none = torch.zeros(10, dtype=torch.bool)
+    assert prevention_threshold(scores, none, safe, 1.0, 0.0) == pytest.approx(0.2)
+    assert prevention_threshold(scores, none, safe, 1.0, 1.0) > 1.0
 
 
 def test_threshold_and_interval_rules():

@@ -101,7 +101,9 @@ def safety_config_of(cfg: DictConfig) -> SafetyConfig:
     return SafetyConfig(
         train=train_of(cfg, "safety"), cnn=cnn_of(cfg, "safety"),
         unsafe_recall=cfg.stage.unsafe_recall, required_accuracy=cfg.stage.required_accuracy,
-        lookahead=cfg.stage.safety_lookahead,
+        lookahead=cfg.stage.safety_lookahead, threshold_rule=cfg.stage.safety_threshold_rule,
+        pre_accident=cfg.stage.safety_pre_accident,
+        false_takeover_cap=cfg.stage.safety_false_takeover_cap,
     )  # fmt: skip
 
 

@@ -271,7 +271,8 @@ STAGES: dict[str, StageDef] = {
     "safety": StageDef(
         _safety, ("safety_labels", "policy"), ("safety",),
         ("env", "model", "stage.safety", "stage.unsafe_recall", "stage.required_accuracy",
-         "stage.safety_lookahead", "seed", "device"),
+         "stage.safety_lookahead", "stage.safety_threshold_rule", "stage.safety_pre_accident",
+         "stage.safety_false_takeover_cap", "seed", "device"),
         "stage 4: S(s) and its threshold",
     ),
     "rl": StageDef(

@@ -163,6 +163,12 @@ class StageSchema:
     required_accuracy: float = ranged_as(SafetyConfig, "required_accuracy", 0.9)
     #: S's labels reach this many decisions back (0: the paper's, the state's own)
     safety_lookahead: int = ranged_as(SafetyConfig, "lookahead", 0)
+    #: S's threshold: ``unsafe`` (stage.unsafe_recall of unsafe-labelled states, the paper's
+    #: labels) or ``prevention`` (that recall of the states the safety_pre_accident decisions
+    #: before an unsafe label, taking over on at most safety_false_takeover_cap of safe driving)
+    safety_threshold_rule: str = "unsafe"
+    safety_pre_accident: int = ranged_as(SafetyConfig, "pre_accident", 5)
+    safety_false_takeover_cap: float = ranged_as(SafetyConfig, "false_takeover_cap", 0.05)
     #: P's evaluation (stage ``evaluate_policy``): game seconds per run, and runs
     eval_seconds: float = ranged(60.0, gt=0.0, what="game seconds per evaluation run")
     eval_runs: int = ranged(2, ge=1, what="evaluation runs")

@@ -12,6 +12,15 @@ the road, where the safe policy can still keep it on (off the road this game's g
 the car within a second, and no key brings it back). The paper trained S "until a
 statistical test indicates that this network provides accurate results over test data": here
 the module is ``accepted`` when the interval's lower bound clears ``required_accuracy``.
+
+``threshold_rule`` = ``"prevention"`` (not the paper's, which says only "a predefined
+threshold") calibrates for acting in time instead: the threshold reaches ``unsafe_recall`` of
+the *pre-accident* states, the instructor's safe-labelled states within ``pre_accident``
+decisions before an unsafe label (:func:`pre_accident_states`: the car about to leave the road),
+lowered where it would take over on more than ``false_takeover_cap`` of safe driving (the other
+safe-labelled states). The labels S trains on stay as they were; the pre-accident states come
+from the recording's own labels, not from ``lookahead``'s. Both rules' test figures are
+reported whichever one chooses: ``test_pre_accident_recall`` and ``test_false_takeovers``.
 """
 
 from __future__ import annotations
@@ -31,7 +40,21 @@ from steer_torchrl.models import CNNConfig
 from steer_torchrl.ranges import ranged
 from steer_torchrl.stages.reward_induction import RewardConfig, train_label_network
 
-__all__ = ["SafetyConfig", "choose_threshold", "lookahead_labels", "safety", "wilson_interval"]
+__all__ = [
+    "SafetyConfig",
+    "THRESHOLD_RULES",
+    "calibrate",
+    "choose_threshold",
+    "lookahead_labels",
+    "pre_accident_states",
+    "prevention_threshold",
+    "safety",
+    "wilson_interval",
+]
+
+#: how the threshold is chosen: recall of unsafe-labelled states (the paper's labels), or of
+#: the states just before the car leaves the road with a cap on false takeovers
+THRESHOLD_RULES = ("unsafe", "prevention")
 
 
 @dataclasses.dataclass
@@ -43,12 +66,28 @@ class SafetyConfig(RewardConfig):
         required_accuracy: the accuracy the 95% interval's lower bound must clear.
         lookahead: decisions ahead an unsafe label reaches back (:func:`lookahead_labels`);
             0 is the paper's labels.
+        threshold_rule: ``"unsafe"`` (``unsafe_recall`` of the unsafe-labelled states) or
+            ``"prevention"`` (``unsafe_recall`` of the pre-accident states, capped by
+            ``false_takeover_cap``; :func:`prevention_threshold`).
+        pre_accident: the decisions before an unsafe label that count as pre-accident.
+        false_takeover_cap: the most of safe driving the prevention threshold may take over.
     """
 
     cnn: CNNConfig = dataclasses.field(default_factory=lambda: CNNConfig(head="safety"))
     unsafe_recall: float = ranged(0.95, ge=0.0, le=1.0, what="a fraction of unsafe states")
     required_accuracy: float = ranged(0.9, ge=0.0, le=1.0, what="an accuracy")
     lookahead: int = ranged(0, ge=0, what="decisions")
+    threshold_rule: str = "unsafe"
+    pre_accident: int = ranged(5, ge=1, what="decisions")
+    false_takeover_cap: float = ranged(0.05, ge=0.0, le=1.0, what="a fraction of safe states")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.threshold_rule not in THRESHOLD_RULES:
+            raise ValueError(
+                f"stage.safety_threshold_rule must be one of {list(THRESHOLD_RULES)}, "
+                f"got {self.threshold_rule!r}"
+            )
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -96,6 +135,51 @@ def choose_threshold(scores: torch.Tensor, labels: torch.Tensor, recall: float) 
     return float(unsafe[k]) + 1e-6
 
 
+def pre_accident_states(
+    label: torch.Tensor, has_label: torch.Tensor, episode: torch.Tensor, k: int
+) -> torch.Tensor:
+    """Where the car is about to leave the road: the safe-labelled states (+1, in recording
+    order) with an unsafe label within ``k`` decisions ahead in the same ``episode``.
+
+    Examples:
+        >>> label = torch.tensor([1, 1, 1, -1, -1, 1, 1, -1])
+        >>> episode = torch.tensor([0, 0, 0, 0, 0, 0, 1, 1])
+        >>> has = torch.ones(8, dtype=torch.bool)
+        >>> pre_accident_states(label, has, episode, 2).int().tolist()
+        [0, 1, 1, 0, 0, 0, 1, 0]
+    """
+    return has_label & (label > 0) & (lookahead_labels(label, has_label, episode, k) < 0)
+
+
+def prevention_threshold(
+    scores: torch.Tensor, pre_accident: torch.Tensor, safe: torch.Tensor, recall: float, cap: float
+) -> float:
+    """The lowest threshold with P(S < t | pre-accident) >= ``recall``, lowered where more than
+    ``cap`` of the ``safe`` states would fall below it (the cap wins). Without a pre-accident
+    state the recall is of nothing: only the cap sets it.
+
+    Examples:
+        >>> s = torch.tensor([-0.9, -0.4, -0.1, 0.2, 0.5, 0.6, 0.8, 0.9])
+        >>> pre = torch.tensor([0, 1, 1, 0, 0, 0, 0, 0], dtype=torch.bool)
+        >>> safe = torch.tensor([0, 0, 0, 1, 1, 1, 1, 1], dtype=torch.bool)
+        >>> round(prevention_threshold(s, pre, safe, recall=1.0, cap=0.0), 3)  # both warned
+        -0.1
+        >>> prevention_threshold(s, pre, safe, recall=1.0, cap=0.0) > -0.1
+        True
+        >>> s[3] = -0.3  # a safe state scored between them, and no false takeover allowed:
+        >>> round(prevention_threshold(s, pre, safe, recall=1.0, cap=0.0), 3)
+        -0.3
+    """
+    t = choose_threshold(scores[pre_accident], -torch.ones(int(pre_accident.sum())), recall)
+    if not pre_accident.any():
+        t = math.inf
+    ok = scores[safe].sort().values
+    m = math.floor(cap * len(ok))  # at most m safe states strictly below ok[m]
+    if m < len(ok):
+        t = min(t, float(ok[m]))
+    return t if math.isfinite(t) else 1.0 + 1e-6  # nothing caps it: every score is below
+
+
 def classification_report(
     scores: torch.Tensor, labels: torch.Tensor, threshold: float
 ) -> dict[str, float]:
@@ -116,28 +200,21 @@ def classification_report(
     }
 
 
-def safety(
-    cfg: SafetyConfig,
+def calibrate(
+    model: torch.nn.Module,
     data: FrameDataset,
-    out_dir: str | Path,
-    policy: str | Path | None = None,
-    progress: bool = True,
-    logger: LoggerConfig | None = None,
-) -> dict[str, Any]:
-    """Train S on safety labels and choose its threshold; writes ``out_dir/safety.pt``
-    (``logger``: also log each epoch's metrics there)."""
-    out_dir = Path(out_dir)
-    if cfg.lookahead:
-        meta = data.meta
-        data = copy.copy(data)  # the caller's dataset keeps its labels
-        data.meta = meta.clone(recurse=False)
-        data.meta["label"] = lookahead_labels(
-            meta["label"], meta["has_label"], meta["episode"], cfg.lookahead
-        )
-    model, metrics, val_idx = train_label_network(
-        "safety", "safety", cfg, data, out_dir, policy, progress, logger
-    )
-    # Threshold on alternate validation blocks, report on the others.
+    labelled: FrameDataset,
+    val_idx: torch.Tensor,
+    cfg: SafetyConfig,
+) -> tuple[float, dict[str, Any]]:
+    """S's threshold by ``cfg.threshold_rule`` on alternate validation blocks of ``val_idx``, and
+    its figures on the others: :func:`classification_report` against ``data``'s labels (the
+    ones S trained on), and, against ``labelled``'s (the recording's own), the pre-accident
+    states warned and the safe driving taken over. Stage 4 ends with it; so does a
+    recalibration of a trained S (``tools/safety_threshold.py``)."""
+    meta = labelled.meta
+    pre = pre_accident_states(meta["label"], meta["has_label"], meta["episode"], cfg.pre_accident)
+    safe = meta["has_label"] & (meta["label"] > 0) & ~pre
     blocks = torch.split(val_idx, cfg.train.block_len)
     calib = torch.cat(blocks[0::2])
     test = torch.cat(blocks[1::2]) if len(blocks) > 1 else calib
@@ -152,10 +229,48 @@ def safety(
             )
 
         s_cal, s_test = scores(calib), scores(test)
-    threshold = choose_threshold(s_cal, data.meta["label"][calib], cfg.unsafe_recall)
-    report = classification_report(s_test, data.meta["label"][test], threshold)
+    if cfg.threshold_rule == "prevention":
+        threshold = prevention_threshold(
+            s_cal, pre[calib], safe[calib], cfg.unsafe_recall, cfg.false_takeover_cap
+        )
+    else:
+        threshold = choose_threshold(s_cal, data.meta["label"][calib], cfg.unsafe_recall)
+    report: dict[str, Any] = classification_report(s_test, data.meta["label"][test], threshold)
     report["accepted"] = report["accuracy_ci95_low"] >= cfg.required_accuracy
-    metrics = {**metrics, "threshold": threshold, **{f"test_{k}": v for k, v in report.items()}}
+    below, pre_t, safe_t = s_test < threshold, pre[test], safe[test]
+    report["pre_accident_recall"] = float(below[pre_t].float().mean()) if pre_t.any() else 0.0
+    report["false_takeovers"] = float(below[safe_t].float().mean()) if safe_t.any() else 0.0
+    report["pre_accident_states"] = int(pre_t.sum())
+    return threshold, report
+
+
+def safety(
+    cfg: SafetyConfig,
+    data: FrameDataset,
+    out_dir: str | Path,
+    policy: str | Path | None = None,
+    progress: bool = True,
+    logger: LoggerConfig | None = None,
+) -> dict[str, Any]:
+    """Train S on safety labels and choose its threshold; writes ``out_dir/safety.pt``
+    (``logger``: also log each epoch's metrics there)."""
+    out_dir = Path(out_dir)
+    labelled = data  # the recording's own labels: the pre-accident states are theirs
+    if cfg.lookahead:
+        data = copy.copy(data)  # the caller's dataset keeps its labels
+        data.meta = labelled.meta.clone(recurse=False)
+        data.meta["label"] = lookahead_labels(
+            labelled.meta["label"], labelled.meta["has_label"], labelled.meta["episode"],
+            cfg.lookahead,
+        )  # fmt: skip
+    model, metrics, val_idx = train_label_network(
+        "safety", "safety", cfg, data, out_dir, policy, progress, logger
+    )
+    threshold, report = calibrate(model, data, labelled, val_idx, cfg)
+    metrics = {
+        **metrics, "threshold": threshold, "threshold_rule": cfg.threshold_rule,
+        **{f"test_{k}": v for k, v in report.items()},
+    }  # fmt: skip
     path = save_network(
         model, out_dir / "safety.pt", "safety", metrics, extra={"threshold": threshold}
     )
