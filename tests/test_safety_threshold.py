@@ -37,8 +37,10 @@ def test_the_prevention_rule_from_a_recipe_and_again_from_the_trained_s(tmp_path
     # a stricter cap can only take over less of safe driving
     assert safety_threshold([str(run), "--cap", "0", "--json", str(out)]) == 0
     assert json.loads(out.read_text())["prevention"]["threshold"] <= stage["threshold"]
-    # a directory that is not a run: one line, exit 2
-    assert safety_threshold([str(tmp_path / "nothing")]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("safety_threshold: error:") and "no config.yaml" in err
-    assert len(err.splitlines()) == 1
+    # a directory that is not a run, a cap out of range: one line each, exit 2
+    for args, says in (([str(tmp_path / "nothing")], "no config.yaml"),
+                       ([str(run), "--cap", "2"], "out of range")):  # fmt: skip
+        assert safety_threshold(args) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("safety_threshold: error:") and says in err, err
+        assert len(err.splitlines()) == 1

@@ -34,8 +34,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script 
 def recalibrate(run_dir: Path, recall: float | None, pre_accident: int, cap: float) -> dict:
     """Both rules' thresholds and figures for ``run_dir``'s S (keys: ``run``, ``unsafe``,
     ``prevention``)."""
-    import copy
-
     from omegaconf import OmegaConf
 
     from steer_torchrl.artifacts import load_network
@@ -45,7 +43,7 @@ def recalibrate(run_dir: Path, recall: float | None, pre_accident: int, cap: flo
     from steer_torchrl.pipeline.paths import ARTIFACTS
     from steer_torchrl.pipeline.schema import RunSchema
     from steer_torchrl.stages.reward_induction import labelled_split
-    from steer_torchrl.stages.safety import calibrate, lookahead_labels
+    from steer_torchrl.stages.safety import calibrate, training_labels
 
     if not (run_dir / "config.yaml").exists():
         raise UserError(f"{run_dir} has no config.yaml: give a recipe's run directory")
@@ -57,14 +55,7 @@ def recalibrate(run_dir: Path, recall: float | None, pre_accident: int, cap: flo
     base = safety_config_of(cfg)
     if recall is not None:
         base = dataclasses.replace(base, unsafe_recall=recall)
-    data = labelled
-    if base.lookahead:  # S trained on these labels, as stage 4 made them
-        data = copy.copy(labelled)
-        data.meta = labelled.meta.clone(recurse=False)
-        m = labelled.meta
-        data.meta["label"] = lookahead_labels(
-            m["label"], m["has_label"], m["episode"], base.lookahead
-        )
+    data = training_labels(labelled, base)  # the labels S trained on
     _, val_idx = labelled_split(data, base)
     out = {"run": {"threshold": art["extra"]["threshold"],
                    "rule": art["metrics"].get("threshold_rule", "unsafe")}}  # fmt: skip

@@ -49,6 +49,7 @@ __all__ = [
     "pre_accident_states",
     "prevention_threshold",
     "safety",
+    "training_labels",
     "wilson_interval",
 ]
 
@@ -200,6 +201,20 @@ def classification_report(
     }
 
 
+def training_labels(data: FrameDataset, cfg: SafetyConfig) -> FrameDataset:
+    """``data`` with the labels S trains on: :func:`lookahead_labels` where ``cfg.lookahead``
+    is set (a shallow copy: the caller's dataset keeps its labels), else ``data`` itself."""
+    if not cfg.lookahead:
+        return data
+    meta = data.meta
+    data = copy.copy(data)
+    data.meta = meta.clone(recurse=False)
+    data.meta["label"] = lookahead_labels(
+        meta["label"], meta["has_label"], meta["episode"], cfg.lookahead
+    )
+    return data
+
+
 def calibrate(
     model: torch.nn.Module,
     data: FrameDataset,
@@ -255,14 +270,7 @@ def safety(
     """Train S on safety labels and choose its threshold; writes ``out_dir/safety.pt``
     (``logger``: also log each epoch's metrics there)."""
     out_dir = Path(out_dir)
-    labelled = data  # the recording's own labels: the pre-accident states are theirs
-    if cfg.lookahead:
-        data = copy.copy(data)  # the caller's dataset keeps its labels
-        data.meta = labelled.meta.clone(recurse=False)
-        data.meta["label"] = lookahead_labels(
-            labelled.meta["label"], labelled.meta["has_label"], labelled.meta["episode"],
-            cfg.lookahead,
-        )  # fmt: skip
+    labelled, data = data, training_labels(data, cfg)  # pre-accident states: the recording's
     model, metrics, val_idx = train_label_network(
         "safety", "safety", cfg, data, out_dir, policy, progress, logger
     )
