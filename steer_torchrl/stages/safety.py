@@ -171,9 +171,8 @@ def prevention_threshold(
         >>> round(prevention_threshold(s, pre, safe, recall=1.0, cap=0.0), 3)
         -0.3
     """
-    t = choose_threshold(scores[pre_accident], -torch.ones(int(pre_accident.sum())), recall)
-    if not pre_accident.any():
-        t = math.inf
+    n_pre = int(pre_accident.sum())
+    t = choose_threshold(scores[pre_accident], -torch.ones(n_pre), recall) if n_pre else math.inf
     ok = scores[safe].sort().values
     m = math.floor(cap * len(ok))  # at most m safe states strictly below ok[m]
     if m < len(ok):
