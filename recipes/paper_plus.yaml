@@ -8,10 +8,15 @@
 #   frames per hour of the full network on 2 cores, and no worse per frame at 6 000 frames x 3
 #   seeds (BENCHMARKS.md, "The frozen-trunk fast path"). results/table1/paper_plus predates it
 #   (frozen_layers=0);
-# - P as an anchor for Q's greedy step after the hand-off (rl.anchor_tau=0.8: only the keys to
-#   which P gives at least 0.8 of its top probability, discrete BCQ), in acting and in the TD
-#   target's argmax. It removes the collapse at the hand-off (BENCHMARKS.md, "Stage 5 against
-#   its teacher"); results/table1/paper_plus predates it;
+# - P as an anchor for Q's greedy step after the hand-off, in acting and in the TD target's
+#   argmax: Q(s, a) + 3 log P(a|s) (rl.anchor_beta=3). It came in as a threshold
+#   (rl.anchor_tau=0.8: only the keys to which P gives at least 0.8 of its top probability,
+#   discrete BCQ), which removed the collapse at the hand-off (BENCHMARKS.md, "Stage 5 against
+#   its teacher"). With the 3-step returns below, 3 log P in its place is better on every seed
+#   of IL + Safety (+0.113 +- 0.043 R, 5 seeds) and keeps the hand-off clean; log P at weight
+#   1 gains as much but brings back accidents after the hand-off (BENCHMARKS.md, "P's
+#   log-probability in place of the anchor's threshold"). results/table1/paper_plus predates
+#   both;
 # - S's unsafe labels looking ahead (stage.safety_lookahead=5: a state is unsafe where an unsafe
 #   label follows within 5 decisions): S warns 95% of Random + Safety's accidents 5 decisions
 #   ahead (the paper's labels: 68%) and IL + Safety is not harmed (BENCHMARKS.md, "A safety
@@ -41,6 +46,6 @@ stage:
 rl:
   pe_margin: 0.8
   frozen_layers: 4
-  anchor_tau: 0.8
+  anchor_beta: 3.0
   takeover_cost: 5.0
   n_step: 3
