@@ -108,13 +108,12 @@ def test_stage5_seeds_share_the_supervised_stages_and_write_table1s_layout(tmp_p
         assert final["frames"] == 20 and final["eval_decisions"] > 0
     # a Q newer than its evaluation (stage 5 rerun with new settings) is evaluated again
     run = tmp_path / "sweep" / "rl.seed=3" / "rl" / "il_safety"
-    before = (run / "eval_final.json").stat().st_mtime_ns
+    other = tmp_path / "sweep" / "rl.seed=4" / "rl" / "il_safety" / "eval_final.json"
+    before, other_before = (run / "eval_final.json").stat().st_mtime_ns, other.stat().st_mtime_ns
     os.utime(run / "q.pt", ns=(before + 10**9, before + 10**9))
     assert eval_final(points + ["--no-progress"]) == 0
     assert (run / "eval_final.json").stat().st_mtime_ns > before
-    assert (
-        tmp_path / "sweep" / "rl.seed=4" / "rl" / "il_safety" / "eval_final.json"
-    ).stat().st_mtime_ns < before + 10**9
+    assert other.stat().st_mtime_ns == other_before  # its Q is older than its evaluation
     # Rerun: every point is cached; --from a shared stage reruns it once and stage 5 per point.
     again = sweep("quickstart", over, **quiet)
     assert all(v["status"] == "cached" for s in again.values() for v in s.values())
