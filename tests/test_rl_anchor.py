@@ -1,14 +1,18 @@
 """rl.anchor_tau / rl.anchor_beta: P anchors Q's greedy step, in acting and in the TD target."""
 
+import csv
+import json
+
 import pytest
 import torch
 from conftest import TINY_RL, random_nets
 from tensordict import TensorDict
 
 from steer_torchrl.artifacts import load_network
+from steer_torchrl.checkpoint import ArtifactError
 from steer_torchrl.models import PaperCNN, init_q_from_policy
 from steer_torchrl.rl import RLConfig, SafeAgent, make_learner, rl
-from steer_torchrl.rl.anchor import ANCHOR_KEY, anchor_offset
+from steer_torchrl.rl.anchor import ANCHOR_KEY, anchor_of, anchor_offset
 
 GAMMA = 0.9
 
@@ -110,3 +114,76 @@ def test_the_stage_runs_anchored_and_records_it(tmp_path_factory):
     assert RLConfig(arm="random_safety", anchor_tau=0.5).anchor == (0.0, 0.0)
     with pytest.raises(ValueError, match="anchor_tau"):
         RLConfig(anchor_tau=1.5)
+
+
+def test_the_agents_anchor_is_a_buffer_it_acts_with():
+    q, p = _nets()
+    obs = _obs(8)
+    with torch.no_grad():
+        values, logits = q.eval()(obs), p(obs)
+    assert not torch.equal(values.argmax(-1), logits.argmax(-1))  # the test could fail
+    agent = SafeAgent(q, 0.0, p, anchor=(0.0, 50.0))  # log P dominates: P's keys
+    td = TensorDict(observation=obs, batch_size=[8])
+    assert torch.equal(agent(td.clone())["action"].argmax(-1), logits.argmax(-1))
+    assert "_anchor" in agent.state_dict()  # collector workers receive it with the weights
+    agent.anchor = (0.0, 0.0)  # annealed away: Q's own greedy keys
+    assert agent.anchor == (0.0, 0.0) and agent.anchoring
+    assert torch.equal(agent(td.clone())["action"].argmax(-1), values.argmax(-1))
+    with pytest.raises(ValueError, match="without an anchor"):
+        SafeAgent(q, 0.0, p).anchor = (0.0, 1.0)
+
+
+def _p_eval(path, mean_reward, decisions=30):
+    """A P evaluation with P's R fixed (the loop does not evaluate P where the file exists)."""
+    run = {"decisions": decisions, "mean_reward": mean_reward}
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "p_eval.json").write_text(json.dumps({"greedy": {"runs_detail": [run]}}))
+
+
+ANNEAL = dict(anchor_beta=2.0, anchor_anneal=0.5, frozen_layers=4, eval_every=10, eval_runs=1,
+              eval_seconds=3.0, eval_p_decisions=30)  # fmt: skip
+
+
+@pytest.mark.parametrize("p_reward, scales", [(-1.0, [1.0, 1.0, 0.5]), (1.0, [1.0, 1.0, 1.0])])
+def test_the_anchor_anneals_while_q_holds_ps_level(tmp_path_factory, p_reward, scales):
+    """R is in [-1, 1]: every evaluation holds a P at -1 (the anchor halves after each one
+    past the hand-off at 10 frames: not the one at 10, which is policy evaluation's Q, nor the
+    run's last, 30) and none holds a P at +1 (it stays the recipe's)."""
+    nets = random_nets(tmp_path_factory.mktemp("nets"), threshold=-1e9)
+    out = tmp_path_factory.mktemp("run")
+    _p_eval(out, p_reward)
+    cfg = RLConfig(arm="il_safety", **{**TINY_RL, "frames": 30}, **ANNEAL)
+    res = rl(cfg, out, **nets, progress=False)
+    evals = list(csv.DictReader(open(out / "eval.csv")))
+    assert [int(r["frames"]) for r in evals] == [10, 20, 30]
+    assert [float(r["anchor_scale"]) for r in evals] == scales
+    assert [float(r["anchor_beta"]) for r in evals] == [2.0 * s for s in scales]
+    last = scales[-1]  # the run's last evaluation leaves the anchor as Q used it
+    assert res["anchor_beta"] == 2.0 * last and res["anchor_scale"] == last
+    _, art = load_network(out / "q.pt", head="q")  # what eval_final and the report deploy
+    assert anchor_of(art["metrics"], cfg.anchor) == (0.0, 2.0 * last)
+
+
+def test_a_resumed_run_anneals_on_from_its_last_evaluation(tmp_path_factory):
+    nets = random_nets(tmp_path_factory.mktemp("nets"), threshold=-1e9)
+    out = tmp_path_factory.mktemp("run")
+    _p_eval(out, -1.0)
+    rl(RLConfig(arm="il", **{**TINY_RL, "frames": 20}, **ANNEAL), out, **nets, progress=False)
+    res = rl(RLConfig(arm="il", **{**TINY_RL, "frames": 40}, **ANNEAL), out, **nets,
+             progress=False)  # fmt: skip
+    assert res["resumed_from"] == 20
+    evals = list(csv.DictReader(open(out / "eval.csv")))
+    assert [float(r["anchor_scale"]) for r in evals] == [1.0, 1.0, 0.5, 0.25]
+    assert res["anchor_scale"] == 0.25
+
+
+def test_annealing_needs_evaluations_and_a_readable_p_evaluation(tmp_path_factory):
+    with pytest.raises(ValueError, match="rl.anchor_anneal=0.5 follows the greedy evaluations"):
+        RLConfig(anchor_beta=1.0, anchor_anneal=0.5)
+    with pytest.raises(ValueError, match="anchor_anneal"):
+        RLConfig(anchor_anneal=0.0, eval_every=10, frames_per_batch=10)
+    nets = random_nets(tmp_path_factory.mktemp("nets"), threshold=-1e9)
+    out = tmp_path_factory.mktemp("run")
+    out.joinpath("p_eval.json").write_text('{"greedy": ')  # a write cut short
+    with pytest.raises(ArtifactError, match="p_eval.json is not P's evaluation.*delete it"):
+        rl(RLConfig(arm="il", **TINY_RL, **ANNEAL), out, **nets, progress=False)

@@ -45,6 +45,7 @@ def evaluate_run(
     fixed starts: :func:`~steer_torchrl.rl.evaluate.evaluate_agent`'s figures and its frames."""
     from steer_torchrl.artifacts import load_network, safety_threshold
     from steer_torchrl.rl import SafeAgent
+    from steer_torchrl.rl.anchor import anchor_of
     from steer_torchrl.rl.evaluate import evaluate_agent
 
     q, art = load_network(run / checkpoint, head="q", what=f"{run}'s Q")
@@ -56,7 +57,7 @@ def evaluate_run(
         threshold = safety_threshold(s_art, cfg.safety_threshold, nets["safety"])
     k = int(art["metrics"].get("frozen_layers", 0))
     agent = SafeAgent.deployed(q, s, p, threshold or 0.0, cfg.safety_hold, trunk_layers=k,
-                               anchor=cfg.anchor)  # fmt: skip
+                               anchor=anchor_of(art["metrics"], cfg.anchor))  # fmt: skip
     cfg.eval_runs = runs
     row = evaluate_agent(agent, cfg, r, progress)
     return {"frames": art["extra"]["frames"], **row}

@@ -107,20 +107,22 @@ def _drive_agent(
     from steer_torchrl.artifacts import load_network, safety_threshold
     from steer_torchrl.data.video import Mp4Writer
     from steer_torchrl.rl import SafeAgent, make_rl_env
+    from steer_torchrl.rl.anchor import anchor_of
     from steer_torchrl.threads import torch_threads
 
     cfg = OmegaConf.load(run_dir / "config.yaml")
     nets = networks_of(run_dir, cfg.stages)
-    q, _ = load_network(q_path(run_dir / ARTIFACTS["q"], arm), head="q")
+    q, q_art = load_network(q_path(run_dir / ARTIFACTS["q"], arm), head="q")
     r, _ = load_network(nets["reward"], head="reward")
     s, art = load_network(nets["safety"], head="safety")
     p, _ = load_network(nets["policy"], head="policy")
     rl_cfg = rl_config(cfg, arm)
     threshold = safety_threshold(art, rl_cfg.safety_threshold, nets["safety"])
+    anchor = anchor_of(q_art["metrics"], rl_cfg.anchor)  # the one Q acted with last
     agent = (
-        SafeAgent.deployed(q, s, p, threshold, rl_cfg.safety_hold, anchor=rl_cfg.anchor)
+        SafeAgent.deployed(q, s, p, threshold, rl_cfg.safety_hold, anchor=anchor)
         if rl_cfg.uses_safety
-        else SafeAgent.deployed(q, p_net=p, anchor=rl_cfg.anchor)
+        else SafeAgent.deployed(q, p_net=p, anchor=anchor)
     )
     env = make_rl_env(rl_cfg, reward_net=r, keep_pixels=True)
     env.set_seed(4242)

@@ -89,8 +89,9 @@ def record_watching_agent(
     Used by the recipe's rounds.
     """
     from steer_torchrl.rl import RLConfig, SafeAgent
+    from steer_torchrl.rl.anchor import anchor_of
 
-    q_net, _ = load_network(q, head="q", what=f"Q of arm {arm!r}")
+    q_net, q_art = load_network(q, head="q", what=f"Q of arm {arm!r}")
     s = p = None
     threshold = 0.0
     rl_cfg = RLConfig(arm=arm, frames_per_batch=1, anchor_tau=cfg.rl.anchor_tau,
@@ -100,7 +101,8 @@ def record_watching_agent(
     if rl_cfg.uses_safety:
         s, art = load_network(safety, head="safety")
         threshold = safety_threshold(art, cfg.rl.safety_threshold, safety)
-    driver = SafeAgent.deployed(q_net, s, p, threshold, cfg.rl.safety_hold, anchor=rl_cfg.anchor)
+    anchor = anchor_of(q_art["metrics"], rl_cfg.anchor)  # the one Q acted with last
+    driver = SafeAgent.deployed(q_net, s, p, threshold, cfg.rl.safety_hold, anchor=anchor)
     rcfg = recording_config_of(cfg)
     labeller = agent_labeller(driver, who, cfg.record.explore, seed)
     info = session(

@@ -93,7 +93,10 @@ class SafeAgent(TensorDictModuleBase):
     ):
         super().__init__()
         self.trunk_layers = int(trunk_layers)
-        self.anchor = (float(anchor[0]), float(anchor[1]))
+        # Whether P runs for the anchor is fixed at construction; its weights are a buffer,
+        # so that rl.anchor_anneal's changes reach collector workers with the weights.
+        self._anchored = (float(anchor[0]), float(anchor[1])) != (0.0, 0.0)
+        self.register_buffer("_anchor", torch.tensor(anchor, dtype=torch.float64))
         if self.anchoring and p_net is None:
             raise ValueError("an anchor on P (anchor=) needs P (p_net=)")
         self.compile_networks = bool(compile)  # (nn.Module.compile is a method)
@@ -187,8 +190,20 @@ class SafeAgent(TensorDictModuleBase):
 
     @property
     def anchoring(self) -> bool:
-        """Q's greedy step is anchored on P (``anchor`` is not (0, 0))."""
-        return self.anchor != (0.0, 0.0)
+        """Q's greedy step is anchored on P (the constructor's ``anchor`` is not (0, 0))."""
+        return self._anchored
+
+    @property
+    def anchor(self) -> tuple[float, float]:
+        """``(tau, beta)`` of the anchor now (``rl.anchor_anneal`` sets it between batches)."""
+        tau, beta = self._anchor.tolist()
+        return (tau, beta)
+
+    @anchor.setter
+    def anchor(self, value: tuple[float, float]) -> None:
+        if not self._anchored and tuple(value) != (0.0, 0.0):
+            raise ValueError("this agent was built without an anchor (anchor=(0, 0))")
+        self._anchor.copy_(torch.tensor(value, dtype=torch.float64))
 
     @property
     def p_drives(self) -> bool:

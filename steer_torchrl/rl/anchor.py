@@ -15,13 +15,21 @@ elsewhere): :func:`anchor_offset`. The agent adds it before its greedy key
 :data:`ANCHOR_KEY`) before double DQN's online argmax
 (:class:`~steer_torchrl.rl.loss.CachedTargetDQNLoss`); the target network's value of that key
 is unchanged. Exploration (epsilon) still picks among all keys.
+
+``rl.anchor_anneal`` (< 1) loosens the anchor while Q holds P's level, as the hand-off
+literature does with its guide (Jump-Start RL's curriculum, Uchendu et al. 2023): at each
+greedy evaluation after the hand-off, both weights are multiplied by the factor where Q's
+evaluation R (the learned reward: the agent never sees truth) is at least P's on the same
+starts, and go back one step, never past the recipe's, where it is below
+(:func:`anneal_anchor`). The anchor in force is recorded in ``eval.csv`` and in ``q.pt``'s
+and ``q_best.pt``'s metrics, from which the deployed agent takes it (:func:`anchor_of`).
 """
 
 from __future__ import annotations
 
 import torch
 
-__all__ = ["ANCHOR_KEY", "anchor_offset"]
+__all__ = ["ANCHOR_KEY", "anchor_of", "anchor_offset", "anneal_anchor"]
 
 #: A sample's anchor offset at s' (``[B, 3]``): added to the online Q(s', .) before the argmax.
 ANCHOR_KEY = ("next", "anchor_offset")
@@ -48,3 +56,35 @@ def anchor_offset(p_logits: torch.Tensor, tau: float, beta: float) -> torch.Tens
         out = log_p < log_p.max(-1, keepdim=True).values + torch.log(torch.tensor(tau))
         offset = offset.masked_fill(out, -torch.inf)
     return offset
+
+
+def anneal_anchor(scale: float, q_reward: float, p_reward: float, factor: float) -> float:
+    """The anchor's next scale (its weights are the recipe's times this) after a greedy
+    evaluation: ``scale * factor`` where Q's evaluation R holds P's (``q_reward >=
+    p_reward``), else one step back, at most 1 (the recipe's weights).
+
+    Examples:
+        >>> anneal_anchor(1.0, 0.4, 0.3, 0.5)  # Q holds P's level: looser
+        0.5
+        >>> anneal_anchor(0.25, 0.2, 0.3, 0.5)  # below P's: one step back
+        0.5
+        >>> anneal_anchor(1.0, 0.2, 0.3, 0.5)  # never past the recipe's weights
+        1.0
+    """
+    return scale * factor if q_reward >= p_reward else min(1.0, scale / factor)
+
+
+def anchor_of(metrics: dict, default: tuple[float, float]) -> tuple[float, float]:
+    """``(tau, beta)`` of the anchor a saved Q acted with last: its artifact's metrics
+    (``q.pt``'s, ``q_best.pt``'s; ``rl.anchor_anneal`` changes it during a run), else
+    ``default`` (the recipe's, where the artifact predates the record).
+
+    Examples:
+        >>> anchor_of({"anchor_tau": 0.0, "anchor_beta": 0.75}, (0.0, 3.0))
+        (0.0, 0.75)
+        >>> anchor_of({}, (0.0, 3.0))
+        (0.0, 3.0)
+    """
+    if "anchor_tau" not in metrics or "anchor_beta" not in metrics:
+        return default
+    return (float(metrics["anchor_tau"]), float(metrics["anchor_beta"]))

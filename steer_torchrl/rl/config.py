@@ -87,6 +87,10 @@ class RLConfig:
             the default, are the paper): only keys with ``P(a|s) >= anchor_tau * max P``
             (discrete BCQ), scored ``Q(s, a) + anchor_beta * log P(a|s)``
             (:mod:`~steer_torchrl.rl.anchor`). Epsilon still explores all keys.
+        anchor_anneal: the anchor's factor (1, the default: fixed weights): at each greedy
+            evaluation after the hand-off, both weights are multiplied by it where Q's
+            evaluation R is at least P's on the same starts, and go back one step where it
+            is below (:func:`~steer_torchrl.rl.anchor.anneal_anchor`). Needs ``eval_every``.
         n_step: n-step returns (DQfD's, Rainbow's; not in the paper: 1, its one-step
             target): ``sum_{m<n} gamma^m R(s_{t+m}) + gamma^n Q~(s_{t+n}, a')``, shorter where
             the episode ends first (:class:`~steer_torchrl.rl.replay.FeaturePairs`). The
@@ -183,6 +187,9 @@ class RLConfig:
     demo_share: float = ranged(0.0, ge=0.0, lt=1.0, what="the minibatch's share of P's transitions")
     anchor_tau: float = ranged(0.0, ge=0.0, le=1.0, what="the anchor's share of P's best key")
     anchor_beta: float = ranged(0.0, ge=0.0, what="the weight of log P")
+    anchor_anneal: float = ranged(
+        1.0, gt=0.0, le=1.0, what="the anchor's factor per held evaluation"
+    )
     n_step: int = ranged(1, ge=1, what="the return's steps")
     frames_per_batch: int = ranged(50, ge=1, what="the collector's batch")
     checkpoint_frames: int = ranged(5000, ge=1, what="frames between checkpoints")
@@ -226,6 +233,11 @@ class RLConfig:
             )
         if self.restart not in RESTART_MODES:
             raise ValueError(f"rl.restart must be one of {RESTART_MODES}, got {self.restart!r}")
+        if self.anchor_anneal < 1 and not self.eval_every:
+            raise ValueError(
+                f"rl.anchor_anneal={self.anchor_anneal} follows the greedy evaluations: set "
+                "rl.eval_every (frames between them), or rl.anchor_anneal=1"
+            )
         if self.n_step > 1 and not self.frozen_layers:
             raise ValueError(
                 f"rl.n_step={self.n_step} needs the fast path's memory: set rl.frozen_layers "

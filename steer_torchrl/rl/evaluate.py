@@ -28,7 +28,7 @@ from steer_torchrl.stages.evaluate import drive_policy
 
 __all__ = [
     "EVAL_SEED", "P_EVAL_SETTINGS", "EpsilonKeys", "evaluate_agent", "evaluate_policy_p",
-    "pool_runs",
+    "p_reward_on_starts", "pool_runs",
 ]  # fmt: skip
 
 #: The fixed starts: evaluation run i drives from seed EVAL_SEED + i, whatever the run's seed.
@@ -172,3 +172,18 @@ def evaluate_policy_p(
                             make_reward_module(reward_net), progress, desc=f"P ({name})")  # fmt: skip
         out[name] = {**pool_runs(runs, "p_"), "runs_detail": runs}
     return out
+
+
+def p_reward_on_starts(p_eval: dict[str, Any], runs: int) -> float:
+    """P's greedy average R on the first ``runs`` fixed starts (``p_eval.json``'s runs): the
+    starts an agent's evaluation drives (:func:`evaluate_agent`), P's level on them.
+
+    Examples:
+        >>> p_eval = {"greedy": {"runs_detail": [{"decisions": 100, "mean_reward": 0.5},
+        ...     {"decisions": 300, "mean_reward": 0.1}, {"decisions": 100, "mean_reward": -1.0}]}}
+        >>> p_reward_on_starts(p_eval, 2)
+        0.2
+    """
+    detail = [r for r in p_eval["greedy"]["runs_detail"][:runs] if r["mean_reward"] is not None]
+    n = sum(r["decisions"] for r in detail)
+    return round(sum(r["mean_reward"] * r["decisions"] for r in detail) / n, 6)

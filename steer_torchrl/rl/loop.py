@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import math
 import random
 import time
@@ -39,7 +40,7 @@ from steer_torchrl.models import (
     init_q_from_policy,
 )
 from steer_torchrl.rl.agent import SafeAgent, set_policy_evaluation
-from steer_torchrl.rl.anchor import ANCHOR_KEY, anchor_offset
+from steer_torchrl.rl.anchor import ANCHOR_KEY, anchor_offset, anneal_anchor
 from steer_torchrl.rl.collectors import (
     WorkerDied,
     make_collector,
@@ -50,7 +51,7 @@ from steer_torchrl.rl.collectors import (
 )
 from steer_torchrl.rl.config import RLConfig
 from steer_torchrl.rl.env import make_rl_env
-from steer_torchrl.rl.evaluate import evaluate_agent, evaluate_policy_p
+from steer_torchrl.rl.evaluate import evaluate_agent, evaluate_policy_p, p_reward_on_starts
 from steer_torchrl.rl.hooks import Hooks, Loop, make_hooks
 from steer_torchrl.rl.loss import (
     PE_POLICY_KEY,
@@ -121,6 +122,17 @@ def rl(
             cfg, Path(out_dir), policy, reward, safety, progress, progress_position, judge, logger,
             make_hooks([*cfg.hooks, *hooks]),
         )  # fmt: skip
+
+
+def _p_level(path: Path, runs: int) -> float:
+    """P's evaluation R on the agent's evaluation starts (rl.anchor_anneal's bar)."""
+    try:
+        return p_reward_on_starts(json.loads(path.read_text()), runs)
+    except (OSError, ValueError, KeyError, TypeError, ZeroDivisionError) as err:
+        raise ArtifactError(
+            f"{path} is not P's evaluation ({type(err).__name__}: {err}); delete it and rerun: "
+            "stage 5 evaluates P again"
+        ) from err
 
 
 def _train_q(
@@ -277,13 +289,16 @@ def _train_q(
         """Greedy evaluation of the agent now (rl.eval_every); q_best.pt by evaluation R."""
         t = time.perf_counter()
         agent = SafeAgent.deployed(q, s if cfg.uses_safety else None, p, threshold or 0.0,
-                                   cfg.safety_hold, trunk_layers=k, anchor=cfg.anchor)  # fmt: skip
+                                   cfg.safety_hold, trunk_layers=k, anchor=driver.anchor)  # fmt: skip
         # the training's own seconds so far (evaluations excluded): learning per hour
         trained = sum(r["seconds_per_frame"] * (r["frames"] - (rows[i - 1]["frames"] if i else 0))
                       for i, r in enumerate(rows)) + epoch.get("seconds", 0.0)  # fmt: skip
         row = {"frames": frames, "updates": updates, "train_seconds": round(trained, 2),
                **evaluate_agent(agent, cfg, r)}  # fmt: skip
         row["eval_wall_seconds"] = round(time.perf_counter() - t, 2)
+        if cfg.anchoring:  # the anchor this evaluation drove with (rl.anchor_anneal moves it)
+            row["anchor_tau"], row["anchor_beta"] = driver.anchor
+            row["anchor_scale"] = scale
         q.train()
         best = max((e["eval_avg_reward"] for e in evals), default=-math.inf)
         evals.append(row)
@@ -292,11 +307,27 @@ def _train_q(
         if row["eval_avg_reward"] > best:  # R selects, never truth: the agent cannot see it
             save_network(q, out_dir / "q_best.pt", "rl", row,
                          extra={"arm": cfg.arm, "frames": frames})  # fmt: skip
+        anneal(row)
+
+    def anneal(row) -> None:
+        """rl.anchor_anneal: the anchor after this evaluation, from Q's R against P's."""
+        nonlocal scale
+        # after the hand-off (Q drove), and not at the run's end: q.pt keeps the anchor it used
+        if annealing and cfg.policy_eval_frames < row["frames"] < cfg.frames:
+            scale = anneal_anchor(row["anchor_scale"], row["eval_avg_reward"], p_level,
+                                  cfg.anchor_anneal)  # fmt: skip
+            driver.anchor = (cfg.anchor[0] * scale, cfg.anchor[1] * scale)
 
     if cfg.eval_every and p is not None and not (out_dir / "p_eval.json").exists():
         # P once per run, by the same protocol (greedy, and with the training epsilon)
         watch = (s, threshold) if s is not None and threshold is not None else None
         write_json(out_dir / "p_eval.json", evaluate_policy_p(p, cfg, r, progress, watch))
+    # rl.anchor_anneal: the anchor's scale follows Q's evaluations against P's on their starts
+    scale, annealing = 1.0, cfg.anchoring and cfg.anchor_anneal < 1
+    if annealing:
+        p_level = _p_level(out_dir / "p_eval.json", cfg.eval_runs)
+        if evals:  # resumed: the scale the last evaluation left
+            anneal(evals[-1])
 
     def checkpoint() -> None:
         nonlocal saved
@@ -388,7 +419,7 @@ def _train_q(
                             )
                         if not evaluating and cfg.anchoring:  # P anchors a' (rl.anchor_*)
                             with torch.no_grad():
-                                offset = anchor_offset(p_next_logits(sample), *cfg.anchor)
+                                offset = anchor_offset(p_next_logits(sample), *driver.anchor)
                             sample.set(ANCHOR_KEY, offset)
                         loss = td_loss = loss_fn(sample)["loss"]
                         if evaluating and cfg.pe_margin > 0:  # on P's keys (P drove)
@@ -461,7 +492,8 @@ def _train_q(
     q.requires_grad_(True)
     metrics = {**(rows[-1] if rows else {}), "arm": cfg.arm, "conv_dtype": cfg.conv_dtype,
                "device": str(dev), "frozen_layers": k,
-               "anchor_tau": cfg.anchor[0], "anchor_beta": cfg.anchor[1]}  # fmt: skip
+               "anchor_tau": driver.anchor[0], "anchor_beta": driver.anchor[1],
+               "anchor_scale": scale}  # fmt: skip
     path = save_network(
         q, out_dir / "q.pt", "rl", metrics, extra={"arm": cfg.arm, "frames": frames}
     )
