@@ -254,3 +254,30 @@ def test_worker_processes_name_torchrls_weight_sync():
     scheme = _WatchedSharedMemScheme(**kwargs)  # the scheme make_collector gives the workers
     assert isinstance(scheme, SharedMemWeightSyncScheme)
     assert scheme.atomic is False and scheme._warn_atomic_default is False
+
+
+@pytest.mark.slow
+def test_workers_act_with_the_pushed_anchor(setup):
+    """rl.anchor_anneal changes SafeAgent's anchor between batches: the workers press the keys
+    of the anchor the learner pushed. Q's greedy key is 2 everywhere (OLD); P's is 0, and at
+    weight 50, log P decides."""
+    from steer_torchrl.rl import SafeAgent
+
+    env_fn, q, _ = setup
+    p = PaperCNN(head="policy")
+    with torch.no_grad():
+        p.head.weight.zero_()
+        p.head.bias.copy_(torch.tensor([5.0, 0.0, 0.0]))
+    agent = SafeAgent(q, 0.0, p, anchor=(0.0, 50.0))
+    cfg = CollectorConfig(backend="multiprocess", num_collectors=2)
+    collector = make_collector(cfg, env_fn, agent, 4, 24, seed=SEED)
+    keys = []
+    try:
+        for i, batch in enumerate(collector):
+            keys.append(set(batch["action"].argmax(-1).reshape(-1).tolist()))
+            if i == 1:
+                agent.anchor = (0.0, 0.0)  # annealed away: Q's own keys
+                push_policy_weights(collector)
+    finally:
+        collector.shutdown()
+    assert keys == [{0}, {0}, {2}, {2}, {2}, {2}]
