@@ -289,7 +289,7 @@ def _train_q(
         """Greedy evaluation of the agent now (rl.eval_every); q_best.pt by evaluation R."""
         t = time.perf_counter()
         agent = SafeAgent.deployed(q, s if cfg.uses_safety else None, p, threshold or 0.0,
-                                   cfg.safety_hold, trunk_layers=k, anchor=driver.anchor)  # fmt: skip
+                                   cfg.safety_hold, trunk_layers=k, anchor=anchor)  # fmt: skip
         # the training's own seconds so far (evaluations excluded): learning per hour
         trained = sum(r["seconds_per_frame"] * (r["frames"] - (rows[i - 1]["frames"] if i else 0))
                       for i, r in enumerate(rows)) + epoch.get("seconds", 0.0)  # fmt: skip
@@ -297,7 +297,7 @@ def _train_q(
                **evaluate_agent(agent, cfg, r)}  # fmt: skip
         row["eval_wall_seconds"] = round(time.perf_counter() - t, 2)
         if cfg.anchoring:  # the anchor this evaluation drove with (rl.anchor_anneal moves it)
-            row["anchor_tau"], row["anchor_beta"] = driver.anchor
+            row["anchor_tau"], row["anchor_beta"] = anchor
             row["anchor_scale"] = scale
         q.train()
         best = max((e["eval_avg_reward"] for e in evals), default=-math.inf)
@@ -311,19 +311,21 @@ def _train_q(
 
     def anneal(row) -> None:
         """rl.anchor_anneal: the anchor after this evaluation, from Q's R against P's."""
-        nonlocal scale
+        nonlocal scale, anchor
         # after the hand-off (Q drove), and not at the run's end: q.pt keeps the anchor it used
         if annealing and cfg.policy_eval_frames < row["frames"] < cfg.frames:
             scale = anneal_anchor(row["anchor_scale"], row["eval_avg_reward"], p_level,
                                   cfg.anchor_anneal)  # fmt: skip
-            driver.anchor = (cfg.anchor[0] * scale, cfg.anchor[1] * scale)
+            anchor = (cfg.anchor[0] * scale, cfg.anchor[1] * scale)
+            driver.anchor = anchor  # the acting agent's buffer: workers get it with the weights
 
     if cfg.eval_every and p is not None and not (out_dir / "p_eval.json").exists():
         # P once per run, by the same protocol (greedy, and with the training epsilon)
         watch = (s, threshold) if s is not None and threshold is not None else None
         write_json(out_dir / "p_eval.json", evaluate_policy_p(p, cfg, r, progress, watch))
     # rl.anchor_anneal: the anchor's scale follows Q's evaluations against P's on their starts
-    scale, annealing = 1.0, cfg.anchoring and cfg.anchor_anneal < 1
+    # (anchor: the learner's copy of the driver's buffer, off the update's path)
+    scale, anchor, annealing = 1.0, cfg.anchor, cfg.anchoring and cfg.anchor_anneal < 1
     if annealing:
         p_level = _p_level(out_dir / "p_eval.json", cfg.eval_runs)
         if evals:  # resumed: the scale the last evaluation left
@@ -419,7 +421,7 @@ def _train_q(
                             )
                         if not evaluating and cfg.anchoring:  # P anchors a' (rl.anchor_*)
                             with torch.no_grad():
-                                offset = anchor_offset(p_next_logits(sample), *driver.anchor)
+                                offset = anchor_offset(p_next_logits(sample), *anchor)
                             sample.set(ANCHOR_KEY, offset)
                         loss = td_loss = loss_fn(sample)["loss"]
                         if evaluating and cfg.pe_margin > 0:  # on P's keys (P drove)
@@ -492,7 +494,7 @@ def _train_q(
     q.requires_grad_(True)
     metrics = {**(rows[-1] if rows else {}), "arm": cfg.arm, "conv_dtype": cfg.conv_dtype,
                "device": str(dev), "frozen_layers": k,
-               "anchor_tau": driver.anchor[0], "anchor_beta": driver.anchor[1],
+               "anchor_tau": anchor[0], "anchor_beta": anchor[1],
                "anchor_scale": scale}  # fmt: skip
     path = save_network(
         q, out_dir / "q.pt", "rl", metrics, extra={"arm": cfg.arm, "frames": frames}
