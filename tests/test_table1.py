@@ -176,3 +176,42 @@ def test_the_screen_table_reads_each_runs_final_q_and_only_the_seeds_asked(tmp_p
     # paired with the base on the seeds both ran: 0.3 more on each, lane the same
     paired = screen_table(tmp_path, final=True, baseline="base")
     assert "| cand | IL + Safety | 3 | 0.300 ± 0.000 | 0.000 ± 0.000 | no |" in paired
+
+
+def test_exact_poisson_intervals_are_garwoods():
+    from tools.table1 import poisson_interval
+
+    # the tabulated exact 95% limits of a Poisson mean (chi-square quantiles / 2)
+    for k, lo, hi in ((0, 0.0, 3.689), (1, 0.0253, 5.572), (5, 1.623, 11.668), (10, 4.795, 18.390)):
+        got = poisson_interval(k)
+        assert got == pytest.approx((lo, hi), abs=1e-3)
+
+
+def test_a_lower_rate_is_the_conditional_binomial():
+    from tools.table1 import rate_below_p
+
+    assert rate_below_p(0, 35, 5, 35) == pytest.approx(1 / 32)  # all 5 events in arm 2
+    assert rate_below_p(5, 1, 5, 1) == pytest.approx(638 / 1024)  # P(K <= 5), K ~ B(10, 1/2)
+    assert rate_below_p(0, 1, 0, 1) == 1.0  # no event: nothing to tell
+
+
+def test_safety_that_prevents_pools_the_counts_beside_the_t_check(tmp_path):
+    from tools.table1 import evaluation
+
+    for seed in range(5):
+        # IL: one accident in epoch 3 of 3 seeds; IL + Safety: none. Every t interval of
+        # IL + Safety is [0, 0]; the pooled counts give it an exact interval of its own.
+        _write(tmp_path, "il", seed, [0, 0, 0, 1 if seed < 3 else 0] + [0] * 4, pe_epochs=1)
+        _write(tmp_path, "il_safety", seed, [0] * 8, pe_epochs=1)
+        for arm in ("il", "il_safety"):
+            _write_eval(tmp_path, arm, seed, 0.5, 0.7, 0.0)
+    text = evaluation(tmp_path)
+    assert "**Safety that prevents, IL** (not met)" in text
+    line = next(ln for ln in text.splitlines() if "every epoch after the hand-off" in ln)
+    # 0 in 35 epochs: 0-3.689/35; 3 in 35: 0.619/35-8.767/35; p = (1/2)^3
+    assert (
+        "IL + Safety 0 accidents in 35 epochs (0.00 an epoch, exact Poisson 95% 0.00–0.11)" in line
+    )
+    assert "IL's 3 in 35 (0.09, 0.02–0.25); disjoint: False" in line
+    assert "p of a lower rate: 0.125." in line
+    assert "the last period's whole epochs (3 on): IL + Safety 0 accidents in 25 epochs" in text

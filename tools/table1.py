@@ -223,6 +223,70 @@ def p_figures(p_eval: dict, runs: int | None = None) -> dict[str, tuple[float, f
     }
 
 
+def _poisson_cdf(k: int, mean: float) -> float:
+    """P(X <= k) for a Poisson ``mean`` (summed in log space: exact for the counts here)."""
+    if k < 0:
+        return 0.0
+    if mean <= 0:
+        return 1.0
+    logs = [-mean + i * math.log(mean) - math.lgamma(i + 1) for i in range(k + 1)]
+    top = max(logs)
+    return min(1.0, math.exp(top) * sum(math.exp(v - top) for v in logs))
+
+
+def poisson_interval(k: int, alpha: float = 0.05) -> tuple[float, float]:
+    """The exact (Garwood) ``1 - alpha`` interval of a Poisson mean from ``k`` events: the
+    means at which ``k`` or more (lower end) and ``k`` or fewer (upper end) events have
+    probability ``alpha / 2``. With 0 events it is [0, 3.69]: no event seen is not a rate of 0."""
+
+    def solve(f, lo: float, hi: float) -> float:  # f falls from >0 to <0 on [lo, hi]
+        for _ in range(200):
+            mid = (lo + hi) / 2
+            lo, hi = (mid, hi) if f(mid) > 0 else (lo, mid)
+        return (lo + hi) / 2
+
+    top = k + 20 * math.sqrt(k + 1) + 20
+    lower = 0.0 if k == 0 else solve(lambda m: alpha / 2 - (1 - _poisson_cdf(k - 1, m)), 0, top)
+    upper = solve(lambda m: _poisson_cdf(k, m) - alpha / 2, 0, top)
+    return lower, upper
+
+
+def rate_below_p(k1: int, n1: float, k2: int, n2: float) -> float:
+    """The exact one-sided p-value of "rate 1 is below rate 2" from ``k1`` events in exposure
+    ``n1`` and ``k2`` in ``n2``: given ``k1 + k2`` events, ``k1`` is binomial with success
+    ``n1 / (n1 + n2)`` where the rates are equal; p = P(K <= k1)."""
+    n, q = k1 + k2, n1 / (n1 + n2)
+    if n == 0:
+        return 1.0
+    if q >= 1.0:
+        return 1.0
+    terms = [math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1)
+             + i * math.log(q) + (n - i) * math.log1p(-q) for i in range(k1 + 1)]  # fmt: skip
+    return min(1.0, sum(math.exp(t) for t in terms))
+
+
+def pooled_accidents(runs: dict[int, list[dict[str, float]]], first: int = 0) -> tuple[int, int]:
+    """``(accidents, epochs)`` summed over seeds, over the epochs Q drove
+    (``policy_evaluation_fraction`` 0) from epoch ``first`` on."""
+    rows = [r for seed in runs.values() for e, r in enumerate(seed)
+            if e >= first and r.get("policy_evaluation_fraction", 0.0) == 0.0]  # fmt: skip
+    return int(round(sum(r["accidents"] for r in rows))), len(rows)
+
+
+def _pooled_line(metrics, lo: int, what: str) -> str:
+    """IL + Safety against IL on their accidents pooled over seeds from epoch ``lo``, with
+    exact Poisson intervals per epoch and the exact test of a lower rate."""
+    (k1, e1), (k2, e2) = (pooled_accidents(metrics[a], lo) for a in ("il_safety", "il"))
+    if not e1 or not e2:
+        return f"  Pooled over seeds, {what}: no Q-driven epoch."
+    (l1, u1), (l2, u2) = poisson_interval(k1), poisson_interval(k2)
+    return (f"  Pooled over seeds, {what}: IL + Safety {k1} accidents in {e1} epochs "
+            f"({k1 / e1:.2f} an epoch, exact Poisson 95% {l1 / e1:.2f}–{u1 / e1:.2f}) against "
+            f"IL's {k2} in {e2} ({k2 / e2:.2f}, {l2 / e2:.2f}–{u2 / e2:.2f}); disjoint: "
+            f"{u1 / e1 < l2 / e2}; exact one-sided p of a lower rate: "
+            f"{rate_below_p(k1, e1, k2, e2):.3f}.")  # fmt: skip
+
+
 def _disjoint_above(a: tuple[float, float, int], b: tuple[float, float, int]) -> bool:
     return a[0] - a[1] > b[0] + b[1]
 
@@ -364,6 +428,12 @@ def evaluation(root: Path) -> str | None:
         out.append(f"- **Safety that prevents, IL** ({'met' if below and disjoint else 'not met'}"
                    f"): training accidents per epoch, IL + Safety vs IL ({detail}); below in "
                    f"every period: {below}; disjoint in the last: {disjoint}.")  # fmt: skip
+        # Counts mostly 0: a t interval over seeds that are all 0 is [0, 0], which claims a
+        # certainty the runs do not hold. The same runs' counts pooled, with exact intervals,
+        # beside the check (its verdict is the t intervals' above).
+        out.append(_pooled_line(metrics, 0, "every epoch after the hand-off"))
+        out.append(_pooled_line(metrics, math.ceil(spans[-1][0]),
+                                f"the last period's whole epochs ({math.ceil(spans[-1][0])} on)"))  # fmt: skip
     _plot_evaluation(evals, arms, pg, root / "evaluation.png")
     out += ["", "![greedy evaluation](evaluation.png)"]
     return "\n".join(out) + "\n"
